@@ -1,0 +1,1 @@
+"""Subcommands of the ``nacnet`` command line (see :mod:`nacnet.cli`)."""
