@@ -22,6 +22,8 @@ key                 shape       meaning
 ``ratios``          (N,)        Lowe ratio of each match (1.0 where unknown) (float32)
 ``mutual``          (N,) bool   mutual nearest neighbour (False where unknown)
 ``image_size0/1``   (2,)        ``(width, height)`` in pixels (0 where unknown)
+``virtual``         (400, 4)    the model loss's virtual matches: the grid corrected onto E
+                                (:func:`nacnet.geometry.virtual_points`) (float32)
 ==================  ==========  =============================================================
 
 Use :func:`make_sample` to build one (it computes ``x``, ``E``, ``labels`` and ``x_clean``
@@ -40,6 +42,7 @@ from nacnet.geometry import (
     essential_from_pose,
     inlier_labels,
     to_normalized,
+    virtual_points,
 )
 
 INLIER_THRESHOLD = 3e-3  # normalized units, SPEC
@@ -118,6 +121,7 @@ def make_sample(
         R=R64,
         t=t64,
         E=E[0],
+        virtual=virtual_points(E[0]).float(),
         labels=labels,
         x_clean=x_clean.float(),
         ratios=(_tensor(ratios, torch.float32, "ratios", (n,)) if ratios is not None

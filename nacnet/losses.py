@@ -1,0 +1,143 @@
+"""NACNet losses (SPEC "Loss").
+
+``L = L_cls + a_mod L_mod + a_ns L_ns``, summed over the NAC blocks (``blocks="all"``: stage 1)
+or taken on the last block only (``blocks="last"``: stage 2). The noise loss is always on the
+last block and only when enabled (stage 2).
+
+- :func:`classification_loss`: weighted binary cross-entropy on the *outlier* probability,
+  per pair ``beta_out * mean_outliers(BCE) + beta_in * mean_inliers(BCE)``, averaged over pairs.
+- :func:`model_loss`: symmetric epipolar distance of the predicted E on the 400 virtual
+  correspondences of the ground truth (:func:`nacnet.geometry.virtual_points`), each clamped at
+  ``clamp`` (0.1), averaged.
+- :func:`noise_loss`: L2 distance between the denoised and the noise-free matches over the GT
+  inliers, per view, averaged over the pair's inliers, the two views summed.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from nacnet.geometry import symmetric_epipolar_distance, virtual_points
+
+default_loss_conf: dict[str, Any] = {
+    "beta_in": 1.0,  # weight of the inliers' mean BCE (paper: 1)
+    "beta_out": 10.0,  # weight of the outliers' mean BCE (paper: 10)
+    "weight_cls": 1.0,  # weight of the whole classification term
+    "weight_model": 1.0,  # a_mod
+    "weight_noise": 100.0,  # a_ns
+    "model_clamp": 0.1,  # clamp of each virtual point's symmetric epipolar distance
+    "blocks": "all",  # "all" (stage 1) or "last" (stage 2)
+    "noise": False,  # add the noise loss on the last block (stage 2)
+}
+
+
+def _pair_mean(v: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean of ``v (B, N)`` over ``m (B, N)`` per pair, and whether the pair had any element."""
+    n = m.sum(-1)
+    return (v * m).sum(-1) / n.clamp_min(1), n > 0
+
+
+def classification_loss(
+    logits: torch.Tensor,
+    labels: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    beta_in: float = 1.0,
+    beta_out: float = 10.0,
+) -> torch.Tensor:
+    """Weighted BCE on the outlier probability ``sigmoid(logits)``.
+
+    Args:
+        logits: ``(B, N)`` outlier logits; labels: ``(B, N)`` bool, True = GT inlier;
+        mask: ``(B, N)`` bool real matches (padding excluded).
+    Returns:
+        ``(B,)`` per-pair loss ``beta_out * mean_outliers + beta_in * mean_inliers``.
+    """
+    labels = labels.bool()
+    if mask is None:
+        mask = torch.ones_like(labels)
+    bce = F.binary_cross_entropy_with_logits(logits, (~labels).to(logits.dtype), reduction="none")
+    m = mask.to(logits.dtype)
+    l_in, _ = _pair_mean(bce, m * labels.to(logits.dtype))
+    l_out, _ = _pair_mean(bce, m * (~labels).to(logits.dtype))
+    return beta_out * l_out + beta_in * l_in
+
+
+def model_loss(E: torch.Tensor, virtual: torch.Tensor, clamp: float = 0.1) -> torch.Tensor:
+    """Clamped symmetric epipolar distance of ``E (B, 3, 3)`` on the virtual matches
+    ``(B, K, 4)`` (normalized coordinates, exact on the GT E). Returns ``(B,)``."""
+    d = symmetric_epipolar_distance(E, virtual.to(E.dtype))
+    return d.clamp(max=clamp).mean(-1)
+
+
+def noise_loss(
+    x_denoised: torch.Tensor, x_clean: torch.Tensor, labels: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Per view L2 distance of the denoised matches to the noise-free ones over the GT inliers.
+
+    Args:
+        x_denoised, x_clean: ``(B, N, 4)``; labels: ``(B, N)`` bool GT inliers; mask: padding.
+    Returns:
+        ``(B,)``: mean over inliers of ``|d0|`` plus mean over inliers of ``|d1|`` (0 for a pair
+        without inliers).
+    """
+    m = labels.bool()
+    if mask is not None:
+        m = m & mask.bool()
+    m = m.to(x_denoised.dtype)
+    diff = x_denoised - x_clean.to(x_denoised.dtype)
+    # the norm's gradient is NaN at 0; add a tiny epsilon inside the square root
+    d0 = (diff[..., :2].square().sum(-1) + 1e-16).sqrt()
+    d1 = (diff[..., 2:].square().sum(-1) + 1e-16).sqrt()
+    l0, _ = _pair_mean(d0, m)
+    l1, _ = _pair_mean(d1, m)
+    return l0 + l1
+
+
+class NACNetLoss(nn.Module):
+    """The training loss. ``NACNetLoss(**conf)`` (keys: :data:`default_loss_conf`).
+
+    ``forward(pred, batch)`` takes the model output and a batch from
+    :func:`nacnet.data.collate` (``labels``, ``mask``, ``x_clean``, ``E``, and ``virtual`` if
+    precomputed) and returns a dict of scalars: ``total`` (to back-propagate), ``cls``,
+    ``model``, ``noise`` (summed over the blocks used) and ``cls/<k>``, ``model/<k>`` per block.
+    """
+
+    def __init__(self, **conf: Any):
+        super().__init__()
+        unknown = set(conf) - set(default_loss_conf)
+        if unknown:
+            raise ValueError(f"NACNetLoss: unknown config keys {sorted(unknown)}; known: {sorted(default_loss_conf)}")
+        self.conf = {**default_loss_conf, **conf}
+        if self.conf["blocks"] not in ("all", "last"):
+            raise ValueError(f"NACNetLoss: blocks must be 'all' or 'last', got {self.conf['blocks']!r}")
+
+    def forward(self, pred: dict[str, Any], batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        c = self.conf
+        labels, mask = batch["labels"], batch.get("mask")
+        virtual = batch.get("virtual")
+        if virtual is None:
+            virtual = virtual_points(batch["E"].double())
+        blocks = pred["blocks"] if c["blocks"] == "all" else pred["blocks"][-1:]
+        out: dict[str, torch.Tensor] = {}
+        cls_sum = 0.0
+        mod_sum = 0.0
+        first = len(pred["blocks"]) - len(blocks)
+        for k, b in enumerate(blocks, start=first):
+            l_cls = classification_loss(b["logits"], labels, mask, c["beta_in"], c["beta_out"]).mean()
+            l_mod = model_loss(b["E"], virtual, c["model_clamp"]).mean()
+            out[f"cls/{k}"] = l_cls.detach()
+            out[f"model/{k}"] = l_mod.detach()
+            cls_sum = cls_sum + l_cls
+            mod_sum = mod_sum + l_mod
+        total = c["weight_cls"] * cls_sum + c["weight_model"] * mod_sum
+        if c["noise"]:
+            l_ns = noise_loss(pred["blocks"][-1]["x_denoised"], batch["x_clean"], labels, mask).mean()
+            total = total + c["weight_noise"] * l_ns
+        else:
+            l_ns = torch.zeros((), dtype=total.dtype, device=total.device)
+        out.update(total=total, cls=cls_sum.detach(), model=mod_sum.detach(), noise=l_ns.detach())
+        return out

@@ -1,0 +1,207 @@
+"""NACNet: Noise-Aware Consensus Network (Moran et al., NeurIPS 2024).
+
+Architecture (SPEC "Network"):
+
+- Set layer (Deep Sets, permutation-equivariant):
+  ``y_i = LayerNorm(Softplus(A x_i + B mean_j x_j))``; the mean runs over the real matches of
+  the same pair only (padding and other pairs of a batch never enter it).
+- Set encoder: an input set layer (4 -> d), then ``num_res_blocks`` residual blocks of two set
+  layers (d -> d -> d) with the identity added after the second.
+- NAC block: set encoder + classification head (Linear-Softplus-Linear -> 2: outlier logit,
+  weight logit) + noise head (Linear-LeakyReLU(0.1)-Linear -> 4, times ``noise_scale``) giving
+  the displacement ``delta``; ``x_hat = x_in - delta``. Block k+1 takes block k's ``x_hat`` and
+  adds block k's latent to the output of its input set layer (denoising is cumulative).
+- Confidence (paper eq. 2): ``C_i = Yhat_i exp(W_i) / sum_j Yhat_j exp(W_j)`` with ``Yhat`` the
+  inlier probability, computed as a masked softmax of ``log Yhat + W``.
+- Weighted eight-point on ``(x_hat, C)`` gives each block's E; the last block's is the output.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from nacnet.geometry import weighted_eight_point
+
+default_conf: dict[str, Any] = {
+    "dim": 512,  # width d of every set layer and head
+    "num_res_blocks": 6,  # residual blocks (two set layers each) after the input set layer
+    "num_nac_blocks": 3,  # NAC blocks, weights not shared; only the last one is used at inference
+    "input_dim": 4,  # (p, q, p~, q~) normalized matches
+    "noise_scale": 3e-3,  # noise-head output scale: the inlier threshold in normalized units
+    "leaky_slope": 0.1,  # LeakyReLU slope of the noise head
+    "layer_norm_eps": 1e-5,  # LayerNorm epsilon of the set layers
+    "mute_noise": False,  # force delta = 0 (noise-free stage 1, or a no-denoising ablation)
+}
+
+
+def masked_mean(h: torch.Tensor, mask: torch.Tensor | None, count: torch.Tensor | None) -> torch.Tensor:
+    """Mean of ``h (B, N, C)`` over the real matches: ``(B, C)``."""
+    if mask is None:
+        return h.mean(1)
+    return (h * mask.unsqueeze(-1).to(h.dtype)).sum(1) / count
+
+
+class SetLayer(nn.Module):
+    """Permutation-equivariant Deep Sets layer ``LN(Softplus(A x_i + B mean_j x_j))``."""
+
+    def __init__(self, in_dim: int, out_dim: int, eps: float = 1e-5):
+        super().__init__()
+        self.A = nn.Linear(in_dim, out_dim)
+        self.B = nn.Linear(in_dim, out_dim)
+        self.norm = nn.LayerNorm(out_dim, eps=eps)
+
+    def forward(self, h: torch.Tensor, mask: torch.Tensor | None, count: torch.Tensor | None) -> torch.Tensor:
+        g = self.B(masked_mean(h, mask, count)) + self.A.bias  # (B, d): per-pair bias
+        y = F.linear(h, self.A.weight)
+        y = y + g.unsqueeze(1)
+        return self.norm(F.softplus(y))
+
+
+class ResidualSetBlock(nn.Module):
+    """Two set layers (d -> d -> d) with the identity added after the second."""
+
+    def __init__(self, dim: int, eps: float = 1e-5):
+        super().__init__()
+        self.layer1 = SetLayer(dim, dim, eps)
+        self.layer2 = SetLayer(dim, dim, eps)
+
+    def forward(self, h: torch.Tensor, mask: torch.Tensor | None, count: torch.Tensor | None) -> torch.Tensor:
+        return h + self.layer2(self.layer1(h, mask, count), mask, count)
+
+
+class NACBlock(nn.Module):
+    """Set encoder + classification head + noise head (one noise-aware consensus block)."""
+
+    def __init__(self, conf: dict[str, Any]):
+        super().__init__()
+        d, eps = conf["dim"], conf["layer_norm_eps"]
+        self.noise_scale = float(conf["noise_scale"])
+        self.input_layer = SetLayer(conf["input_dim"], d, eps)
+        self.res_blocks = nn.ModuleList([ResidualSetBlock(d, eps) for _ in range(conf["num_res_blocks"])])
+        self.cls_head = nn.Sequential(nn.Linear(d, d), nn.Softplus(), nn.Linear(d, 2))
+        self.noise_head = nn.Sequential(nn.Linear(d, d), nn.LeakyReLU(conf["leaky_slope"]), nn.Linear(d, conf["input_dim"]))
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        mask: torch.Tensor | None,
+        count: torch.Tensor | None,
+        latent: torch.Tensor | None,
+        mute_noise: bool,
+    ) -> dict[str, torch.Tensor]:
+        h = self.input_layer(x, mask, count)
+        if latent is not None:
+            h = h + latent
+        for block in self.res_blocks:
+            h = block(h, mask, count)
+        c = self.cls_head(h)
+        logit_out, w = c[..., 0], c[..., 1]
+        if mute_noise:
+            delta = torch.zeros_like(x)
+        else:
+            delta = self.noise_head(h) * self.noise_scale
+        x_hat = x - delta
+        score = F.logsigmoid(-logit_out) + w  # log(Yhat exp(W))
+        if mask is not None:
+            score = score.masked_fill(~mask, float("-inf"))
+        conf = torch.softmax(score, dim=-1)
+        if mask is not None:  # all-padding rows: softmax of all -inf is NaN
+            conf = torch.where(mask, conf, torch.zeros_like(conf))
+        return {
+            "latent": h,
+            "logits": logit_out,
+            "weight_logits": w,
+            "delta": delta,
+            "x_denoised": x_hat,
+            "confidence": conf,
+        }
+
+
+class NACNet(nn.Module):
+    """The NACNet model. ``NACNet(**conf)``; see :data:`default_conf` for the keys.
+
+    ``forward(data)`` takes a dict with
+
+    - ``x``: ``(B, N, 4)`` normalized matches ``(p, q, p~, q~)`` (view 0 first);
+    - ``mask`` (optional): ``(B, N)`` bool, True for real matches, False for padding;
+    - ``mute_noise`` (optional): bool overriding the model's setting for this call.
+
+    and returns a dict with the last block's outputs and ``blocks``, a list with one such dict
+    per NAC block:
+
+    - ``logits (B, N)``: logit of the *outlier* probability;
+    - ``prob_outlier``, ``prob_inlier`` ``(B, N)``: sigmoid of ``logits`` / one minus it;
+    - ``weight_logits (B, N)``: W of the classification head;
+    - ``confidence (B, N)``: weights of the weighted DLT (sum to 1 per pair; 0 on padding);
+    - ``delta (B, N, 4)``: predicted noise; ``x_denoised (B, N, 4)``: ``x_in - delta``;
+    - ``E (B, 3, 3)``: weighted eight-point on ``(x_denoised, confidence)``, unit norm.
+
+    Outputs at padded positions are zero. A pair's outputs do not depend on the other pairs of
+    its batch or on padding.
+    """
+
+    default_conf = default_conf
+
+    def __init__(self, **conf: Any):
+        super().__init__()
+        unknown = set(conf) - set(default_conf)
+        if unknown:
+            raise ValueError(f"NACNet: unknown config keys {sorted(unknown)}; known: {sorted(default_conf)}")
+        self.conf = {**default_conf, **conf}
+        for key in ("dim", "num_nac_blocks", "input_dim"):
+            if int(self.conf[key]) < 1:
+                raise ValueError(f"NACNet: {key} must be >= 1, got {self.conf[key]}")
+        if int(self.conf["num_res_blocks"]) < 0:
+            raise ValueError(f"NACNet: num_res_blocks must be >= 0, got {self.conf['num_res_blocks']}")
+        self.blocks = nn.ModuleList([NACBlock(self.conf) for _ in range(self.conf["num_nac_blocks"])])
+
+    @property
+    def mute_noise(self) -> bool:
+        return bool(self.conf["mute_noise"])
+
+    def set_mute_noise(self, mute: bool) -> None:
+        """Stage switch: ``True`` forces every noise head's output to zero (noise-free stage)."""
+        self.conf["mute_noise"] = bool(mute)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def forward(self, data: dict[str, Any]) -> dict[str, Any]:
+        x = data["x"]
+        if not torch.is_tensor(x) or x.dim() != 3 or x.shape[-1] != self.conf["input_dim"]:
+            shape = tuple(x.shape) if torch.is_tensor(x) else type(x).__name__
+            raise ValueError(f"NACNet: data['x'] must be a (B, N, {self.conf['input_dim']}) tensor, got {shape}")
+        mask = data.get("mask")
+        if mask is not None:
+            if mask.shape != x.shape[:2]:
+                raise ValueError(f"NACNet: data['mask'] must have shape {tuple(x.shape[:2])}, got {tuple(mask.shape)}")
+            mask = mask.bool()
+            count = mask.sum(1, keepdim=True).clamp_min(1).to(x.dtype)
+            x = torch.where(mask.unsqueeze(-1), x, torch.zeros_like(x))
+        else:
+            count = None
+        mute = bool(data.get("mute_noise", self.conf["mute_noise"]))
+        outs = []
+        latent = None
+        h = x
+        for block in self.blocks:
+            o = block(h, mask, count, latent, mute)
+            latent, h = o["latent"], o["x_denoised"]
+            if mask is not None:
+                m = mask.to(x.dtype)
+                o["logits"] = o["logits"] * m
+                o["weight_logits"] = o["weight_logits"] * m
+                o["delta"] = o["delta"] * m.unsqueeze(-1)
+                o["x_denoised"] = o["x_denoised"] * m.unsqueeze(-1)
+            o["prob_outlier"] = torch.sigmoid(o["logits"])
+            o["prob_inlier"] = torch.sigmoid(-o["logits"])
+            o["E"] = weighted_eight_point(o["x_denoised"], o["confidence"])
+            outs.append(o)
+        last = {k: v for k, v in outs[-1].items() if k != "latent"}
+        for o in outs:
+            o.pop("latent")
+        return {**last, "blocks": outs}
