@@ -96,9 +96,11 @@ def _to_gray_uint8(img: np.ndarray, color_order: ColorOrder, what: str) -> np.nd
     elif img.dtype == np.uint16:
         pass  # colour-converted below, then scaled to 8 bit
     elif img.dtype in (np.float32, np.float64):
-        if not np.isfinite(img).all() or img.min() < 0.0 or img.max() > 1.0:
+        if not np.isfinite(img).all():
+            raise ValueError(f"{what}: floating-point image has non-finite values")
+        if img.min() < 0.0 or img.max() > 1.0:
             raise ValueError(f"{what}: floating-point images must hold values in [0, 1]; "
-                             f"got range [{np.nanmin(img)}, {np.nanmax(img)}] (convert to uint8 first)")
+                             f"got range [{img.min()}, {img.max()}] (convert to uint8 first)")
         img = img.astype(np.float32)
     else:
         raise ValueError(f"{what}: unsupported image dtype {img.dtype} (expected uint8, uint16 or float in [0, 1])")
