@@ -500,46 +500,52 @@ def _import_poselib() -> Any:
 
 def _camera_dict(K: np.ndarray, size: Sequence[float] | None, name: str) -> dict[str, Any]:
     if abs(K[0, 1]) > 1e-12:
-        raise ValueError(f"{name}: PoseLib's PINHOLE model has no skew, got K[0, 1] = {K[0, 1]}")
-    if size is None:  # only informational for PINHOLE relative pose
+        raise ValueError(f"PoseLib's PINHOLE model has no skew, got K[0, 1] = {K[0, 1]}")
+    if size is None:  # only informational for PINHOLE relative pose (checked: no effect)
         width, height = int(round(2 * K[0, 2] + 1)), int(round(2 * K[1, 2] + 1))
     else:
-        if len(size) != 2:
-            raise ValueError(f"image_size: expected (width, height), got {size!r}")
-        width, height = int(size[0]), int(size[1])
+        try:
+            width, height = (int(v) for v in size)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{name}: expected (width, height) in pixels, got {size!r}") from exc
     return {"model": "PINHOLE", "width": width, "height": height, "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+
+
+def _prepare_poselib(
+    K0: np.ndarray, K1: np.ndarray, threshold_px: float, seed: int, opts: dict[str, Any]
+) -> tuple[Any, dict[str, Any], dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """Import PoseLib and build (module, camera0, camera1, ransac_opt, bundle_opt); validates."""
+    poselib = _import_poselib()
+    cam0 = _camera_dict(K0, opts["image_size0"], "image_size0")
+    cam1 = _camera_dict(K1, opts["image_size1"], "image_size1")
+    ransac_opt: dict[str, Any] = {"max_epipolar_error": threshold_px, "seed": seed}
+    if opts["max_iters"] is not None:
+        m = int(opts["max_iters"])
+        ransac_opt["max_iterations"] = m
+        ransac_opt["min_iterations"] = min(m, int(poselib.RansacOptions()["min_iterations"]))
+    extra_ransac = dict(opts["ransac_opt"] or {})
+    bundle_opt = dict(opts["bundle_opt"] or {})
+    for key, given, known in (
+        ("ransac_opt", extra_ransac, set(poselib.RansacOptions())),
+        ("bundle_opt", bundle_opt, set(poselib.BundleOptions())),
+    ):
+        bad = sorted(set(given) - known)
+        if bad:
+            raise ValueError(f"{key}: unknown PoseLib option(s) {bad}; accepted: {sorted(known)}")
+    ransac_opt.update(extra_ransac)
+    return poselib, cam0, cam1, ransac_opt, bundle_opt
 
 
 def _estimate_poselib(
     k0: np.ndarray,
     k1: np.ndarray,
-    K0: np.ndarray,
-    K1: np.ndarray,
+    prepared: tuple[Any, dict[str, Any], dict[str, Any], dict[str, Any], dict[str, Any]],
     threshold_px: float,
     threshold_norm: float,
-    seed: int,
-    opts: dict[str, Any],
 ) -> EstimatorResult:
-    poselib = _import_poselib()
+    poselib, cam0, cam1, ransac_opt, bundle_opt = prepared
     n = len(k0)
     fail = dict(method="poselib", n=n, threshold_px=threshold_px, threshold_norm=threshold_norm)
-    cam0 = _camera_dict(K0, opts["image_size0"], "K0")
-    cam1 = _camera_dict(K1, opts["image_size1"], "K1")
-    ransac_opt: dict[str, Any] = {"max_epipolar_error": threshold_px, "seed": seed}
-    if opts["max_iters"] is not None:
-        m = opts["max_iters"]
-        ransac_opt["max_iterations"] = int(m)
-        ransac_opt["min_iterations"] = min(int(m), int(poselib.RansacOptions()["min_iterations"]))
-    known_ransac = set(poselib.RansacOptions())
-    known_bundle = set(poselib.BundleOptions())
-    extra_ransac = dict(opts["ransac_opt"] or {})
-    bundle_opt = dict(opts["bundle_opt"] or {})
-    for key, given, known in (("ransac_opt", extra_ransac, known_ransac), ("bundle_opt", bundle_opt, known_bundle)):
-        bad = sorted(set(given) - known)
-        if bad:
-            raise ValueError(f"{key}: unknown PoseLib option(s) {bad}; accepted: {sorted(known)}")
-    ransac_opt.update(extra_ransac)
-
     start = time.perf_counter()
     try:
         pose, info = poselib.estimate_relative_pose(k0, k1, cam0, cam1, ransac_opt, bundle_opt)
@@ -551,7 +557,10 @@ def _estimate_poselib(
         inliers = np.zeros(n, dtype=bool)
     info = {k: v for k, v in info.items() if k != "inliers"}
     if inliers.sum() < MIN_MATCHES:
-        return _result(**fail, inliers=inliers, reason="no model found", time_s=time_s, info=info)
+        return _result(
+            **fail, inliers=inliers, time_s=time_s, info=info,
+            reason=f"no model with at least {MIN_MATCHES} inliers found",
+        )
     unit = _unit_pose(pose.R, pose.t)
     if unit is None:
         return _result(**fail, inliers=inliers, reason="non-finite or zero-translation pose", time_s=time_s, info=info)
@@ -610,8 +619,8 @@ def estimate(
         raise ValueError(f"seed: expected an integer in [0, 2**31), got {seed!r}")
     seed = int(seed)
     resolved = _resolve_opts(method, opts)
-    if method == "poselib":
-        _import_poselib()  # a missing package is an error even for degenerate input
+    # PoseLib: import and option checks first, so that they are errors even for degenerate input
+    prepared = _prepare_poselib(K0, K1, th_px, seed, resolved) if method == "poselib" else None
 
     n = len(k0)
     if n < MIN_MATCHES:
@@ -624,7 +633,7 @@ def estimate(
             reason="degenerate configuration: the epipolar constraints of the matches have rank < 5",
         )
     if method == "poselib":
-        return _estimate_poselib(k0, k1, K0, K1, th_px, th_norm, seed, resolved)
+        return _estimate_poselib(k0, k1, prepared, th_px, th_norm)
     return _estimate_opencv(method, x0, x1, th_px, th_norm, seed, resolved)
 
 

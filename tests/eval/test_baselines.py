@@ -23,12 +23,8 @@ try:  # poselib is an optional dependency: its tests are skipped when it is miss
 except ImportError:
     HAS_POSELIB = False
 
-ALL_METHODS = [
-    pytest.param(m, marks=pytest.mark.skipif(not HAS_POSELIB, reason="poselib not installed"))
-    if m == "poselib"
-    else m
-    for m in B.METHODS
-]
+needs_poselib = pytest.mark.skipif(not HAS_POSELIB, reason="poselib not installed")
+ALL_METHODS = [pytest.param(m, marks=needs_poselib) if m == "poselib" else m for m in B.METHODS]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -181,7 +177,7 @@ def test_opencv_threshold_reaches_opencv_in_normalized_units(scene):
         assert (expected != res["inliers"]).sum() <= 2  # borderline points only
 
 
-@pytest.mark.parametrize("method", ["opencv-lo-ransac", pytest.param("poselib", marks=ALL_METHODS[-1].marks)])
+@pytest.mark.parametrize("method", ["opencv-lo-ransac", pytest.param("poselib", marks=needs_poselib)])
 def test_sweep_thresholds(method, scene):
     k0, k1, K0, K1, *_ = scene
     out = B.sweep_thresholds(method, k0, k1, K0, K1, thresholds_px=(0.5, 4.0))
@@ -329,7 +325,7 @@ def test_bad_arguments_raise(scene):
         B.estimate("opencv-magsac", k0[:3], k1[:3], K0, K1, maxIters=10)
 
 
-@pytest.mark.skipif(not HAS_POSELIB, reason="poselib not installed")
+@needs_poselib
 def test_poselib_options(scene):
     k0, k1, K0, K1, R_gt, _, _ = scene
     with pytest.raises(ValueError, match="unknown option"):
@@ -340,6 +336,13 @@ def test_poselib_options(scene):
     K_skew[0, 1] = 1.0
     with pytest.raises(ValueError, match="skew"):
         B.estimate("poselib", k0, k1, K_skew, K1)
+    with pytest.raises(ValueError, match="image_size1"):
+        B.estimate("poselib", k0, k1, K0, K1, image_size1=640)
+    with pytest.raises(ValueError, match="max_iters"):
+        B.estimate("poselib", k0, k1, K0, K1, max_iters=0)
+    # option errors are raised even when the input is too small to run
+    with pytest.raises(ValueError, match="unknown PoseLib option"):
+        B.estimate("poselib", k0[:3], k1[:3], K0, K1, bundle_opt={"loss": "HUBER"})
     res = B.estimate("poselib", k0, k1, K0, K1, max_iters=200, bundle_opt={"loss_type": "TRUNCATED"})
     assert res["success"] and res["info"]["iterations"] <= 200
     assert rotation_error_deg(res["R"], R_gt) < 1.0
@@ -348,8 +351,10 @@ def test_poselib_options(scene):
 def test_poselib_missing_gives_install_hint(monkeypatch, scene):
     k0, k1, K0, K1, *_ = scene
     monkeypatch.setitem(sys.modules, "poselib", None)  # makes `import poselib` raise ImportError
-    with pytest.raises(ImportError, match=r'pip install "poselib>=2.0.5,<3"'):
-        B.estimate("poselib", k0, k1, K0, K1)
+    for n in (len(k0), 3):  # also when the input would fail as too small
+        with pytest.raises(ImportError, match=r'pip install "poselib>=2.0.5,<3"'):
+            B.estimate("poselib", k0[:n], k1[:n], K0, K1)
+    assert B.estimate("opencv-ransac", k0, k1, K0, K1)["success"]  # OpenCV methods unaffected
 
 
 def test_accepts_torch_and_lists(scene):
