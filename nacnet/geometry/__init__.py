@@ -13,7 +13,13 @@ from nacnet.geometry.epipolar import (
     skew,
     symmetric_epipolar_distance,
 )
-from nacnet.geometry.pose import decompose_essential, pose_errors, pose_from_essential, rotation_angle
+from nacnet.geometry.pose import (
+    decompose_essential,
+    pose_errors,
+    pose_from_essential,
+    rotation_angle,
+    triangulate_dlt_depths,
+)
 from nacnet.geometry.solver import dlt_rows, weighted_eight_point
 from nacnet.geometry.triangulation import inlier_labels, optimal_triangulation, triangulate_depths, virtual_points
 
@@ -29,6 +35,7 @@ __all__ = [
     "weighted_eight_point",
     "optimal_triangulation",
     "triangulate_depths",
+    "triangulate_dlt_depths",
     "inlier_labels",
     "virtual_points",
     "decompose_essential",

@@ -6,7 +6,6 @@ from __future__ import annotations
 import torch
 
 from nacnet.geometry._checks import check_batch, check_points, check_tensor
-from nacnet.geometry.triangulation import triangulate_depths
 
 _W = ((0.0, 1.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
 
@@ -23,6 +22,33 @@ def decompose_essential(E: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, to
     return U @ W @ Vh, U @ W.T @ Vh, U[..., :, 2]
 
 
+def triangulate_dlt_depths(x: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depths in both views of the linear (DLT) triangulation, as ``cv2.triangulatePoints``.
+
+    For each match the homogeneous point X minimizes ``|A X|`` (``|X| = 1``) with the four rows
+    ``p P0_3 - P0_1, q P0_3 - P0_2, p~ P1_3 - P1_1, q~ P1_3 - P1_2`` of ``P0 = [I|0]``,
+    ``P1 = [R|t]`` (smallest eigenvector of ``A^T A``, batched). Unlike the least-squares depths
+    of :func:`nacnet.geometry.triangulate_depths`, this matches OpenCV also on outliers.
+
+    Args:
+        x: ``(..., N, 4)`` normalized matches; R: ``(..., 3, 3)``; t: ``(..., 3)``.
+    Returns:
+        ``z0, z1 (..., N)``: depths ``Z / W`` in view 0 and ``(P1 X)_3 / W`` in view 1.
+    """
+    P1 = torch.cat([R, t.unsqueeze(-1)], -1).unsqueeze(-3)  # (..., 1, 3, 4)
+    P0 = torch.eye(3, 4, dtype=x.dtype, device=x.device)
+    p, q, pt, qt = (v.unsqueeze(-1) for v in x.unbind(-1))  # (..., N, 1)
+    r = [p * P0[2] - P0[0], q * P0[2] - P0[1], pt * P1[..., 2, :] - P1[..., 0, :], qt * P1[..., 2, :] - P1[..., 1, :]]
+    shape = torch.broadcast_shapes(*(v.shape for v in r))
+    rows = torch.stack([v.expand(shape) for v in r], dim=-2)  # (..., N, 4, 4)
+    M = rows.transpose(-1, -2) @ rows
+    X = torch.linalg.eigh(M)[1][..., :, 0]  # (..., N, 4)
+    w = X[..., 3]
+    z0 = X[..., 2] / w
+    z1 = ((P1[..., 2, :3] * X[..., :3]).sum(-1) + P1[..., 2, 3] * w) / w
+    return z0, z1
+
+
 def pose_from_essential(
     E: torch.Tensor,
     x: torch.Tensor,
@@ -32,8 +58,8 @@ def pose_from_essential(
     """Cheirality-checked relative pose from E, as ``cv2.recoverPose(E, x0, x1)``.
 
     The four ``(R, t)`` candidates of E are scored by the number of (masked) matches that
-    triangulate in front of both cameras, closer than ``max_depth`` (in units of |t| = 1, the
-    OpenCV default 50); the first best candidate in OpenCV's order wins.
+    triangulate (linear DLT, as OpenCV) in front of both cameras, closer than ``max_depth`` (in
+    units of |t| = 1, the OpenCV default 50); the first best candidate in OpenCV's order wins.
 
     Args:
         E: ``(B, 3, 3)`` essential matrix (``x1^T E x0 = 0``); need not be exactly essential.
@@ -58,7 +84,7 @@ def pose_from_essential(
     R1, R2, t = decompose_essential(E64)
     Rs = torch.stack([R1, R2, R1, R2], -3)  # (..., 4, 3, 3)
     ts = torch.stack([t, t, -t, -t], -2)  # (..., 4, 3)
-    z0, z1 = triangulate_depths(x64.unsqueeze(-3), Rs, ts)  # (..., 4, N)
+    z0, z1 = triangulate_dlt_depths(x64.unsqueeze(-3), Rs, ts)  # (..., 4, N)
     good = (z0 > 0) & (z0 < max_depth) & (z1 > 0) & (z1 < max_depth) & mask.unsqueeze(-2)
     counts = good.sum(-1)  # (..., 4)
     best = counts.argmax(-1)  # first maximum, as OpenCV
@@ -111,4 +137,4 @@ def pose_errors(
     return err_R, err_t
 
 
-__all__ = ["decompose_essential", "pose_from_essential", "pose_errors", "rotation_angle"]
+__all__ = ["decompose_essential", "pose_from_essential", "pose_errors", "rotation_angle", "triangulate_dlt_depths"]

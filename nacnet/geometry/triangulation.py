@@ -93,7 +93,7 @@ def _otm(E: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     scale = g.abs().amax(-1, keepdim=True).clamp_min(tiny)
     g = g / scale
     lead = g[..., 6]
-    lead = torch.where(lead.abs() < 1e-13, torch.full_like(lead, 1e-13) * torch.where(lead < 0, -1.0, 1.0), lead)
+    lead = torch.where(lead.abs() < 1e-300, torch.full_like(lead, 1e-300) * torch.where(lead < 0, -1.0, 1.0), lead)
     comp = torch.zeros(g.shape[:-1] + (6, 6), dtype=g.dtype, device=g.device)
     comp[..., 1:, :-1] = torch.eye(5, dtype=g.dtype, device=g.device)
     comp[..., :, -1] = -g[..., :6] / lead[..., None]

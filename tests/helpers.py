@@ -1,0 +1,35 @@
+"""Independent numpy references shared by the tests (importable as ``helpers``)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def rotation_np(rng: np.random.Generator, max_deg: float = 30.0) -> np.ndarray:
+    """Random rotation (Rodrigues formula, numpy) with angle up to ``max_deg``."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    ang = np.deg2rad(rng.uniform(0.5, max_deg))
+    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(ang) * Kx + (1 - np.cos(ang)) * Kx @ Kx
+
+
+def scene_np(rng: np.random.Generator, n: int = 200, noise: float = 0.0, max_deg: float = 30.0):
+    """A two-view scene in normalized coordinates, built with numpy only.
+
+    Returns ``x (n, 4)``, ``R (3, 3)``, ``t (3,)`` unit (X1 = R X0 + t), ``X0 (n, 3)``.
+    """
+    R = rotation_np(rng, max_deg)
+    t = rng.normal(size=3)
+    t /= np.linalg.norm(t)
+    X0 = np.column_stack([rng.uniform(-1.5, 1.5, n), rng.uniform(-1.5, 1.5, n), rng.uniform(4, 8, n)])
+    X1 = X0 @ R.T + t
+    x = np.column_stack([X0[:, :2] / X0[:, 2:], X1[:, :2] / X1[:, 2:]])
+    x = x + noise * rng.normal(size=x.shape)
+    return x, R, t, X0
+
+
+def essential_np(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    E = tx @ R
+    return E / np.linalg.norm(E)
