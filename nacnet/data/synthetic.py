@@ -28,16 +28,19 @@ is 1; only ratios matter since ``|t|`` is normalized):
   * ``near_epipolar``: ``kpts1`` on the true epipolar line of ``kpts0`` (within
     ``near_epipolar_offset_px``) but at least ``near_epipolar_min_shift_px`` away from the true
     position along it. These agree with E, so the SPEC labels (OTM distance + cheirality) call
-    them inliers unless the triangulated point lies behind a camera; only ``gen_inlier`` knows;
+    them inliers unless the triangulated point lies behind a camera; only ``gen_inlier`` knows.
+    ``near_epipolar_side="behind"`` keeps only positions behind a camera (SPEC outliers by
+    cheirality alone);
   * ``clustered``: several ``kpts0`` matched into one small blob of image 1 (one-to-many
     matches onto a textured spot);
   * ``repeated``: a compact group of ``kpts0`` whose true correspondences are all shifted by the
-    same image translation (repeated windows on a facade);
+    same image translation (repeated windows on a facade); a shift along the epipolar lines
+    makes them agree with E (SPEC inliers), as on real facades;
   * ``near_miss``: the true correspondence pushed off the epipolar line so that the mean OTM
     displacement is ``near_miss_range`` times the inlier threshold: just beyond it.
 
 - **Ratios / mutual**: Lowe ratios from Beta distributions, lower for inliers than for outliers
-  with overlap, and mutual-nearest-neighbour flags with kind-dependent probability, so ratio-test
+  with overlap, and mutual-nearest-neighbour flags more likely for inliers, so ratio-test
   filtering behaves roughly like on real SIFT matches.
 
 The sample dict is the shared one of :mod:`nacnet.data.sample` (built by ``make_sample``, which
@@ -83,11 +86,12 @@ def _default_outlier_mix() -> dict[str, float]:
             "near_miss": 0.10}
 
 
-@dataclass
+@dataclass(frozen=True)
 class SyntheticConfig:
     """Distribution of synthetic pairs. Ranges are ``(low, high)``, sampled uniformly per pair
     (integers inclusive). Lengths without a unit are relative to the distance from camera 0 to
-    the scene centre. Use :meth:`from_dict` for YAML/dict configs (unknown keys are errors)."""
+    the scene centre. Use :meth:`from_dict` for YAML/dict configs (unknown keys are errors).
+    Frozen: derive variants with ``dataclasses.replace(config, field=value)`` (validated again)."""
 
     # --- matches
     num_matches: tuple[int, int] = (500, 2000)  # matches per pair N (inliers + outliers)
@@ -132,7 +136,8 @@ class SyntheticConfig:
     repeated_shift_px: tuple[float, float] = (15.0, 150.0)  # length of a group's shift
     near_miss_range: tuple[float, float] = (1.5, 5.0)  # mean OTM displacement of near-miss
     # outliers, in multiples of the inlier threshold
-    inlier_threshold: float = INLIER_THRESHOLD  # normalized units, used by near_miss
+    inlier_threshold: float = INLIER_THRESHOLD  # normalized units: the SPEC label threshold,
+    # used by near_miss and passed to make_sample for ``labels``
     # --- matcher side information
     ratio_beta_inlier: tuple[float, float] = (4.0, 3.0)  # Beta(a, b) of inlier Lowe ratios
     ratio_beta_outlier: tuple[float, float] = (6.0, 1.2)  # Beta(a, b) of outlier Lowe ratios
@@ -140,27 +145,28 @@ class SyntheticConfig:
     mutual_prob_outlier: float = 0.3  # ... for outliers
 
     def __post_init__(self) -> None:
-        self.num_matches = _int_range(self.num_matches, "num_matches", minimum=1)
-        self.inlier_ratio = _range(self.inlier_ratio, "inlier_ratio")
+        _set(self, "num_matches", _int_range(self.num_matches, "num_matches", minimum=1))
+        _set(self, "inlier_ratio", _range(self.inlier_ratio, "inlier_ratio"))
         if not (0.0 < self.inlier_ratio[0] and self.inlier_ratio[1] <= 1.0):
             raise ValueError(f"inlier_ratio: expected a range inside (0, 1], got {self.inlier_ratio}")
-        self.max_rotation_deg = _scalar(self.max_rotation_deg, "max_rotation_deg")
+        _set(self, "max_rotation_deg", _scalar(self.max_rotation_deg, "max_rotation_deg"))
         if not 0.0 <= self.max_rotation_deg <= 90.0:
             raise ValueError(f"max_rotation_deg: expected a value in [0, 90], got {self.max_rotation_deg}")
-        self.baseline_range = _range(self.baseline_range, "baseline_range", positive=True)
-        self.camera_distance_ratio = _range(self.camera_distance_ratio, "camera_distance_ratio", positive=True)
-        self.look_at_jitter = _scalar(self.look_at_jitter, "look_at_jitter", nonneg=True)
-        self.depth_range = _range(self.depth_range, "depth_range", positive=True)
+        _set(self, "baseline_range", _range(self.baseline_range, "baseline_range", positive=True))
+        _set(self, "camera_distance_ratio",
+             _range(self.camera_distance_ratio, "camera_distance_ratio", positive=True))
+        _set(self, "look_at_jitter", _scalar(self.look_at_jitter, "look_at_jitter", nonneg=True))
+        _set(self, "depth_range", _range(self.depth_range, "depth_range", positive=True))
         if not self.depth_range[0] <= 1.0 <= self.depth_range[1]:
             raise ValueError("depth_range: must contain 1 (the scene-centre distance, the unit of "
                              f"lengths), got {self.depth_range}")
-        self.num_planes = _int_range(self.num_planes, "num_planes", minimum=0)
-        self.plane_share = _prob_range(self.plane_share, "plane_share")
-        self.max_plane_tilt_deg = _scalar(self.max_plane_tilt_deg, "max_plane_tilt_deg")
+        _set(self, "num_planes", _int_range(self.num_planes, "num_planes", minimum=0))
+        _set(self, "plane_share", _prob_range(self.plane_share, "plane_share"))
+        _set(self, "max_plane_tilt_deg", _scalar(self.max_plane_tilt_deg, "max_plane_tilt_deg"))
         if not 0.0 <= self.max_plane_tilt_deg < 90.0:
             raise ValueError(f"max_plane_tilt_deg: expected a value in [0, 90), got {self.max_plane_tilt_deg}")
-        self.focal_range = _range(self.focal_range, "focal_range", positive=True)
-        self.fov_range_deg = _range(self.fov_range_deg, "fov_range_deg", positive=True)
+        _set(self, "focal_range", _range(self.focal_range, "focal_range", positive=True))
+        _set(self, "fov_range_deg", _range(self.fov_range_deg, "fov_range_deg", positive=True))
         if self.fov_range_deg[1] >= 180.0:
             raise ValueError(f"fov_range_deg: expected values below 180, got {self.fov_range_deg}")
         try:
@@ -169,21 +175,22 @@ class SyntheticConfig:
             raise ValueError(f"image_sizes: expected a list of (width, height), got {self.image_sizes!r}") from exc
         if not sizes or any(w < 16 or h < 16 for w, h in sizes):
             raise ValueError(f"image_sizes: expected a non-empty list of (width, height) >= 16 px, got {sizes}")
-        self.image_sizes = sizes
+        _set(self, "image_sizes", sizes)
         for w, h in sizes:  # every size must admit a focal length
             lo, hi = self._focal_interval(w, h)
             if lo > hi:
                 raise ValueError(
                     f"focal_range {self.focal_range} and fov_range_deg {self.fov_range_deg} admit no "
                     f"focal length for a {w}x{h} image")
-        self.portrait_prob = _prob(self.portrait_prob, "portrait_prob")
-        self.same_camera_prob = _prob(self.same_camera_prob, "same_camera_prob")
-        self.principal_point_jitter = _scalar(self.principal_point_jitter, "principal_point_jitter", nonneg=True)
+        _set(self, "portrait_prob", _prob(self.portrait_prob, "portrait_prob"))
+        _set(self, "same_camera_prob", _prob(self.same_camera_prob, "same_camera_prob"))
+        _set(self, "principal_point_jitter",
+             _scalar(self.principal_point_jitter, "principal_point_jitter", nonneg=True))
         if self.principal_point_jitter > 0.25:
             raise ValueError(f"principal_point_jitter: expected at most 0.25, got {self.principal_point_jitter}")
-        self.noise_sigma_px = _range(self.noise_sigma_px, "noise_sigma_px", nonneg=True)
+        _set(self, "noise_sigma_px", _range(self.noise_sigma_px, "noise_sigma_px", nonneg=True))
         if self.noise_dof is not None:
-            self.noise_dof = _scalar(self.noise_dof, "noise_dof")
+            _set(self, "noise_dof", _scalar(self.noise_dof, "noise_dof"))
             if self.noise_dof <= 0:
                 raise ValueError(f"noise_dof: expected None or a positive number, got {self.noise_dof}")
         if not isinstance(self.outlier_mix, Mapping):
@@ -194,25 +201,27 @@ class SyntheticConfig:
         mix = {k: _scalar(self.outlier_mix.get(k, 0.0), f"outlier_mix[{k}]", nonneg=True) for k in OUTLIER_KINDS}
         if sum(mix.values()) <= 0:
             raise ValueError("outlier_mix: the shares must not all be zero")
-        self.outlier_mix = mix
-        self.near_epipolar_offset_px = _scalar(self.near_epipolar_offset_px, "near_epipolar_offset_px", nonneg=True)
-        self.near_epipolar_min_shift_px = _scalar(self.near_epipolar_min_shift_px, "near_epipolar_min_shift_px",
-                                                  nonneg=True)
+        _set(self, "outlier_mix", mix)
+        _set(self, "near_epipolar_offset_px",
+             _scalar(self.near_epipolar_offset_px, "near_epipolar_offset_px", nonneg=True))
+        _set(self, "near_epipolar_min_shift_px",
+             _scalar(self.near_epipolar_min_shift_px, "near_epipolar_min_shift_px", nonneg=True))
         if self.near_epipolar_side not in ("any", "behind"):
             raise ValueError(f"near_epipolar_side: expected 'any' or 'behind', got {self.near_epipolar_side!r}")
-        self.cluster_size = _int_range(self.cluster_size, "cluster_size", minimum=1)
-        self.cluster_radius_px = _range(self.cluster_radius_px, "cluster_radius_px", nonneg=True)
-        self.repeated_group_size = _int_range(self.repeated_group_size, "repeated_group_size", minimum=1)
-        self.repeated_shift_px = _range(self.repeated_shift_px, "repeated_shift_px", positive=True)
-        self.near_miss_range = _range(self.near_miss_range, "near_miss_range", positive=True)
-        self.inlier_threshold = _scalar(self.inlier_threshold, "inlier_threshold")
+        _set(self, "cluster_size", _int_range(self.cluster_size, "cluster_size", minimum=1))
+        _set(self, "cluster_radius_px", _range(self.cluster_radius_px, "cluster_radius_px", nonneg=True))
+        _set(self, "repeated_group_size",
+             _int_range(self.repeated_group_size, "repeated_group_size", minimum=1))
+        _set(self, "repeated_shift_px", _range(self.repeated_shift_px, "repeated_shift_px", positive=True))
+        _set(self, "near_miss_range", _range(self.near_miss_range, "near_miss_range", positive=True))
+        _set(self, "inlier_threshold", _scalar(self.inlier_threshold, "inlier_threshold"))
         if self.inlier_threshold <= 0:
             raise ValueError(f"inlier_threshold: expected a positive value, got {self.inlier_threshold}")
         for name in ("ratio_beta_inlier", "ratio_beta_outlier"):
             a, b = _range(getattr(self, name), name, positive=True, ordered=False)
-            setattr(self, name, (a, b))
-        self.mutual_prob_inlier = _prob(self.mutual_prob_inlier, "mutual_prob_inlier")
-        self.mutual_prob_outlier = _prob(self.mutual_prob_outlier, "mutual_prob_outlier")
+            _set(self, name, (a, b))
+        _set(self, "mutual_prob_inlier", _prob(self.mutual_prob_inlier, "mutual_prob_inlier"))
+        _set(self, "mutual_prob_outlier", _prob(self.mutual_prob_outlier, "mutual_prob_outlier"))
 
     def _focal_interval(self, w: int, h: int) -> tuple[float, float]:
         """Focal lengths (px) allowed for a ``w x h`` image by focal_range and fov_range_deg."""
@@ -243,6 +252,9 @@ class SyntheticConfig:
 
 
 # ----------------------------------------------------------------------------- validation helpers
+
+def _set(obj: Any, name: str, value: Any) -> None:
+    object.__setattr__(obj, name, value)  # the config is frozen; validation normalizes fields
 
 def _scalar(v: Any, name: str, nonneg: bool = False) -> float:
     try:
@@ -536,7 +548,8 @@ def generate_arrays(rng: np.random.Generator, config: SyntheticConfig | None = N
     if not isinstance(cfg, SyntheticConfig):
         raise ValueError(f"config: expected a SyntheticConfig, got {type(cfg).__name__}")
     if not isinstance(rng, np.random.Generator):
-        raise ValueError(f"rng: expected a numpy.random.Generator (np.random.default_rng(seed)), got {type(rng).__name__}")
+        raise ValueError("rng: expected a numpy.random.Generator (np.random.default_rng(seed)), "
+                         f"got {type(rng).__name__}")
 
     K0, size0 = _sample_camera(rng, cfg)
     if rng.random() < cfg.same_camera_prob:
@@ -675,11 +688,12 @@ def generate_pair(rng: np.random.Generator, config: SyntheticConfig | None = Non
     """
     from nacnet.data.sample import make_sample
 
-    a = generate_arrays(rng, config)
+    cfg = config if config is not None else SyntheticConfig()
+    a = generate_arrays(rng, cfg)
     return make_sample(
         a["R"], a["t"], kpts0=a["kpts0"], kpts1=a["kpts1"], K0=a["K0"], K1=a["K1"], name=name,
         ratios=a["ratios"], mutual=a["mutual"], image_size0=a["image_size0"],
-        image_size1=a["image_size1"],
+        image_size1=a["image_size1"], threshold=cfg.inlier_threshold,
         gen_inlier=torch.from_numpy(a["gen_inlier"]),
         gen_kind=torch.from_numpy(a["gen_kind"]),
         points3d=torch.from_numpy(a["points3d"]),

@@ -349,3 +349,30 @@ def test_dataloader_workers_match_direct_indexing():
     assert len(items) == 6
     for i, s in enumerate(items):
         _same(s, ds[i])
+
+
+def test_student_t_noise_has_heavier_tails():
+    def residuals(dof):
+        a = _arrays(5, noise_sigma_px=(1.0, 1.0), noise_dof=dof, num_matches=(2000, 2000),
+                    inlier_ratio=(0.9, 0.9))
+        inl = a["gen_inlier"]
+        p = _project(a["points3d"][inl], a["K0"])
+        w, h = a["image_size0"]
+        far = (p[:, 0] > 30) & (p[:, 0] < w - 31) & (p[:, 1] > 30) & (p[:, 1] < h - 31)
+        return (a["kpts0"][inl] - p)[far].ravel()
+
+    gauss, heavy = residuals(None), residuals(3.0)
+    # share beyond 4 sigma: ~6e-5 for a Gaussian, ~2.8% for Student-t(3)
+    assert (np.abs(gauss) > 4).mean() < 0.003
+    assert (np.abs(heavy) > 4).mean() > 0.01
+
+
+def test_config_is_frozen_and_replace_revalidates():
+    import dataclasses
+
+    cfg = SyntheticConfig()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.inlier_ratio = (0.0, 0.5)
+    assert dataclasses.replace(cfg, max_rotation_deg=5).max_rotation_deg == 5.0
+    with pytest.raises(ValueError, match="inlier_ratio"):
+        dataclasses.replace(cfg, inlier_ratio=(0.0, 0.5))
