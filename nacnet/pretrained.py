@@ -1,0 +1,147 @@
+"""Weights files: saving, validating and loading (offline, from a path or the package).
+
+A weights file is a ``torch.save``'d dict, loaded with ``weights_only=True`` (no code runs):
+
+- ``format``: ``"nacnet-weights"``; ``format_version``: 1;
+- ``model_conf``: the :class:`nacnet.NACNet` config it was trained with;
+- ``state_dict``: the model parameters;
+- ``meta``: plain data about its training (data, steps, time, validation numbers, ...).
+
+Shipped weights live in ``nacnet/weights/<name>.pt`` with versioned names (e.g.
+``nacnet-cpu-v1``) and a model card ``<name>.md`` beside them.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from nacnet.models.nacnet import NACNet, default_conf
+
+FORMAT = "nacnet-weights"
+FORMAT_VERSION = 1
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+DEFAULT_WEIGHTS = "nacnet-cpu-v1"
+
+
+def list_pretrained() -> list[str]:
+    """Names of the weights shipped with the package."""
+    return sorted(p.stem for p in WEIGHTS_DIR.glob("*.pt"))
+
+
+def resolve_weights(name_or_path: str | os.PathLike | None = None) -> Path:
+    """Path of shipped weights by name (default :data:`DEFAULT_WEIGHTS`) or of a weights file."""
+    if name_or_path is None:
+        name_or_path = DEFAULT_WEIGHTS
+    p = Path(name_or_path).expanduser()
+    if p.suffix == ".pt" or p.exists() or os.sep in str(name_or_path):
+        if not p.exists():
+            raise FileNotFoundError(f"weights file not found: {p}")
+        if p.is_dir():
+            raise IsADirectoryError(f"expected a weights file, got a directory: {p}")
+        return p
+    shipped = WEIGHTS_DIR / f"{name_or_path}.pt"
+    if not shipped.exists():
+        avail = ", ".join(list_pretrained()) or "none"
+        raise FileNotFoundError(f"no shipped weights named {name_or_path!r} (available: {avail})")
+    return shipped
+
+
+def _atomic_torch_save(obj: Any, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def save_weights(model: NACNet, path: str | os.PathLike, meta: dict[str, Any] | None = None) -> Path:
+    """Write ``model``'s weights and config to ``path`` atomically (temp file, then rename).
+
+    ``meta`` must hold plain data (str, numbers, lists, dicts) so that the file loads with
+    ``weights_only=True``.
+    """
+    if not isinstance(model, NACNet):
+        raise ValueError(f"save_weights: expected a NACNet, got {type(model).__name__}")
+    model = getattr(model, "module", model)
+    obj = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "model_conf": {k: v for k, v in model.conf.items() if k != "mute_noise"},
+        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+        "meta": dict(meta or {}),
+    }
+    p = Path(path)
+    _atomic_torch_save(obj, p)
+    return p
+
+
+def read_weights(path: str | os.PathLike) -> dict[str, Any]:
+    """Load and validate a weights file; clear ``ValueError`` if it is corrupt or not ours."""
+    p = resolve_weights(path)
+    try:
+        obj = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated, not a torch file, unpickling refused, ...
+        first = (str(exc).strip().splitlines() or [""])[0][:160]
+        raise ValueError(f"{p}: not a readable nacnet weights file (corrupt or truncated? "
+                         f"{type(exc).__name__}: {first})") from None
+    if not isinstance(obj, dict) or obj.get("format") != FORMAT:
+        # a training checkpoint also carries the model: accept it
+        if isinstance(obj, dict) and obj.get("format") == "nacnet-checkpoint" and "model" in obj:
+            obj = {"format": FORMAT, "format_version": FORMAT_VERSION, "model_conf": obj.get("model_conf", {}),
+                   "state_dict": obj["model"], "meta": {"checkpoint_step": obj.get("step")}}
+        else:
+            raise ValueError(f"{p}: not a nacnet weights file (expected a dict with format={FORMAT!r})")
+    if int(obj.get("format_version", 0)) > FORMAT_VERSION:
+        raise ValueError(f"{p}: weights format version {obj['format_version']} is newer than this nacnet "
+                         f"supports ({FORMAT_VERSION}); upgrade nacnet")
+    conf = obj.get("model_conf")
+    if not isinstance(conf, dict) or set(conf) - set(default_conf):
+        raise ValueError(f"{p}: invalid model_conf in weights file: {conf!r}")
+    if not isinstance(obj.get("state_dict"), dict):
+        raise ValueError(f"{p}: weights file has no state_dict")
+    return obj
+
+
+def load_pretrained(
+    name_or_path: str | os.PathLike | None = None, device: str | torch.device | None = None
+) -> NACNet:
+    """Load NACNet weights offline, ready for inference (``eval()`` mode).
+
+    Args:
+        name_or_path: a shipped weights name (see :func:`list_pretrained`; default
+            :data:`DEFAULT_WEIGHTS`) or the path of a weights file or training checkpoint.
+        device: where to put the model (default: CUDA if available, else CPU).
+    Returns:
+        The :class:`nacnet.NACNet` with the weights loaded; its ``meta`` attribute holds the
+        file's metadata.
+    """
+    obj = read_weights(name_or_path)
+    model = NACNet(**obj["model_conf"])
+    missing, unexpected = model.load_state_dict(obj["state_dict"], strict=False)
+    if missing or unexpected:
+        raise ValueError(
+            f"weights do not fit the model config {obj['model_conf']}: missing {list(missing)[:5]}, "
+            f"unexpected {list(unexpected)[:5]}"
+        )
+    try:
+        model.load_state_dict(obj["state_dict"], strict=True)
+    except RuntimeError as exc:  # shape mismatches
+        raise ValueError(f"weights do not fit the model config: {str(exc).splitlines()[0]}") from None
+    if device is None:
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    model.meta = obj.get("meta", {})
+    return model.to(device).eval()
