@@ -57,8 +57,9 @@ USAC_ACCURATE vs USAC_DEFAULT (observed with OpenCV 4.14.0): for the essential m
 neighbours; ratio < 0.8 at 0.25 / 0.5 / 1 / 4 px; unfiltered at 1 px with ``maxIters`` 1000 and
 10000, and at 4 px) E, R, t and the inlier mask were equal in 20/20 pairs in every setting, also
 when run on pixel coordinates with the real K; ``baselines_dev.md`` shows the same (identical
-scores for lo/gc on all six sets). USAC_ACCURATE only costs more time (median 27 vs 8 ms per
-ratio-filtered pair at 0.5 px, 223 vs 28 ms unfiltered at 1 px, 1 thread). Through
+scores for lo/gc on all six sets). USAC_ACCURATE only costs more time: 3.5-8x USAC_DEFAULT's
+(medians over the 20 pairs, 1 thread, on a shared 2-core machine: 20-27 vs 4-8 ms per
+ratio-filtered pair at 0.5 px, 144-223 vs 19-28 ms unfiltered at 1 px). Through
 ``cv2.UsacParams``, the local optimisation choices NULL, INNER_AND_ITER_LO, GC and SIGMA also
 gave identical E on those 20 unfiltered pairs (only INNER_LO differed), which suggests that in
 this OpenCV build the graph-cut step does not change the final essential matrix. So
