@@ -2,5 +2,6 @@
 OANet-layout HDF5 files. See :mod:`nacnet.data.sample` for the sample dict."""
 
 from nacnet.data.sample import collate, make_sample, to_device
+from nacnet.data.synthetic import SyntheticConfig, SyntheticPairs, generate_pair
 
-__all__ = ["collate", "make_sample", "to_device"]
+__all__ = ["collate", "make_sample", "to_device", "SyntheticConfig", "SyntheticPairs", "generate_pair"]
