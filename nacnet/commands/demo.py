@@ -1,0 +1,100 @@
+"""``nacnet demo``: the bundled image pair end to end, nacnet next to OpenCV RANSAC.
+
+On ``nacnet/assets/demo`` (Strecha castle-P30 images 0003 / 0006 with their ground-truth pose,
+see the README there): SIFT-2000 nearest-neighbour matches (:func:`nacnet.match_images`), then
+
+- nacnet on all (unfiltered) matches, as it was trained;
+- OpenCV RANSAC (``cv2.findEssentialMat`` + ``recoverPose``,
+  :func:`nacnet.eval.baselines.estimate` with its tuned default threshold, 1000 iterations) on
+  the ratio-test filtered matches (ratio < 0.8), the classical methods' usual input;
+
+prints both pose errors against the ground truth (rotation, translation, in degrees; the
+lineage's definitions) and writes ``DIR/demo.png`` (nacnet's inliers green, outliers red,
+epipolar lines of a few inliers) and ``DIR/demo.json``. Offline, a few seconds on a CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from nacnet.commands.estimate import _atomic_write_text, add_model_arguments, load_model, pose_error_vs_gt
+
+HELP = "run nacnet and OpenCV RANSAC on the bundled image pair; print pose errors, write a figure"
+
+DEMO_DIR = Path(__file__).resolve().parent.parent / "assets" / "demo"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", metavar="DIR", default="outputs/demo",
+                        help="folder for demo.png and demo.json (default: outputs/demo)")
+    add_model_arguments(parser)
+    parser.add_argument("--no-cache", action="store_true", help="do not read or write the SIFT cache")
+
+
+def run(args: argparse.Namespace) -> int:
+    from nacnet.api import estimate_relative_pose
+    from nacnet.data.image_pairs import read_pairs_file
+    from nacnet.data.matching import match_images
+    from nacnet.eval.baselines import default_threshold_px, estimate, ratio_filter
+    from nacnet.viz import save_pair_figure
+
+    out_dir = Path(args.out).expanduser()
+    if out_dir.exists() and not out_dir.is_dir():
+        raise NotADirectoryError(f"--out: not a folder: {out_dir}")
+    pair = read_pairs_file(DEMO_DIR / "pairs.txt")[0]
+    model = load_model(args.weights, args.device)
+    R_gt, t_gt = pair.R, pair.t / np.linalg.norm(pair.t)
+
+    t0 = time.perf_counter()
+    m = match_images(pair.path0, pair.path1, cache=not args.no_cache)
+    t_match = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = estimate_relative_pose(m["kpts0"], m["kpts1"], pair.K0, pair.K1, model=model, seed=args.seed)
+    t_nac = time.perf_counter() - t0
+    keep = ratio_filter(m["ratios"])
+    th = default_threshold_px("opencv-ransac")
+    cv = estimate("opencv-ransac", m["kpts0"][keep], m["kpts1"][keep], pair.K0, pair.K1, threshold_px=th)
+
+    err_nac = pose_error_vs_gt(res, R_gt, t_gt)
+    err_cv = pose_error_vs_gt(cv, R_gt, t_gt)
+    name = getattr(model, "meta", {}).get("name") or (args.weights or "shipped weights")
+    print(f"demo pair: {pair.path0.name} -> {pair.path1.name} (Strecha castle-P30, ground-truth rotation "
+          f"{np.degrees(np.arccos(np.clip((np.trace(R_gt) - 1) / 2, -1, 1))):.1f} deg; "
+          f"source and licence: {DEMO_DIR / 'README.md'})")
+    print(f"matches: {len(keep)} SIFT nearest neighbours ({int(keep.sum())} pass the ratio test < 0.8); "
+          f"matching {t_match:.2f} s")
+    print("pose error vs ground truth (deg)     rotation  translation  inliers      time")
+    rows = [
+        (f"nacnet ({name}, all matches)", err_nac, res, t_nac),
+        (f"OpenCV RANSAC ({th:g} px, ratio < 0.8)", err_cv, cv, cv["time_s"]),
+    ]
+    for label, (eR, et), r, ts in rows:
+        status = "" if r["success"] else f"   failed: {r['reason']}"
+        print(f"  {label:<34} {eR:9.3f} {et:12.3f} {r['num_inliers']:8d} {ts * 1e3:7.1f} ms{status}")
+    if res["warning"]:
+        print(f"nacnet warning: {res['warning']}")
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    png = out_dir / "demo.png"
+    title = (f"nacnet: {res['num_inliers']} / {res['num_matches']} inliers; error R {err_nac[0]:.2f} deg, "
+             f"t {err_nac[1]:.2f} deg (OpenCV RANSAC: {err_cv[0]:.2f} / {err_cv[1]:.2f})")
+    save_pair_figure(png, pair.path0, pair.path1, m["kpts0"], m["kpts1"], res["inliers"],
+                     E=res["E"], K0=pair.K0, K1=pair.K1, title=title)
+    summary = {
+        "pair": [pair.path0.name, pair.path1.name],
+        "num_matches": int(len(keep)), "num_ratio_filtered": int(keep.sum()),
+        "nacnet": {"weights": str(name), "success": res["success"], "reason": res["reason"],
+                   "err_R_deg": err_nac[0], "err_t_deg": err_nac[1], "num_inliers": res["num_inliers"],
+                   "time_s": t_nac},
+        "opencv_ransac": {"threshold_px": th, "success": cv["success"], "reason": cv["reason"],
+                          "err_R_deg": err_cv[0], "err_t_deg": err_cv[1], "num_inliers": cv["num_inliers"],
+                          "time_s": cv["time_s"]},
+    }
+    _atomic_write_text(out_dir / "demo.json", json.dumps(summary, indent=1) + "\n")
+    print(f"wrote {png} and {out_dir / 'demo.json'}")
+    return 0

@@ -1,0 +1,337 @@
+"""``nacnet estimate IMG0 IMG1``: relative pose of two calibrated images with NACNet.
+
+SIFT nearest-neighbour matches (:func:`nacnet.match_images`, unfiltered, as the network was
+trained) -> :func:`nacnet.estimate_relative_pose` -> E, R, t and the inlier count on stdout;
+optional JSON (``--json``) and a side-by-side figure (``--viz``: inliers green, outliers red,
+epipolar lines of a few inliers).
+
+Intrinsics, in this order of precedence:
+
+1. ``--K0`` / ``--K1``: ``"fx fy cx cy"``, 9 numbers (3x3 row-major), or a text file holding
+   either; ``--K1`` defaults to ``--K0`` (same camera);
+2. ``--pairs FILE``: the line of a SuperGlue-format pairs file that names the two images (also
+   gives the ground truth, and then the pose error is printed);
+3. EXIF: 35 mm-equivalent focal length ``f35`` -> ``f_px = f35 / 36 * max(w, h)`` (the
+   approximation that the long image side spans the 36 mm side of a 35 mm frame; exact only for
+   a 3:2 sensor), principal point at the image centre ``((w - 1) / 2, (h - 1) / 2)``;
+4. nothing: ``f_px = 1.2 * max(w, h)`` (a typical ~53 deg horizontal field of view), centred.
+
+The source of the intrinsics is printed, and it is stated when they are approximate.
+
+Exit status: 0 when a pose was found; 1 when the estimation ran but gave no pose
+(``success=False``; the reason is printed, on stderr too); 2 on a user error (missing or
+unreadable image, malformed intrinsics, ...): one line on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+HELP = "estimate the relative pose (E, R, t) of two images with NACNet"
+
+EXIF_FALLBACK_FACTOR = 1.2  # f_px = 1.2 * max(w, h) when nothing else is known
+_EXIF_IFD = 0x8769
+_TAG_FOCAL_35MM = 0xA405
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("img0", help="first image (view 0)")
+    parser.add_argument("img1", help="second image (view 1)")
+    add_model_arguments(parser)
+    parser.add_argument("--K0", metavar="K", help='intrinsics of image 0: "fx fy cx cy", 9 numbers (3x3 row-major) '
+                        "or a text file with either")
+    parser.add_argument("--K1", metavar="K", help="intrinsics of image 1 (default: --K0)")
+    parser.add_argument("--pairs", metavar="FILE", help="SuperGlue-format pairs file listing IMG0 IMG1: its K0/K1 "
+                        "(unless --K0 is given) and its ground-truth pose, to report the pose error")
+    parser.add_argument("--max-keypoints", type=int, default=2000, help="SIFT keypoints per image (default 2000)")
+    parser.add_argument("--json", metavar="FILE", help="write the result (pose, matches, inliers, scores) as JSON")
+    parser.add_argument("--viz", metavar="FILE.png", help="write the pair side by side: inliers green, outliers "
+                        "red, epipolar lines of a few inliers")
+    parser.add_argument("--no-cache", action="store_true", help="do not read or write the SIFT cache")
+
+
+def add_model_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--weights`` / ``--device`` / ``--seed`` (shared with ``nacnet demo``)."""
+    parser.add_argument("--weights", metavar="NAME_OR_PATH", default=None,
+                        help="shipped weights name or a weights file (default: the shipped model)")
+    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1, ... (default: CUDA if available)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the subsampling of very large match sets")
+
+
+# ----------------------------------------------------------------------------------------------
+# intrinsics
+
+
+def parse_intrinsics(spec: str, name: str) -> np.ndarray:
+    """``"fx fy cx cy"``, 9 numbers (3x3 row-major) or a text file with either -> ``(3, 3)``."""
+    text = spec
+    path = Path(spec).expanduser()
+    looks_numeric = all(_is_number(tok) for tok in spec.replace(",", " ").split())
+    if not looks_numeric:
+        if not path.is_file():
+            raise FileNotFoundError(f"{name}: not 4 or 9 numbers and no such file: {spec}")
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            raise ValueError(f"{name}: {path} is not a text file") from None
+    toks = [t for t in text.replace(",", " ").replace("[", " ").replace("]", " ").split() if t]
+    try:
+        vals = [float(t) for t in toks]
+    except ValueError:
+        bad = next(t for t in toks if not _is_number(t))
+        raise ValueError(f"{name}: expected 4 numbers (fx fy cx cy) or 9 (3x3 row-major), found {bad!r}") from None
+    if len(vals) == 4:
+        fx, fy, cx, cy = vals
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    elif len(vals) == 9:
+        K = np.array(vals, dtype=np.float64).reshape(3, 3)
+    else:
+        raise ValueError(f"{name}: expected 4 numbers (fx fy cx cy) or 9 (3x3 row-major), got {len(vals)}")
+    from nacnet.api import check_intrinsics
+
+    return check_intrinsics(K, name).numpy()
+
+
+def _is_number(tok: str) -> bool:
+    try:
+        float(tok)
+        return True
+    except ValueError:
+        return False
+
+
+def exif_focal_35mm(path: str | os.PathLike) -> float | None:
+    """The EXIF ``FocalLengthIn35mmFilm`` of an image file (mm), or None."""
+    try:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            exif = im.getexif()
+            value = exif.get_ifd(_EXIF_IFD).get(_TAG_FOCAL_35MM) or exif.get(_TAG_FOCAL_35MM)
+    except Exception:  # not readable by PIL, no EXIF: no focal
+        return None
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) and f > 0 else None
+
+
+def approximate_intrinsics(path: str | os.PathLike, size: tuple[int, int]) -> tuple[np.ndarray, str]:
+    """``(K, note)`` from EXIF (35 mm-equivalent focal) or the ``1.2 * max(w, h)`` fallback."""
+    w, h = int(size[0]), int(size[1])
+    f35 = exif_focal_35mm(path)
+    if f35 is not None:
+        f = f35 / 36.0 * max(w, h)
+        note = (f"from EXIF: 35 mm-equivalent focal {f35:g} mm -> f = {f:.1f} px (approximation "
+                "f_px = f35 / 36 * max(w, h)), principal point at the image centre")
+    else:
+        f = EXIF_FALLBACK_FACTOR * max(w, h)
+        note = (f"no EXIF focal length: assumed f = {EXIF_FALLBACK_FACTOR} * max(w, h) = {f:.1f} px, principal "
+                "point at the image centre (approximate; pass --K0/--K1 for an accurate pose)")
+    K = np.array([[f, 0.0, (w - 1) / 2.0], [0.0, f, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
+    return K, note
+
+
+def find_pair(pairs_file: str | os.PathLike, img0: str, img1: str) -> tuple[Any, bool]:
+    """The :class:`~nacnet.data.image_pairs.PairInfo` of ``pairs_file`` naming the two images, and
+    whether it lists them swapped (then K0/K1 and T_0to1 must be swapped / inverted)."""
+    from nacnet.data.image_pairs import read_pairs_file
+
+    a, b = Path(img0).resolve(), Path(img1).resolve()
+    for p in read_pairs_file(pairs_file):
+        p0, p1 = Path(p.path0).resolve(), Path(p.path1).resolve()
+        if (p0, p1) == (a, b):
+            return p, False
+        if (p0, p1) == (b, a):
+            return p, True
+    raise ValueError(f"{pairs_file}: no line lists {img0} and {img1}")
+
+
+# ----------------------------------------------------------------------------------------------
+# output
+
+
+def _fmt_matrix(M: np.ndarray, indent: str = "  ") -> str:
+    return "\n".join(indent + " ".join(f"{v: .6f}" for v in row) for row in np.atleast_2d(M))
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def _check_output_path(path: str | None, what: str) -> Path | None:
+    """Fail before any work if an output cannot be written."""
+    if path is None:
+        return None
+    p = Path(path).expanduser()
+    if p.is_dir():
+        raise IsADirectoryError(f"{what}: expected a file name, got a directory: {p}")
+    parent = p.parent if str(p.parent) else Path(".")
+    if parent.exists() and not os.access(parent, os.W_OK):
+        raise PermissionError(f"{what}: cannot write into {parent}")
+    return p
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, (np.floating, np.integer, np.bool_)):
+        return v.item()
+    return v
+
+
+def load_model(weights: str | None, device: str | None):
+    """The model of ``--weights`` (default: the shipped one), with a readable error."""
+    import torch
+
+    from nacnet.api import get_default_model
+    from nacnet.pretrained import load_pretrained
+
+    if device is not None:
+        try:
+            dev = torch.device(device)
+        except (RuntimeError, TypeError) as exc:
+            raise ValueError(f"--device: {exc}") from None
+        if dev.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"--device {device}: CUDA is not available on this machine")
+    if weights is None:
+        return get_default_model(device)
+    return load_pretrained(weights, device)
+
+
+def pose_error_vs_gt(result: dict[str, Any], R_gt: np.ndarray, t_gt: np.ndarray) -> tuple[float, float]:
+    """(err_R, err_t) in degrees (lineage definitions; 180 / 90 on failure)."""
+    import torch
+
+    from nacnet.geometry import pose_errors
+
+    if not result["success"]:
+        return 180.0, 90.0
+    eR, et = pose_errors(torch.as_tensor(result["R"]), torch.as_tensor(result["t"]),
+                         torch.as_tensor(R_gt, dtype=torch.float64), torch.as_tensor(t_gt, dtype=torch.float64))
+    return float(eR), float(et)
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from nacnet.api import estimate_relative_pose
+    from nacnet.data.matching import MAX_IMAGE_SIZE, match_images
+
+    json_path = _check_output_path(args.json, "--json")
+    viz_path = _check_output_path(args.viz, "--viz")
+    for p in (args.img0, args.img1):
+        if not Path(p).exists():
+            raise FileNotFoundError(f"image not found: {p}")
+    if args.K1 is not None and args.K0 is None:
+        raise ValueError("--K1 given without --K0")
+    K0 = parse_intrinsics(args.K0, "--K0") if args.K0 is not None else None
+    K1 = parse_intrinsics(args.K1, "--K1") if args.K1 is not None else K0
+    gt = None
+    k_note = "from --K0/--K1" + (" (--K1 = --K0)" if args.K0 is not None and args.K1 is None else "")
+    if args.pairs is not None:
+        pair, swapped = find_pair(args.pairs, args.img0, args.img1)
+        T = pair.T_0to1 if not swapped else np.linalg.inv(pair.T_0to1)
+        pK0, pK1 = (pair.K0, pair.K1) if not swapped else (pair.K1, pair.K0)
+        gt = {"R": T[:3, :3], "t": T[:3, 3] / np.linalg.norm(T[:3, 3]),
+              "source": f"{pair.source}, line {pair.line}" + (" (listed swapped; pose inverted)" if swapped else "")}
+        if K0 is None:
+            K0, K1 = pK0, pK1
+            k_note = f"from {pair.source}, line {pair.line}"
+    model = load_model(args.weights, args.device)
+
+    t0 = time.perf_counter()
+    m = match_images(args.img0, args.img1, max_keypoints=args.max_keypoints, cache=not args.no_cache)
+    t_match = time.perf_counter() - t0
+    sizes = [tuple(int(v) for v in m["image_size0"]), tuple(int(v) for v in m["image_size1"])]
+    notes = []
+    for i, (img, (w, h)) in enumerate(zip((args.img0, args.img1), sizes)):
+        if max(w, h) > MAX_IMAGE_SIZE:
+            notes.append(f"image{i} is {w}x{h} px: SIFT ran on a copy resized to {MAX_IMAGE_SIZE} px long side "
+                         "(keypoints are reported in original pixels)")
+    k_notes = [k_note] * 2
+    if K0 is None:
+        K0, n0 = approximate_intrinsics(args.img0, sizes[0])
+        K1, n1 = approximate_intrinsics(args.img1, sizes[1])
+        k_notes = [n0, n1]
+
+    t0 = time.perf_counter()
+    res = estimate_relative_pose(m["kpts0"], m["kpts1"], K0, K1, model=model, seed=args.seed)
+    t_pose = time.perf_counter() - t0
+
+    print(f"images: {args.img0} ({sizes[0][0]}x{sizes[0][1]}) -> {args.img1} ({sizes[1][0]}x{sizes[1][1]})")
+    for note in notes:
+        print(f"note: {note}")
+    if k_notes[0] == k_notes[1]:
+        print(f"intrinsics: {k_notes[0]}")
+    else:
+        print(f"intrinsics image0: {k_notes[0]}\nintrinsics image1: {k_notes[1]}")
+    print(f"matches: {res['num_matches']} SIFT nearest-neighbour matches (unfiltered, max {args.max_keypoints} "
+          "keypoints per image)")
+    print(f"inliers: {res['num_inliers']} / {res['num_matches']} (in front of both cameras: {res['num_cheirality']})")
+    if res["success"]:
+        print("E =\n" + _fmt_matrix(res["E"]))
+        print("R =\n" + _fmt_matrix(res["R"]))
+        print("t = " + " ".join(f"{v: .6f}" for v in res["t"]) + "   (X1 = R X0 + t, |t| = 1)")
+    else:
+        print(f"no pose: {res['reason']}")
+    if res["warning"]:
+        print(f"warning: {res['warning']}")
+    err = None
+    if gt is not None:
+        err = pose_error_vs_gt(res, gt["R"], gt["t"])
+        tail = "" if res["success"] else " (failure: counted as 180 / 90 deg)"
+        print(f"pose error vs ground truth ({gt['source']}): rotation {err[0]:.3f} deg, translation "
+              f"{err[1]:.3f} deg{tail}")
+    print(f"time: matching {t_match:.2f} s, network + pose {t_pose:.3f} s")
+
+    if viz_path is not None:
+        from nacnet.viz import save_pair_figure
+
+        title = (f"nacnet: {res['num_inliers']} / {res['num_matches']} inliers"
+                 + (f", error R {err[0]:.2f} deg, t {err[1]:.2f} deg" if err is not None and res["success"] else "")
+                 + ("" if res["success"] else f" - no pose: {res['reason']}"))
+        save_pair_figure(viz_path, args.img0, args.img1, m["kpts0"], m["kpts1"], res["inliers"],
+                         E=res["E"], K0=K0, K1=K1, title=title)
+        print(f"wrote {viz_path}")
+    if json_path is not None:
+        out = {
+            "image0": str(args.img0), "image1": str(args.img1),
+            "image_size0": list(sizes[0]), "image_size1": list(sizes[1]),
+            "K0": np.asarray(K0).tolist(), "K1": np.asarray(K1).tolist(), "intrinsics": k_notes, "notes": notes,
+            **{k: _jsonable(res[k]) for k in ("success", "reason", "warning", "num_matches", "num_inliers",
+                                              "num_cheirality", "E", "R", "t", "E_raw")},
+            "matches": {"kpts0": m["kpts0"].tolist(), "kpts1": m["kpts1"].tolist(),
+                        "inliers": res["inliers"].tolist(), "scores": res["scores"].round(6).tolist()},
+            "time_s": {"matching": t_match, "pose": t_pose},
+        }
+        if gt is not None:
+            out["ground_truth"] = {"source": gt["source"], "R": gt["R"].tolist(), "t": gt["t"].tolist(),
+                                   "err_R_deg": err[0], "err_t_deg": err[1]}
+        _atomic_write_text(json_path, json.dumps(out, indent=1) + "\n")
+        print(f"wrote {json_path}")
+    if not res["success"]:
+        print(f"nacnet estimate: no pose: {res['reason']}", file=sys.stderr)
+        return 1
+    return 0
