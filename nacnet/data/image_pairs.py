@@ -30,7 +30,7 @@ import numpy as np
 from torch.utils.data import DataLoader, Dataset
 
 from nacnet.data.cache import cache_root
-from nacnet.data.matching import DEFAULT_MAX_KEYPOINTS, MAX_IMAGE_SIZE, match_images
+from nacnet.data.matching import DEFAULT_MAX_KEYPOINTS, MAX_IMAGE_SIZE, extract_features, match_images
 from nacnet.data.sample import make_sample
 
 PAIRS_FILE = "pairs.txt"
@@ -274,9 +274,11 @@ class ImagePairDataset(Dataset):
         )
 
     def precompute(self, num_workers: int = 0, progress: bool = True) -> int:
-        """Fill the disk cache with every pair's features and matches (tqdm progress).
+        """Fill the disk cache: SIFT features of every distinct image, then every pair's matches
+        (tqdm progress). Returns the total number of matches.
 
-        Returns the total number of matches. ``num_workers > 0`` uses DataLoader worker processes.
+        ``num_workers > 0`` uses DataLoader worker processes. (Do not call ``cv2.setNumThreads``
+        inside forked workers: with OpenCV's pthreads backend it can deadlock.)
         """
         if not self.cache:
             raise ValueError("precompute needs the disk cache (cache=True)")
@@ -284,21 +286,29 @@ class ImagePairDataset(Dataset):
             raise ValueError(f"num_workers: expected a non-negative integer, got {num_workers!r}")
         from tqdm.auto import tqdm
 
-        loader = DataLoader(_MatchCounts(self), batch_size=None, shuffle=False, num_workers=num_workers)
+        images = sorted({p.path0 for p in self.pairs} | {p.path1 for p in self.pairs})
         total = 0
-        for n in tqdm(loader, total=len(self), desc=f"SIFT matches {self.name}", disable=not progress):
-            total += int(n)
+        for stage, desc in ((_Precompute(self, images), "SIFT features"), (_Precompute(self, None), "NN matches")):
+            loader = DataLoader(stage, batch_size=None, shuffle=False, num_workers=num_workers)
+            counts = [int(n) for n in tqdm(loader, total=len(stage), desc=f"{desc} {self.name}",
+                                           disable=not progress)]
+            total = sum(counts)
         return total
 
 
-class _MatchCounts(Dataset):
-    """Computes (and caches) a pair's matches, yielding only their number."""
+class _Precompute(Dataset):
+    """Computes (and caches) the features of ``images``, or, if None, every pair's matches;
+    yields only their numbers."""
 
-    def __init__(self, ds: ImagePairDataset) -> None:
-        self.ds = ds
+    def __init__(self, ds: ImagePairDataset, images: list[Path] | None) -> None:
+        self.ds, self.images = ds, images
 
     def __len__(self) -> int:
-        return len(self.ds)
+        return len(self.images) if self.images is not None else len(self.ds)
 
     def __getitem__(self, index: int) -> int:
+        if self.images is not None:
+            f = extract_features(self.images[index], self.ds.max_keypoints, max_size=self.ds.max_size,
+                                 cache=True, cache_dir=self.ds.cache_dir)
+            return int(f["kpts"].shape[0])
         return int(self.ds.matches(index)["kpts0"].shape[0])

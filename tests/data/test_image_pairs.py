@@ -15,7 +15,7 @@ from nacnet.data import matching as M
 from nacnet.data.image_pairs import ImagePairDataset, PairInfo, list_sets, read_pairs_file
 from nacnet.data.sample import collate
 
-DATA_ROOT = Path(os.environ.get("NACNET_DATA", "/work/shared/data"))
+DATA_ROOT = Path(os.environ.get("NACNET_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))  # as tests/conftest.py
 LUND = DATA_ROOT / "lund_door"
 needs_data = pytest.mark.skipif(not (LUND / "pairs.txt").is_file(), reason="lund_door development set not found")
 
@@ -252,7 +252,7 @@ def test_dataset_precompute_and_errors(tmp_path, monkeypatch):
     cache = tmp_path / "cache"
     ds = ImagePairDataset(tmp_path / "set", max_keypoints=300, cache_dir=cache)
     assert ds.name == "set" and ds.pair_name(1) == "set/a-flat"
-    total = ds.precompute(num_workers=0, progress=False)
+    total = ds.precompute(num_workers=2, progress=False)
     assert total == ds.matches(0)["kpts0"].shape[0] and total > 0  # the flat image has no keypoints
     calls = []
     real = M.detect_sift
