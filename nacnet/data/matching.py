@@ -331,6 +331,29 @@ def _image_features(
 _MATCH_KEYS = ("kpts0", "kpts1", "ratios", "mutual", "image_size0", "image_size1")
 
 
+def extract_features(
+    image: ImageInput,
+    max_keypoints: int = DEFAULT_MAX_KEYPOINTS,
+    *,
+    max_size: int | None = MAX_IMAGE_SIZE,
+    cache: bool = True,
+    cache_dir: str | os.PathLike | None = None,
+    color_order: ColorOrder = "bgr",
+) -> dict[str, np.ndarray]:
+    """SIFT features of one image (what :func:`match_images` uses), cached on disk for paths.
+
+    Returns ``kpts (N, 2)`` float32 pixel coordinates of the original image (OpenCV
+    convention), ``descriptors (N, 128)`` float32, ``image_size (2,)`` int64 ``(width, height)``.
+    Arguments as in :func:`match_images`.
+    """
+    _check_max_keypoints(max_keypoints)
+    _check_max_size(max_size)
+    root = cache_root(cache_dir) if cache else None
+    key = _feature_key(image, max_keypoints, max_size) if root is not None else None
+    kpts, desc, size = _image_features(image, max_keypoints, max_size, color_order, root, key)
+    return {"kpts": kpts, "descriptors": desc, "image_size": size}
+
+
 def match_images(
     img0: ImageInput,
     img1: ImageInput,

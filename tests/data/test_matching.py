@@ -15,7 +15,7 @@ import pytest
 
 from nacnet.data import matching as M
 
-DATA_ROOT = Path(os.environ.get("NACNET_DATA", "/work/shared/data"))
+DATA_ROOT = Path(os.environ.get("NACNET_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))  # as tests/conftest.py
 LUND = DATA_ROOT / "lund_door"
 needs_data = pytest.mark.skipif(not (LUND / "pairs.txt").is_file(), reason="lund_door development set not found")
 
@@ -446,3 +446,22 @@ def test_no_cache_writes_nothing(tmp_path, small_images, counters, monkeypatch):
     img = cv2.imread(str(small_images[0]))
     M.match_images(img, img)
     assert sift.calls == 6 and not (tmp_path / "c").exists()
+
+
+def test_extract_features_cached_and_equal_to_detect_sift(tmp_path, small_images, counters):
+    sift, _ = counters
+    f = M.extract_features(small_images[0], cache_dir=tmp_path)
+    assert set(f) == {"kpts", "descriptors", "image_size"}
+    assert sift.calls == 1
+    k, d = M.detect_sift(cv2.cvtColor(cv2.imread(str(small_images[0])), cv2.COLOR_BGR2GRAY))
+    assert sift.calls == 2
+    again = M.extract_features(small_images[0], cache_dir=tmp_path)
+    assert sift.calls == 2
+    for got in (f, again):
+        np.testing.assert_array_equal(got["kpts"], k)
+        np.testing.assert_array_equal(got["descriptors"], d)
+        assert got["descriptors"].dtype == np.float32
+        np.testing.assert_array_equal(got["image_size"], [320, 320])
+    # match_images reuses these cached features
+    M.match_images(small_images[0], small_images[0], cache_dir=tmp_path)
+    assert sift.calls == 2
