@@ -24,6 +24,53 @@ def _polymul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def _companion_real_roots(g: torch.Tensor) -> torch.Tensor:
+    """Real parts of the 6 roots of polynomials with ascending coefficients ``g (..., 7)``
+    normalized to max |coefficient| 1. Polynomials whose leading coefficient is negligible get
+    the placeholder roots 0 (their large roots are found from the reversed polynomial)."""
+    lead = g[..., 6]
+    ok = lead.abs() >= 1e-12
+    lead = torch.where(ok, lead, torch.ones_like(lead))
+    comp = torch.zeros(g.shape[:-1] + (6, 6), dtype=g.dtype, device=g.device)
+    comp[..., 1:, :-1] = torch.eye(5, dtype=g.dtype, device=g.device)
+    comp[..., :, -1] = -g[..., :6] / lead[..., None]
+    comp = torch.where((ok[..., None, None] & torch.isfinite(comp)), comp, torch.zeros_like(comp))
+    if comp.numel() == 0:
+        return g.new_zeros(g.shape[:-1] + (6,))
+    return _eigvals_real(comp.reshape(-1, 6, 6)).reshape(g.shape[:-1] + (6,))
+
+
+def _eigvals_real(M: torch.Tensor) -> torch.Tensor:
+    """Real parts of the eigenvalues of ``M (K, 6, 6)``; a matrix on which LAPACK does not
+    converge gets zeros instead of failing the whole batch."""
+    try:
+        return torch.linalg.eigvals(M).real
+    except RuntimeError:  # torch.linalg.LinAlgError
+        if M.shape[0] == 1:
+            return M.new_zeros(1, 6)
+        h = M.shape[0] // 2
+        return torch.cat([_eigvals_real(M[:h]), _eigvals_real(M[h:])])
+
+
+def _polish(g: torch.Tensor, t: torch.Tensor, steps: int = 2) -> torch.Tensor:
+    """A few guarded Newton steps on the polynomial ``g (..., 7)`` (ascending) from ``t``."""
+    dg = g[..., 1:] * torch.arange(1, 7, dtype=g.dtype, device=g.device)
+    for _ in range(steps):
+        val = torch.zeros_like(t)
+        der = torch.zeros_like(t)
+        for k in range(6, -1, -1):
+            val = val * t + g[..., k]
+        for k in range(5, -1, -1):
+            der = der * t + dg[..., k]
+        t_new = t - val / der
+        val_new = torch.zeros_like(t)
+        for k in range(6, -1, -1):
+            val_new = val_new * t_new + g[..., k]
+        better = torch.isfinite(t_new) & (val_new.abs() < val.abs())
+        t = torch.where(better, t_new, t)
+    return t
+
+
 def _epipoles(E: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Right and left null vectors of ``E (..., 3, 3)``: ``E e0 = 0``, ``e1^T E = 0`` (smallest
     singular vectors, so E need not be exactly rank 2)."""
@@ -55,6 +102,8 @@ def optimal_triangulation(E: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 
 
 def _otm(E: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    E_pair = E
+    finite_in = torch.isfinite(x).all(-1) & torch.isfinite(E).all(-1).all(-1).unsqueeze(-1)
     E = E.unsqueeze(-3)  # (..., 1, 3, 3) broadcast over matches
     e0, e1 = _epipoles(E)  # (..., 1, 3)
     px, py, qx, qy = x.unbind(-1)  # (..., N)
@@ -88,18 +137,21 @@ def _otm(E: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     Q = torch.stack([o, z, f0**2], -1)
     term2 = (a * d - b * c)[..., None] * _polymul(_polymul(Q, Q), _polymul(A, C))  # degree 6
     g = torch.cat([term1, torch.zeros_like(term1[..., :1])], -1) - term2  # (..., N, 7) ascending
-    # roots: eigenvalues of the companion matrix (leading coefficient kept away from zero; a
-    # vanishing leading coefficient means a root at infinity, which is evaluated separately)
+    # real-root candidates: eigenvalues of the companion matrix of g, plus (where g's leading
+    # coefficient is negligible, i.e. some roots are huge and the companion matrix is badly
+    # scaled) the inverted roots of the reversed polynomial. Extra candidates are harmless: the
+    # cost is evaluated at all of them and the best is kept.
     scale = g.abs().amax(-1, keepdim=True).clamp_min(tiny)
     g = g / scale
-    lead = g[..., 6]
-    lead = torch.where(lead.abs() < 1e-300, torch.full_like(lead, 1e-300) * torch.where(lead < 0, -1.0, 1.0), lead)
-    comp = torch.zeros(g.shape[:-1] + (6, 6), dtype=g.dtype, device=g.device)
-    comp[..., 1:, :-1] = torch.eye(5, dtype=g.dtype, device=g.device)
-    comp[..., :, -1] = -g[..., :6] / lead[..., None]
-    finite = torch.isfinite(comp).all(-1).all(-1)
-    comp = torch.where(finite[..., None, None], comp, torch.zeros_like(comp))
-    roots = torch.linalg.eigvals(comp).real  # (..., N, 6)
+    finite = torch.isfinite(g).all(-1)
+    g = torch.where(finite[..., None], g, torch.zeros_like(g))
+    roots = _companion_real_roots(g)  # (..., N, 6)
+    roots = torch.cat([roots, roots], -1)
+    ill = g[..., 6].abs() < 1e-8
+    if bool(ill.any()):
+        inv = _companion_real_roots(g[ill].flip(-1))
+        big = torch.where(inv != 0, 1.0 / inv, torch.full_like(inv, float("inf")))
+        roots[ill] = torch.cat([roots[ill][..., :6], big], -1)
     # (viii) cost at the real parts of the roots and at t = inf
     at_b = a[..., None] * roots + b[..., None]
     ct_d = c[..., None] * roots + d[..., None]
@@ -107,7 +159,7 @@ def _otm(E: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     s = torch.where(torch.isfinite(s), s, torch.full_like(s, float("inf")))
     s_inf = 1.0 / (f0**2).clamp_min(tiny) + c**2 / (a**2 + f1**2 * c**2).clamp_min(tiny)
     best = s.argmin(-1, keepdim=True)
-    t = roots.gather(-1, best).squeeze(-1)
+    t = _polish(g, roots.gather(-1, best).squeeze(-1))
     use_inf = s_inf < s.gather(-1, best).squeeze(-1)
     # (ix) the two epipolar lines and their closest points to the origin
     t_ = torch.where(use_inf, torch.zeros_like(t), t)
@@ -123,7 +175,26 @@ def _otm(E: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     h0 = (T0inv @ R0.transpose(-1, -2) @ foot(l0).unsqueeze(-1)).squeeze(-1)
     h1 = (T1inv @ R1.transpose(-1, -2) @ foot(l1).unsqueeze(-1)).squeeze(-1)
     out = torch.cat([h0[..., :2] / h0[..., 2:], h1[..., :2] / h1[..., 2:]], -1)
-    return torch.where(finite[..., None], out, torch.full_like(out, float("nan")))
+    # degenerate configurations (both points exactly at their epipoles, ...) where the closed
+    # form divides by zero: fall back to the first-order (Sampson) correction, exact there
+    ok = torch.isfinite(out).all(-1)
+    fallback = _sampson_correction(E_pair, x)
+    out = torch.where(ok[..., None], out, fallback)
+    return torch.where(finite_in[..., None], out, torch.full_like(out, float("nan")))
+
+
+def _sampson_correction(E: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """First-order correction of matches onto E (``x - r J^T / |J|^2``), zero where ``J = 0``."""
+    ones = torch.ones_like(x[..., :1])
+    x0 = torch.cat([x[..., :2], ones], -1)
+    x1 = torch.cat([x[..., 2:], ones], -1)
+    l1 = x0 @ E.transpose(-1, -2)
+    l0 = x1 @ E
+    r = (x1 * l1).sum(-1, keepdim=True)
+    J = torch.cat([l0[..., :2], l1[..., :2]], -1)
+    den = J.square().sum(-1, keepdim=True)
+    step = torch.where(den > 0, r / den.clamp_min(1e-300), torch.zeros_like(den))
+    return x - step * J
 
 
 def triangulate_depths(x: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

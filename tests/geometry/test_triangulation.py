@@ -108,3 +108,14 @@ def test_virtual_points():
     ref = _cv_correct(E, np.concatenate([grid, grid], 1))
     np.testing.assert_allclose(v[1].numpy(), ref, atol=1e-6)
     assert epipolar_residual(torch.tensor(E), v[0]).abs().max() < 1e-12
+
+
+def test_degenerate_points_at_the_epipoles():
+    R = np.eye(3)
+    t = np.array([0.1, 0.2, 1.0])
+    E = essential_np(R, t)
+    e = t / t[2]  # both epipoles (pure translation)
+    x = np.array([[e[0], e[1], 0.3, 0.1], [e[0], e[1], e[0], e[1]], [0.3, 0.1, e[0], e[1]]])
+    out = optimal_triangulation(torch.tensor(E), torch.tensor(x)).numpy()
+    assert np.isfinite(out).all()
+    np.testing.assert_allclose(out, x, atol=1e-12)  # each of these matches already satisfies E
