@@ -53,6 +53,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pairs", metavar="FILE", help="SuperGlue-format pairs file listing IMG0 IMG1: its K0/K1 "
                         "(unless --K0 is given) and its ground-truth pose, to report the pose error")
     parser.add_argument("--max-keypoints", type=int, default=2000, help="SIFT keypoints per image (default 2000)")
+    parser.add_argument("--max-size", type=int, default=None, metavar="PX",
+                        help="images with a longer side are downscaled for SIFT (default 4096); keypoints stay "
+                        "in original pixels")
     parser.add_argument("--json", metavar="FILE", help="write the result (pose, matches, inliers, scores) as JSON")
     parser.add_argument("--viz", metavar="FILE.png", help="write the pair side by side: inliers green, outliers "
                         "red, epipolar lines of a few inliers")
@@ -75,7 +78,7 @@ def parse_intrinsics(spec: str, name: str) -> np.ndarray:
     """``"fx fy cx cy"``, 9 numbers (3x3 row-major) or a text file with either -> ``(3, 3)``."""
     text = spec
     path = Path(spec).expanduser()
-    looks_numeric = all(_is_number(tok) for tok in spec.replace(",", " ").split())
+    looks_numeric = all(_is_number(tok) for tok in spec.replace(",", " ").replace("[", " ").replace("]", " ").split())
     if not looks_numeric:
         if not path.is_file():
             raise FileNotFoundError(f"{name}: not 4 or 9 numbers and no such file: {spec}")
@@ -237,7 +240,7 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from nacnet.api import estimate_relative_pose
-    from nacnet.data.matching import MAX_IMAGE_SIZE, match_images
+    from nacnet.data import matching
 
     json_path = _check_output_path(args.json, "--json")
     viz_path = _check_output_path(args.viz, "--viz")
@@ -262,13 +265,15 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(args.weights, args.device)
 
     t0 = time.perf_counter()
-    m = match_images(args.img0, args.img1, max_keypoints=args.max_keypoints, cache=not args.no_cache)
+    max_size = matching.MAX_IMAGE_SIZE if args.max_size is None else args.max_size
+    m = matching.match_images(args.img0, args.img1, max_keypoints=args.max_keypoints, max_size=max_size,
+                              cache=not args.no_cache)
     t_match = time.perf_counter() - t0
     sizes = [tuple(int(v) for v in m["image_size0"]), tuple(int(v) for v in m["image_size1"])]
     notes = []
     for i, (img, (w, h)) in enumerate(zip((args.img0, args.img1), sizes)):
-        if max(w, h) > MAX_IMAGE_SIZE:
-            notes.append(f"image{i} is {w}x{h} px: SIFT ran on a copy resized to {MAX_IMAGE_SIZE} px long side "
+        if max(w, h) > max_size:
+            notes.append(f"image{i} is {w}x{h} px: SIFT ran on a copy resized to {max_size} px long side "
                          "(keypoints are reported in original pixels)")
     k_notes = [k_note] * 2
     if K0 is None:
