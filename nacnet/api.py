@@ -196,7 +196,7 @@ def _as_tensor(a: Any, name: str, device: torch.device | None = None) -> torch.T
             raise ValueError(f"{name}: expected real numbers (float or int), got dtype {arr.dtype}"
                              + (" (object arrays are not accepted; convert with .astype(float))"
                                 if arr.dtype == object else ""))
-        t = torch.from_numpy(np.ascontiguousarray(arr))
+        t = torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float64))  # any int / float width
     t = t.to(device=device if device is not None else t.device, dtype=torch.float64)
     return t
 

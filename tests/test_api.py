@@ -187,6 +187,10 @@ def test_int_and_float16_are_converted(oracle):
     r_int = estimate_relative_pose(np.round(k0).astype(np.int32), np.round(k1).astype(np.int64), K_A, K_B, model=oracle)
     r_ref = estimate_relative_pose(np.round(k0), np.round(k1), K_A, K_B, model=oracle)
     assert r_int["success"] and np.allclose(r_int["R"], r_ref["R"])
+    for dt in (np.uint16, np.int8 if k0.max() < 127 else np.int16, np.longdouble):
+        r = estimate_relative_pose(np.clip(np.round(k0), 0, 120).astype(dt), np.clip(np.round(k1), 0, 120).astype(dt),
+                                   K_A, K_B, model=oracle)
+        assert set(r) == set(RESULT_KEYS)
     r16 = estimate_relative_pose(k0.astype(np.float16), k1.astype(np.float16), K_A, K_B, model=oracle)
     assert r16["success"]
     assert max(errors(r16, R, t)) < 2.0  # float16 rounding: ~0.1-0.25 px at these coordinates
@@ -597,3 +601,22 @@ def test_no_warning_for_normal_sizes(model):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         estimate_relative_pose(k0, k1, K_A, K_B, model=model)
+
+
+@pytest.mark.slow
+def test_speed_script_smoke(tmp_path):
+    """benchmarks/speed.py end to end on tiny sizes (the real measurement is not a test)."""
+    out = tmp_path / "SPEED.md"
+    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "speed.py"), "--sizes", "40", "--batch", "2",
+                           "--repeats", "1", "--cell-budget", "0.05", "--cv-iters", "50", "--threads", "1", "--flop-n", "40",
+                           "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    text = out.read_text()
+    for needed in ("| nacnet, shipped config", "| nacnet, paper size", "| opencv-ransac (50 iters) | 40",
+                   "| opencv-magsac (50 iters) | 40", "GFLOP/s", "FlopCounterMode", "Load average"):
+        assert needed in text
+    # the analytic FLOP count agrees with torch's FlopCounterMode (printed side by side)
+    import re
+
+    for a, c in re.findall(r"network ([0-9.]+) GFLOP analytic vs ([0-9.]+) counted", text):
+        assert float(a) == pytest.approx(float(c), rel=1e-6)
