@@ -1,0 +1,14 @@
+"""Training NACNet: config-driven two-stage training with fault-tolerant checkpoints and DDP.
+
+- :func:`train` (:mod:`nacnet.training.trainer`): the loop that ``nacnet train`` runs.
+- :mod:`nacnet.training.data`: datasets / loaders from the config (mixed sources, transforms).
+- :mod:`nacnet.training.validation`: validation metrics (mAP, AUC, inlier F1).
+- :mod:`nacnet.training.checkpoint`: atomic checkpoint writes, loading, RNG states.
+- :mod:`nacnet.training.distributed`: DistributedDataParallel helpers (``torchrun``).
+
+The config is :mod:`nacnet.config`; see ``docs/training.md``.
+"""
+
+from nacnet.training.trainer import train
+
+__all__ = ["train"]

@@ -1,0 +1,206 @@
+"""Datasets and loaders of a training run, built from the resolved config.
+
+- :func:`build_source`: one data source (``synthetic``, ``image_pairs``, ``hdf5``) as a dataset
+  of sample dicts (:mod:`nacnet.data.sample`), optionally cached in memory.
+- :class:`TrainTransform`: what happens to each training sample, with the sample's own generator
+  (:meth:`nacnet.data.mix.MixSchedule.rng`): augmentation (``data.train.augment``, by
+  :class:`nacnet.data.augment.Augment`), a random subset of at most ``max_matches`` matches,
+  and for stage 1 (``clean_inliers``) the GT inliers of the input replaced by ``x_clean``.
+- :func:`build_train_loader`: the weighted mix (:class:`nacnet.data.mix.MixedDataset`) and a
+  DataLoader over this rank's shard of global batches ``start_step ...``.
+- :func:`build_val_batches`: the validation pairs, collated once and kept in memory.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import ConcatDataset, DataLoader, Dataset
+
+from nacnet.data.augment import Augment, subset_matches
+from nacnet.data.mix import MixBatchSampler, MixedDataset
+from nacnet.data.sample import collate
+
+# keys a training / validation batch needs (others are dropped before collate)
+TRAIN_KEYS = ("name", "source", "x", "x_clean", "labels", "E", "R", "t", "virtual")
+
+
+class MemoryCache(Dataset):
+    """Keeps the items of ``dataset`` in memory after their first use (per process); returns
+    copies, so a transform can never alter the cached sample."""
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+        self._items: dict[int, dict[str, Any]] = {}
+
+    def __len__(self) -> int:
+        return len(self.dataset)  # type: ignore[arg-type]
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        i = int(i)
+        if i not in self._items:
+            self._items[i] = self.dataset[i]
+        return {k: (v.clone() if torch.is_tensor(v) else v) for k, v in self._items[i].items()}
+
+
+def _sets_of(src: Mapping[str, Any], data_root: str) -> list[Path]:
+    from nacnet.data.image_pairs import list_sets
+
+    root = Path(os.path.expanduser(src["root"] if src["root"] is not None else data_root))
+    if not root.is_dir():
+        raise FileNotFoundError(f"image-pair data root not found: {root} (set data.root or the source's root, "
+                                "e.g. NACNET_SHARED_DATA=/path/to/data)")
+    found = {p.name: p for p in list_sets(root)}
+    names = list(src["sets"]) if src["sets"] else sorted(found)
+    missing = [n for n in names if n not in found]
+    if missing:
+        raise FileNotFoundError(f"set folder(s) {missing} not found under {root} (found: {sorted(found)})")
+    excl = set(src["exclude"])
+    unknown = excl - set(found)
+    if unknown:
+        raise ValueError(f"exclude: set(s) {sorted(unknown)} not found under {root} (found: {sorted(found)})")
+    out = [found[n] for n in names if n not in excl]
+    if not out:
+        raise ValueError(f"no image-pair sets left under {root} after excluding {sorted(excl)}")
+    return out
+
+
+def build_source(src: Mapping[str, Any], data_root: str) -> Dataset:
+    """The dataset of one resolved source config (see :data:`nacnet.config.SOURCE_SCHEMAS`)."""
+    kind = src["type"]
+    if kind == "synthetic":
+        from nacnet.data.synthetic import SyntheticConfig, SyntheticPairs
+
+        ds: Dataset = SyntheticPairs(SyntheticConfig.from_dict(src["config"]), num_pairs=src["num_pairs"],
+                                     seed=src["seed"])
+        cache = src["cache"]
+    elif kind == "image_pairs":
+        from nacnet.data.image_pairs import ImagePairDataset
+
+        parts = [ImagePairDataset(p, max_keypoints=src["max_keypoints"], cache_dir=src["cache_dir"])
+                 for p in _sets_of(src, data_root)]
+        ds = parts[0] if len(parts) == 1 else ConcatDataset(parts)
+        cache = src["cache"]
+    elif kind == "hdf5":
+        from nacnet.data.oanet_hdf5 import OANetHDF5Dataset
+
+        if not src["path"]:
+            raise ValueError("an 'hdf5' data source needs a path (e.g. ${NACNET_DATA}/yfcc-sift-2000-train.hdf5)")
+        ds = OANetHDF5Dataset(Path(os.path.expanduser(src["path"])), ratio_threshold=src["ratio_threshold"],
+                              max_matches=src["max_matches"], cache_dir=src["cache_dir"],
+                              mutual_only=src["mutual_only"], cache=src["label_cache"])
+        cache = False  # too large for memory; its labels are cached on disk
+    else:  # the config checks the type already
+        raise ValueError(f"unknown data source type {kind!r}")
+    if len(ds) == 0:  # type: ignore[arg-type]
+        raise ValueError(f"data source {dict(src)} has no pairs")
+    return MemoryCache(ds) if cache else ds
+
+
+def _random_cap(sample: dict[str, Any], max_matches: int, rng: np.random.Generator) -> dict[str, Any]:
+    """At most ``max_matches`` random matches of the sample (kept in their order)."""
+    n = int(sample["x"].shape[0])
+    if not max_matches or n <= max_matches:
+        return sample
+    return subset_matches(sample, np.sort(rng.choice(n, size=max_matches, replace=False)))
+
+
+def _only(sample: dict[str, Any], keys: Sequence[str]) -> dict[str, Any]:
+    return {k: sample[k] for k in keys if k in sample}
+
+
+class TrainTransform:
+    """Per-sample training transform (see the module docstring). Picklable.
+
+    Args:
+        max_matches: keep a random subset of at most this many matches (0 = all).
+        clean_inliers: replace the GT inliers of ``x`` by ``x_clean`` (stage 1).
+        augment: ``augment(sample, rng) -> sample`` or None.
+    """
+
+    def __init__(self, max_matches: int = 0, clean_inliers: bool = False,
+                 augment: Callable[[dict[str, Any], np.random.Generator], dict[str, Any]] | None = None) -> None:
+        self.max_matches, self.clean_inliers, self.augment = int(max_matches), bool(clean_inliers), augment
+
+    def __call__(self, sample: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+        if self.augment is not None:
+            sample = self.augment(sample, rng)
+        out = _only(_random_cap(sample, self.max_matches, rng), TRAIN_KEYS)
+        if self.clean_inliers:
+            out["x"] = torch.where(out["labels"].bool().unsqueeze(-1), out["x_clean"], out["x"])
+        return out
+
+
+def build_augment(conf: Mapping[str, Any] | None) -> Augment | None:
+    """:class:`nacnet.data.augment.Augment` ``(**conf)``, or None for ``conf=None``."""
+    if conf is None:
+        return None
+    import dataclasses
+
+    from nacnet.config import close_matches_hint
+
+    known = [f.name for f in dataclasses.fields(Augment)]
+    for k in conf:
+        if k not in known:
+            raise ValueError(f"unknown config key 'data.train.augment.{k}'{close_matches_hint(k, known)}")
+    return Augment(**dict(conf))
+
+
+def _seed_worker(worker_id: int) -> None:
+    """DataLoader worker seeding: derived from the torch seed the loader gives each worker.
+    (Samples do not depend on it: their randomness comes from (seed, k).)"""
+    s = torch.initial_seed() % 2**32
+    np.random.seed(s)
+    random.seed(s)
+    torch.set_num_threads(1)
+
+
+def build_train_dataset(conf: Mapping[str, Any]) -> MixedDataset:
+    """The mixed training stream of a resolved config."""
+    d = conf["data"]
+    sources = {k: v for k, v in d["train"]["sources"].items() if v["weight"] > 0}
+    if not sources:
+        raise ValueError("data.train.sources: no source with a positive weight")
+    names = sorted(sources)
+    datasets = [build_source(sources[n], d["root"]) for n in names]
+    transform = TrainTransform(d["train"]["max_matches"], d["train"]["clean_inliers"],
+                               build_augment(d["train"]["augment"]))
+    return MixedDataset(datasets, [sources[n]["weight"] for n in names], seed=conf["seed"],
+                        transform=transform, names=names)
+
+
+def build_train_loader(dataset: MixedDataset, batch_size: int, num_steps: int, start_step: int,
+                       rank: int = 0, world_size: int = 1, num_workers: int = 0, seed: int = 0) -> DataLoader:
+    """DataLoader over this rank's shard of global batches ``start_step ... num_steps - 1``."""
+    sampler = MixBatchSampler(batch_size, num_steps, start_step, rank, world_size)
+    g = torch.Generator()
+    g.manual_seed(int(seed) * 1000 + rank)
+    return DataLoader(dataset, batch_sampler=sampler, collate_fn=collate, num_workers=num_workers,
+                      worker_init_fn=_seed_worker if num_workers > 0 else None, generator=g,
+                      persistent_workers=False)
+
+
+def build_val_batches(conf: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Validation batches (collated, in memory): every source's first ``max_pairs`` pairs, with
+    the original (noisy) matches; a fixed random subset of ``max_matches`` if set."""
+    d = conf["data"]
+    v = d["val"]
+    batches: list[dict[str, Any]] = []
+    for name in sorted(v["sources"]):
+        src = dict(v["sources"][name], cache=False) if v["sources"][name]["type"] != "hdf5" else v["sources"][name]
+        ds = build_source(src, d["root"])
+        n = len(ds) if not v["max_pairs"] else min(len(ds), v["max_pairs"])  # type: ignore[arg-type]
+        samples = []
+        for i in range(n):
+            s = _random_cap(ds[i], v["max_matches"], np.random.default_rng([conf["seed"], 7, i]))
+            s = _only(s, TRAIN_KEYS)
+            s["source"] = name
+            samples.append(s)
+        for j in range(0, n, v["batch_size"]):
+            batches.append(collate(samples[j:j + v["batch_size"]]))
+    return batches
