@@ -323,7 +323,10 @@ def report(args, device, started, load_before, load_after, ssrc, confs, tables, 
         f"Threads: torch default {default_threads}; tables below per torch thread count; OpenCV 1 thread "
         f"(baselines protocol). {info['versions']}.",
         f"Load average (shared machine): before {load_before}, after {load_after}.",
-        f"Shipped config from: {ssrc}. Models are random-init (timing does not depend on the weights).",
+        f"Shipped config from: {ssrc}. Models are random-init: the network's time does not depend on the "
+        "weights, but a random model marks (nearly) every match an inlier, so the pose step (cheirality: "
+        "4 candidates x a 4x4 eigen-solve per inlier) runs on all N matches: the worst case; a trained "
+        "model passes only its inliers (typically 10-30 % of SIFT nearest-neighbour matches).",
         f"Inputs: synthetic pixel matches, 70 % outliers, 0.5 px noise; batch = {args.batch} pairs of equal N. "
         "Times: median of the repeats after one warm-up call (timed repeats in the last column; "
         f"cells predicted to take over {args.max_call:g} s per call are skipped).",

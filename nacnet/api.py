@@ -292,6 +292,16 @@ def _subsample_order(mask: torch.Tensor, max_matches: int | None, seed: int) -> 
     return torch.argsort(keys, dim=1)[:, :M], M
 
 
+def _compact(x: torch.Tensor, keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``keep`` columns of ``x (B, N, C)`` moved to the front, in order: ``(B, M, C)`` and
+    their mask ``(B, M)``, ``M = max_b keep[b].sum()`` (at least 1)."""
+    n_keep = keep.sum(1)
+    M = max(int(n_keep.max()) if keep.numel() else 0, 1)
+    order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :M]
+    return torch.gather(x, 1, order[..., None].expand(-1, -1, x.shape[-1])), \
+        torch.arange(M, device=x.device)[None] < n_keep[:, None]
+
+
 def _masked_median(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     """Median of ``v (B, N)`` over ``m`` per row (NaN for an empty row)."""
     return torch.nanmedian(torch.where(m, v, torch.full_like(v, math.nan)), dim=1).values
@@ -428,7 +438,10 @@ def estimate_from_normalized(
     p_out = pred["prob_outlier"]
     inl_s = (p_out < OUTLIER_PROB_THRESHOLD) & ms
     xs64 = xs.double()
-    pose = pose_from_prediction(E_raw, xs64, inl_s, min_inliers)
+    # pose and checks only look at the predicted inliers: compact them first (the cheirality
+    # test triangulates every column it is given, 4 candidates x a 4x4 eigen-solve per match)
+    x_in, m_in = _compact(xs64, inl_s)
+    pose = pose_from_prediction(E_raw, x_in, m_in, min_inliers)
 
     scores_s = torch.where(ms, 1.0 - p_out, torch.zeros_like(p_out)).float()
     conf_s = torch.where(ms, pred["confidence"], torch.zeros_like(p_out)).float()
@@ -466,7 +479,7 @@ def estimate_from_normalized(
     n_in_s = pose["num_inliers"]
     n_good = pose["num_cheirality"]
     finite_E = torch.isfinite(E_raw).all(-1).all(-1)
-    stats = _degeneracy_stats(xs64, inl_s, E_raw) if checks else None
+    stats = _degeneracy_stats(x_in, m_in, E_raw) if checks else None
 
     counts = count.tolist()
     n_in_l, n_good_l, fin_l = n_in_s.tolist(), n_good.tolist(), finite_E.tolist()
