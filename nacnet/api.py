@@ -302,6 +302,45 @@ def _compact(x: torch.Tensor, keep: torch.Tensor) -> tuple[torch.Tensor, torch.T
         torch.arange(M, device=x.device)[None] < n_keep[:, None]
 
 
+CPU_CHUNK_MATCHES = 4096  # CPU: pairs per network call so that B x N stays about this (cache-sized)
+_PRED_KEYS = ("E", "prob_outlier", "confidence", "x_denoised")
+
+
+def _forward_chunked(model: NACNet, x: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The model on ``x (B, N, 4)`` with ``mask (B, N)``, in chunks of pairs on the CPU.
+
+    The network is per pair (its means never mix pairs), so chunking over pairs changes nothing
+    but speed: on a CPU a whole batch of large pairs does not fit the caches and its
+    memory-bound layers (softplus, LayerNorm) run slower per pair than one pair at a time. Each
+    chunk is trimmed to its last real column, and passes ``mask=None`` when it has no padding.
+    On other devices the batch runs in one call. Returns the ``(B, ...)`` outputs of
+    :data:`_PRED_KEYS` (zero at padding).
+    """
+    B, N = mask.shape
+    if x.device.type != "cpu":
+        step = B
+    else:
+        step = max(1, CPU_CHUNK_MATCHES // max(N, 1))
+    if step >= B:
+        chunks = [(0, B)]
+    else:
+        chunks = [(i, min(B, i + step)) for i in range(0, B, step)]
+    outs: dict[str, list[torch.Tensor]] = {k: [] for k in _PRED_KEYS}
+    for a, b in chunks:
+        m = mask[a:b]
+        cols = m.any(0)
+        last = int(torch.nonzero(cols).max()) + 1 if bool(cols.any()) else 1
+        mc = m[:, :last]
+        pred = model({"x": x[a:b, :last], "mask": None if bool(mc.all()) else mc})
+        for k in _PRED_KEYS:
+            v = pred[k]
+            if k != "E" and last < N:  # back to N columns (padding: zeros)
+                pad = torch.zeros((b - a, N - last) + tuple(v.shape[2:]), dtype=v.dtype, device=v.device)
+                v = torch.cat([v, pad], 1)
+            outs[k].append(v)
+    return {k: torch.cat(v, 0) if len(v) > 1 else v[0] for k, v in outs.items()}
+
+
 def _masked_median(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     """Median of ``v (B, N)`` over ``m`` per row (NaN for an empty row)."""
     return torch.nanmedian(torch.where(m, v, torch.full_like(v, math.nan)), dim=1).values
@@ -432,8 +471,7 @@ def estimate_from_normalized(
     else:
         xs = torch.gather(x, 1, order[..., None].expand(B, M, 4))
         ms = torch.arange(M, device=dev)[None] < count.clamp(max=max_matches)[:, None]
-    all_real = bool(ms.all())
-    pred = model({"x": xs.to(pdtype), "mask": None if all_real else ms})
+    pred = _forward_chunked(model, xs.to(pdtype), ms)
     E_raw = pred["E"].double()
     p_out = pred["prob_outlier"]
     inl_s = (p_out < OUTLIER_PROB_THRESHOLD) & ms

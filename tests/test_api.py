@@ -200,7 +200,12 @@ def test_int_and_float16_are_converted(oracle):
 # batched == single
 
 
-def test_batch_list_equals_single(model, oracle):
+@pytest.mark.parametrize("chunk", [None, 150])
+def test_batch_list_equals_single(model, oracle, monkeypatch, chunk):
+    if chunk is not None:  # CPU chunking over pairs (each chunk trimmed to its own last column)
+        import nacnet.api as api
+
+        monkeypatch.setattr(api, "CPU_CHUNK_MATCHES", chunk)
     pairs = [scene(n, seed=s, noise_px=0.5) for n, s in ((80, 10), (200, 11), (150, 12))]
     pairs.append((pairs[0][0][:5], pairs[0][1][:5], None, None))  # too few matches in the batch
     singles = [estimate_relative_pose(k0, k1, K_A, K_B, model=model) for k0, k1, _, _ in pairs]
