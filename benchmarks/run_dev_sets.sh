@@ -7,7 +7,8 @@
 # Environment: PYTHON (default .venv/bin/python), DATA (default ../shared/data),
 #   OUT (default ~/.cache/nacnet/benchmarks/dev: kept, so a rerun resumes), WEIGHTS (nacnet
 #   weights name or path; default: the shipped nacnet-cpu-v1 if present), METHODS (override),
-#   SHUFFLES (match orders of the RANSAC spread check, default 10).
+#   SHUFFLES (match orders of the RANSAC spread check, default 10), REUSE_CHECKS=1 (keep the
+#   check results already in $OUT instead of recomputing them, ~20 min).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-.venv/bin/python}
@@ -30,8 +31,12 @@ BENCH_CMD=("$PY" -m nacnet benchmark --data "$DATA" --methods "$METHODS" --sweep
 CHECK_OWN=("$PY" benchmarks/check_opencv.py "$DATA" --shuffles "$SHUFFLES" --json "$OUT/check_own.json")
 CHECK_NAC=("$PY" benchmarks/check_opencv.py "$DATA" --matches nacnet --shuffles "$SHUFFLES" --json "$OUT/check_nacnet.json")
 nice -n 10 "${BENCH_CMD[@]}"
-nice -n 10 "${CHECK_OWN[@]}" > "$OUT/check_own.md"
-nice -n 10 "${CHECK_NAC[@]}" > "$OUT/check_nacnet.md"
+if [ "${REUSE_CHECKS:-0}" = 1 ] && [ -f "$OUT/check_own.json" ] && [ -f "$OUT/check_nacnet.json" ]; then
+    echo "REUSE_CHECKS=1: keeping $OUT/check_own.json and $OUT/check_nacnet.json" >&2
+else
+    nice -n 10 "${CHECK_OWN[@]}" > "$OUT/check_own.md"
+    nice -n 10 "${CHECK_NAC[@]}" > "$OUT/check_nacnet.md"
+fi
 LOAD_AFTER=$(uptime)
 
 export OUT DATA LOAD_BEFORE LOAD_AFTER
@@ -78,12 +83,16 @@ L.append(f"- Date: {meta['date']}; code: commit {os.environ['GIT_COMMIT']}")
 L.append(f"- Machine: {os.environ['CPU_MODEL']}, {meta['machine']['system']}, shared with other engineers; "
          f"`uptime` before: `{os.environ['LOAD_BEFORE'].strip()}`, after: `{os.environ['LOAD_AFTER'].strip()}`")
 L.append("- Versions: " + ", ".join(f"{k} {v}" for k, v in meta["versions"].items()))
-L.append(f"- Benchmark: `{os.environ['BENCH_CMD_TEXT']}` ({meta['wall_time_s']:.0f} s wall incl. resumed pairs)")
+L.append(f"- Benchmark: `{os.environ['BENCH_CMD_TEXT']}` (per-pair records resumed from `$OUT/bench/pairs` "
+         "when present: the numbers are deterministic, the times are those measured when each pair was first run)")
 L.append(f"- Independent check: `{os.environ['CHECK_TEXT']}`")
 cfg = meta["config"]
 L.append(f"- Inputs: classical methods on ratio-test filtered SIFT-2000 nearest-neighbour matches "
          f"(ratio < {cfg['ratio']:g}); nacnet on all matches. Default thresholds (px): "
          + ", ".join(f"{r['method']} {r['threshold']}" for r in rows(sets[0])) + ".")
+L.append("- Times and memory in the tables below were measured on this shared 2-core machine under the load "
+         "shown: they are no speed benchmark (that is `benchmarks/SPEED.md`); the accuracy numbers do not "
+         "depend on the load.")
 if meta.get("model"):
     L.append(f"- nacnet weights: `{meta['model']['weights']}` ({meta['model']['num_parameters']} parameters), "
              f"device {cfg['device']}, torch threads {meta['threads']['torch']}.")
@@ -116,6 +125,7 @@ L.append("`benchmarks/check_opencv.py` uses no nacnet code for the estimation an
          "the noise floor of any comparison between two pipelines. *baselines_dev*: "
          "`../shared/data/baselines_dev.md`, opencv-ransac, ratio0.8, 0.5px (the data builders' own run).")
 L.append("")
+same, own_diff = [], []
 L.append("| set | pairs | benchmark | check, same matches | spread, same matches | check, own SIFT | spread, own SIFT | baselines_dev |")
 L.append("|---|---|---|---|---|---|---|---|")
 for s in sets:
@@ -130,15 +140,62 @@ for s in sets:
     d = dev.get(s["name"], {}).get("runs", {}).get("opencv-ransac|ratio0.8|0.5px", {}).get("summary", {}).get("mAP@5")
     L.append(f"| {s['name']} | {s['num_pairs']} | {pct(b)} | {pct(n['mAP@5'] if n else None)} | {spread(n)} | "
              f"{pct(o['mAP@5'] if o else None)} | {spread(o)} | {pct(d)} |")
+    if r is not None and n is not None and o is not None:
+        same.append(abs(b - n["mAP@5"]))
+        own_diff.append((abs(b - o["mAP@5"]), s["name"], o))
+L.append("")
+if same:
+    L.append(f"- On the same matches the benchmark's `opencv-ransac` and the independent script agree to "
+             f"{100 * max(same):.1f} points of mAP@5 at most, over {len(same)} sets (equal where 0.0).")
+if own_diff:
+    worst = max(own_diff)
+    L.append(f"- With its own SIFT and matcher (one fixed match order) the script differs by at most "
+             f"{100 * worst[0]:.1f} points ({worst[1]}). That is the single-order noise of plain RANSAC (seed "
+             "fixed, 1000 iterations): the spread columns show what a mere permutation of the same matches does.")
+    inside, outside, mean_diff = 0, [], []
+    for s in sets:
+        o, n = own.get(s["name"]), nac.get(s["name"])
+        r = next((r for r in rows(s) if r["method"] == "opencv-ransac"), None)
+        if not (o and n and r and o.get("shuffled_mAP@5") and n.get("shuffled_mAP@5")):
+            continue
+        vals = list(o["shuffled_mAP@5"]) + [o["mAP@5"]]
+        if min(vals) <= r["summary"]["mAP@5"] <= max(vals):
+            inside += 1
+        else:
+            outside.append(s["name"])
+        mean_diff.append((abs(np.mean(o["shuffled_mAP@5"]) - np.mean(n["shuffled_mAP@5"])), s["name"]))
+    if mean_diff:
+        md = max(mean_diff)
+        L.append(f"- Averaged over the match orders (the expected mAP@5 of each pipeline), the independent "
+                 f"pipeline and the benchmark's matches differ by at most {100 * md[0]:.1f} points ({md[1]}). "
+                 f"The benchmark's own value lies inside the range the independent pipeline produces over its "
+                 f"match orders on {inside} of {inside + len(outside)} sets"
+                 + (f" (outside: {', '.join(outside)})." if outside else "."))
+    L.append("- Sources of the match differences: `cv2.imread(GRAYSCALE)` decodes luma directly while nacnet "
+             "converts BGR with `cvtColor` (measured on a middlebury_dino image: +-1 grey level on 33% of the pixels), which moves SIFT "
+             "keypoints; OpenCV's `nfeatures` keeps response ties at the cut (nacnet keeps exactly 2000).")
 L.append("")
 
 # USAC observation
 L.append("## USAC_ACCURATE (opencv-gc-ransac) vs USAC_DEFAULT (opencv-lo-ransac)")
 L.append("")
+combos, ident, n_est = 0, 0, 0
 for s in sets:
-    for note in s.get("notes", []):
-        if "opencv-gc-ransac" in note and "opencv-lo-ransac" in note:
-            L.append(f"- {s['name']}: {note}")
+    lo = {r["threshold_px"]: r for r in s["variants"] if r["method"] == "opencv-lo-ransac"}
+    for r in s["variants"]:
+        if r["method"] != "opencv-gc-ransac" or r["threshold_px"] not in lo:
+            continue
+        combos += 1
+        a = lo[r["threshold_px"]]["pairs"]
+        eq = [x["success"] == y["success"] and x["R"] == y["R"] and x["t"] == y["t"] for x, y in zip(a, r["pairs"])]
+        n_est += len(eq)
+        if all(eq):
+            ident += 1
+        else:
+            L.append(f"- {s['name']} at {r['threshold']}: poses differ on {len(eq) - sum(eq)} of {len(eq)} pairs.")
+if combos:
+    L.append(f"- `opencv-gc-ransac` gave bit-identical poses (R, t) to `opencv-lo-ransac` on every pair in {ident} "
+             f"of {combos} (set, threshold) combinations ({n_est} pair estimates in all).")
 t_lo = {}
 for s in sets:
     for r in s["variants"]:
@@ -157,8 +214,9 @@ sw = res.get("sweep")
 if sw:
     L.append("## Threshold sweep (classical methods)")
     L.append("")
-    L.append("Best threshold per set by mAP@5: `px (mAP@5 %)`; then the mean mAP@5 over the sets per threshold "
-             "(the defaults are the best mean; MAGSAC++'s threshold is its maximum noise scale).")
+    L.append("Best threshold per set by mAP@5: `px (mAP@5 %)`; then mAP@5 per threshold, as the mean over the "
+             "sets (how the defaults were tuned, over 0.5 / 1 / 2 px, in baselines_dev.md) and pooled over all "
+             "pairs (each pair counts once). MAGSAC++'s threshold is its maximum noise scale.")
     L.append("")
     L.append("| method | " + " | ".join(names) + " |")
     L.append("|" + "---|" * (1 + len(names)))
@@ -169,7 +227,9 @@ if sw:
     L.append("| method | " + " | ".join(f"{t} px" for t in ths) + " |")
     L.append("|" + "---|" * (1 + len(ths)))
     for m, d in sw["mean_mAP@5_over_sets"].items():
-        L.append(f"| {m} | " + " | ".join(pct(d.get(t)) for t in ths) + " |")
+        L.append(f"| {m} (mean over sets) | " + " | ".join(pct(d.get(t)) for t in ths) + " |")
+    for m, d in sw.get("pooled_mAP@5", {}).items():
+        L.append(f"| {m} (pooled over pairs) | " + " | ".join(pct(d.get(t)) for t in ths) + " |")
     L.append("")
 
 # full tables

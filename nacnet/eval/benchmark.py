@@ -667,6 +667,11 @@ class _PairStore:
                         continue  # a line cut by an interruption
         mode = "a" if resume else "w"
         self._f = open(path, mode, encoding="utf-8")
+        if mode == "a" and self._f.tell() > 0:
+            with open(path, "rb") as f:
+                f.seek(-1, os.SEEK_END)
+                if f.read(1) != b"\n":  # an interrupted write: end that line first
+                    self._f.write("\n")
 
     def add(self, index: int, record: dict[str, Any]) -> None:
         self.records[index] = record
@@ -739,7 +744,11 @@ def _versions() -> dict[str, str]:
 def _load_model(config: BenchmarkConfig) -> tuple[torch.nn.Module, dict[str, Any]]:
     from nacnet.pretrained import DEFAULT_WEIGHTS, load_pretrained, resolve_weights
 
-    path = resolve_weights(config.weights)
+    try:
+        path = resolve_weights(config.weights)
+    except FileNotFoundError as exc:
+        raise FileNotFoundError(f"{exc}; the nacnet methods need weights: pass --weights NAME_OR_PATH "
+                                "(a .pt file from nacnet.pretrained.save_weights or a training checkpoint)") from None
     model = load_pretrained(path, device=config.device)
     info = {"weights": config.weights or DEFAULT_WEIGHTS, "weights_path": str(path),
             "weights_digest": file_digest(path), "model_conf": dict(model.conf),
@@ -757,7 +766,7 @@ def _identical_notes(variants: Sequence[Variant], records: Mapping[str, Sequence
             if not ra or len(ra) != len(rb) or a.method == b.method:
                 continue
             same = all(x["success"] == y["success"] and x["R"] == y["R"] and x["t"] == y["t"] for x, y in zip(ra, rb))
-            if same:
+            if same and any(x["success"] for x in ra):
                 notes.append(f"`{b.label}` gave bit-identical poses (R, t) to `{a.label}` on all {len(ra)} pairs.")
     return notes
 
@@ -798,7 +807,9 @@ def run_benchmark(
             model, model_info = _load_model(config)
         else:
             model = model.to(config.device).eval()
-            model_info = {"weights": "(model object)", "weights_digest": None, "model_conf": dict(model.conf),
+            digest = hash_key(*(f"{k}:{tuple(v.shape)}:{v.dtype}".encode() + v.detach().cpu().contiguous().numpy().tobytes()
+                                for k, v in model.state_dict().items()))
+            model_info = {"weights": "(model object)", "weights_digest": digest, "model_conf": dict(model.conf),
                           "num_parameters": int(model.num_parameters())}
     estimators: dict[str, Callable[[Mapping[str, Any]], PairEstimate]] = {}
     for v in variants:
@@ -952,6 +963,7 @@ def _sweep_summary(result: Mapping[str, Any]) -> dict[str, Any]:
     best: dict[str, dict[str, Any]] = {}
     mean: dict[str, dict[str, float]] = {}
     per: dict[str, dict[float, list[float]]] = {}
+    pooled: dict[str, dict[float, list[dict[str, Any]]]] = {}
     for s in result["sets"]:
         rows = [r for r in s["variants"] if r["method"] in CLASSICAL_METHODS]
         for m in dict.fromkeys(r["method"] for r in rows):
@@ -961,9 +973,11 @@ def _sweep_summary(result: Mapping[str, Any]) -> dict[str, Any]:
                                                  "mAP@5": top["summary"]["mAP@5"]}
             for r in cand:
                 per.setdefault(m, {}).setdefault(r["threshold_px"], []).append(r["summary"]["mAP@5"])
+                pooled.setdefault(m, {}).setdefault(r["threshold_px"], []).extend(r["pairs"])
     for m, d in per.items():
         mean[m] = {f"{th:g}": float(np.mean(v)) for th, v in sorted(d.items())}
-    return {"best_per_set": best, "mean_mAP@5_over_sets": mean}
+    pool = {m: {f"{th:g}": rep.summarize(recs)["mAP@5"] for th, recs in sorted(d.items())} for m, d in pooled.items()}
+    return {"best_per_set": best, "mean_mAP@5_over_sets": mean, "pooled_mAP@5": pool}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1055,6 +1069,14 @@ def _render_sweep(result: Mapping[str, Any]) -> list[str]:
     lines.append("| method | " + " | ".join(f"{t} px" for t in ths) + " |")
     lines.append("|" + "---|" * (len(ths) + 1))
     for m, d in sw["mean_mAP@5_over_sets"].items():
+        lines.append(f"| {m} | " + " | ".join(_pct(d.get(t)) for t in ths) + " |")
+    lines.append("")
+    n_pairs = sum(s["num_pairs"] for s in result["sets"])
+    lines.append(f"mAP@5 (%) pooled over all {n_pairs} pairs (each pair counts once), per threshold (px):")
+    lines.append("")
+    lines.append("| method | " + " | ".join(f"{t} px" for t in ths) + " |")
+    lines.append("|" + "---|" * (len(ths) + 1))
+    for m, d in sw["pooled_mAP@5"].items():
         lines.append(f"| {m} | " + " | ".join(_pct(d.get(t)) for t in ths) + " |")
     lines.append("")
     for s in result["sets"]:

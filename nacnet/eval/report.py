@@ -210,9 +210,10 @@ def plot_curves(curves: Mapping[str, Mapping[str, Sequence[float]]], path: str |
     for ax in axes.flat[len(sets):]:
         ax.set_visible(False)
     for ax, name in zip(axes.flat, sets):
-        for label, errors in curves[name].items():
+        for i, (label, errors) in enumerate(curves[name].items()):
             xs, ys = cumulative_curve(errors, max_deg)
-            ax.plot(xs, 100.0 * ys, label=label, linewidth=1.5)
+            # alternating line styles keep identical curves (e.g. USAC_ACCURATE / USAC_DEFAULT) visible
+            ax.plot(xs, 100.0 * ys, label=label, linewidth=1.5, linestyle=("-", "--", "-.", ":")[i % 4])
         ax.set_title(f"{name} ({len(next(iter(curves[name].values()), []))} pairs)")
         ax.set_xlabel("pose error max(err_R, err_t) [deg]")
         ax.set_ylabel("pairs with error <= x [%]")
