@@ -798,6 +798,11 @@ def run_benchmark(
         raise ValueError(f"config: expected a BenchmarkConfig, got {type(config).__name__}")
     sources = resolve_sources(data if not isinstance(data, (str, os.PathLike)) else [data], config)
     variants = build_variants(config)
+    for src in sources:
+        keys = getattr(src.dataset, "keys", None)
+        if src.kind == "hdf5" and keys is not None and "ratios" not in keys and any(v.input == "ratio" for v in variants):
+            raise ValueError(f"{src.path}: the file has no 'ratios' group, so the ratio-test input is undefined; "
+                             "use --classical-input all (and --nacnet-input all)")
     if config.torch_threads is not None:
         torch.set_num_threads(int(config.torch_threads))
 

@@ -337,12 +337,12 @@ def test_cli_user_errors(tmp_path, capsys):
     assert "unknown method 'foo'" in capsys.readouterr().err
 
 
-def _write_oanet_hdf5(path, samples, intrinsics=True):
+def _write_oanet_hdf5(path, samples, intrinsics=True, ratios=True):
     """A small OANet-layout file (one group per key, one dataset per pair) written with h5py."""
     import h5py
 
     with h5py.File(path, "w") as f:
-        groups = {k: f.create_group(k) for k in ("xs", "ys", "Rs", "ts", "ratios", "mutuals")}
+        groups = {k: f.create_group(k) for k in ("xs", "ys", "Rs", "ts", "mutuals") + (("ratios",) if ratios else ())}
         if intrinsics:
             groups.update({k: f.create_group(k) for k in ("cx1s", "cy1s", "f1s", "cx2s", "cy2s", "f2s")})
         for i, smp in enumerate(samples):
@@ -351,7 +351,8 @@ def _write_oanet_hdf5(path, samples, intrinsics=True):
             groups["ys"].create_dataset(str(i), data=np.zeros((n, 1), np.float32))
             groups["Rs"].create_dataset(str(i), data=smp["R"].numpy())
             groups["ts"].create_dataset(str(i), data=smp["t"].numpy().reshape(3, 1))
-            groups["ratios"].create_dataset(str(i), data=smp["ratios"].numpy())
+            if ratios:
+                groups["ratios"].create_dataset(str(i), data=smp["ratios"].numpy())
             groups["mutuals"].create_dataset(str(i), data=np.ones(n, np.float32))
             if intrinsics:
                 for v, (cx, cy, fk) in enumerate((("cx1s", "cy1s", "f1s"), ("cx2s", "cy2s", "f2s"))):
@@ -384,3 +385,10 @@ def test_hdf5_input_end_to_end(tmp_path):
     res2 = bm.run_benchmark([tmp_path / "noK.hdf5"], _config(methods=("opencv-ransac",), assume_focal_px=790.0),
                             out_dir=None)
     assert res2["sets"][0]["variants"][0]["summary"]["mAP@5"] == 1.0
+    # without Lowe ratios the ratio-test input is refused, the unfiltered one works
+    _write_oanet_hdf5(tmp_path / "noratio.hdf5", samples, ratios=False)
+    with pytest.raises(ValueError, match="no 'ratios' group"):
+        bm.run_benchmark([tmp_path / "noratio.hdf5"], _config(methods=("opencv-ransac",)), out_dir=None)
+    res3 = bm.run_benchmark([tmp_path / "noratio.hdf5"], _config(methods=("opencv-ransac",), classical_input="all"),
+                            out_dir=None)
+    assert res3["sets"][0]["variants"][0]["summary"]["num_pairs"] == 2
