@@ -60,7 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--opencv-prob", type=float, default=0.999, help="OpenCV RANSAC confidence (default 0.999)")
     parser.add_argument("--poselib-max-iters", type=int, default=None,
                         help="PoseLib max_iterations (default: PoseLib's, 100000)")
-    parser.add_argument("--torch-threads", type=int, default=None, help="torch.set_num_threads for the network")
+    parser.add_argument("--torch-threads", type=int, default=1,
+                        help="torch.set_num_threads for the network (default 1, single-threaded as the classical "
+                             "methods; 0 leaves torch's default)")
     parser.add_argument("--assume-focal", type=float, default=None, metavar="PX",
                         help="focal length (px) for inputs without intrinsics (HDF5 files lacking f1s/f2s), "
                              "to convert the classical methods' pixel thresholds")
@@ -86,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         nacnet_input=args.nacnet_input,
         weights=args.weights,
         device=args.device,
-        torch_threads=args.torch_threads,
+        torch_threads=args.torch_threads or None,
         seed=args.seed,
         max_pairs=args.max_pairs,
         opencv_max_iters=args.opencv_max_iters,

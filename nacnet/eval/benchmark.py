@@ -42,6 +42,9 @@ mean mAP@5); MAGSAC++'s threshold is its maximum noise scale sigma_max and is tu
 Measurements: ``time_s`` is the wall time of the estimation alone (not SIFT, not data loading,
 not the ratio filter): for OpenCV / PoseLib the robust estimation and the pose recovery, for
 nacnet the network forward, the weighted DLT (inside the forward) and the pose, at batch size 1.
+Everything runs on one CPU thread by default (OpenCV ``num_threads=1``, PoseLib is
+single-threaded, ``torch_threads=1``): on a loaded machine torch's intra-op threads can cost
+100x (seen here: 1.7 s vs 18 ms for a small model's forward with 2 threads on 2 busy cores).
 Peak memory: on Linux the *resident set size* high-water mark above the RSS before the call
 (``/proc/self/status`` ``VmHWM - VmRSS``, reset per pair through ``/proc/self/clear_refs``), which
 sees OpenCV, PoseLib and torch CPU allocations alike (tracemalloc sees none of them); memory the
@@ -188,7 +191,8 @@ class BenchmarkConfig:
       defaults ``"ratio"`` (the paper's baselines) and ``"all"`` (the lineage's protocol).
     - ``weights``: nacnet weights name or path (default: the shipped default weights).
     - ``device``: torch device of the network (default ``"cpu"``).
-    - ``torch_threads``: ``torch.set_num_threads`` for the run (None: leave it).
+    - ``torch_threads``: ``torch.set_num_threads`` during the run (default 1, single-threaded as
+      the classical methods; None leaves torch's setting); restored afterwards.
     - ``seed``: seed of PoseLib's RANSAC (OpenCV's are fixed internally, see baselines).
     - ``max_pairs``: only the first ``max_pairs`` pairs of each set (None: all).
     - ``opencv_max_iters``, ``opencv_prob``: OpenCV RANSAC settings (1000, 0.999).
@@ -208,7 +212,7 @@ class BenchmarkConfig:
     nacnet_input: str = "all"
     weights: str | None = None
     device: str = "cpu"
-    torch_threads: int | None = None
+    torch_threads: int | None = 1
     seed: int = 0
     max_pairs: int | None = None
     opencv_max_iters: int = 1000
@@ -796,6 +800,22 @@ def run_benchmark(
     config = config if config is not None else BenchmarkConfig()
     if not isinstance(config, BenchmarkConfig):
         raise ValueError(f"config: expected a BenchmarkConfig, got {type(config).__name__}")
+    prev_threads = torch.get_num_threads()
+    if config.torch_threads is not None:
+        torch.set_num_threads(int(config.torch_threads))
+    try:
+        return _run_benchmark(data, config, out_dir, command, model)
+    finally:
+        torch.set_num_threads(prev_threads)
+
+
+def _run_benchmark(
+    data: Sequence[str | os.PathLike] | str | os.PathLike,
+    config: BenchmarkConfig,
+    out_dir: str | os.PathLike | None,
+    command: str | None,
+    model: torch.nn.Module | None,
+) -> dict[str, Any]:
     sources = resolve_sources(data if not isinstance(data, (str, os.PathLike)) else [data], config)
     variants = build_variants(config)
     for src in sources:
@@ -803,8 +823,6 @@ def run_benchmark(
         if src.kind == "hdf5" and keys is not None and "ratios" not in keys and any(v.input == "ratio" for v in variants):
             raise ValueError(f"{src.path}: the file has no 'ratios' group, so the ratio-test input is undefined; "
                              "use --classical-input all (and --nacnet-input all)")
-    if config.torch_threads is not None:
-        torch.set_num_threads(int(config.torch_threads))
 
     model_info: dict[str, Any] | None = None
     if any(v.method in NETWORK_METHODS for v in variants):

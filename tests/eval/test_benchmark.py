@@ -367,7 +367,10 @@ def test_hdf5_input_end_to_end(tmp_path):
     samples = [scene_sample(n_in=150, n_out=50, seed=s, name=f"s{s}")[0] for s in range(2)]
     _write_oanet_hdf5(tmp_path / "test.hdf5", samples)
     cfg = _config(methods=("opencv-ransac", "nacnet"), resume=False)
+    threads = torch.get_num_threads()
     res = bm.run_benchmark([tmp_path / "test.hdf5"], cfg, out_dir=tmp_path / "out", model=_clean_model())
+    assert torch.get_num_threads() == threads  # torch_threads=1 during the run only
+    assert res["meta"]["threads"]["torch"] == 1
     (s,) = res["sets"]
     assert s["kind"] == "hdf5" and s["num_pairs"] == 2
     rows = {r["label"]: r for r in s["variants"]}
