@@ -51,6 +51,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+import nacnet.api as api  # noqa: E402
 from nacnet.api import estimate_relative_pose, estimate_relative_pose_batch  # noqa: E402
 from nacnet.export import NACNetExport  # noqa: E402
 from nacnet.models.nacnet import NACNet, default_conf  # noqa: E402
@@ -253,8 +254,11 @@ def run(args: argparse.Namespace) -> str:
                 pred1 = prev[1] * n / prev[0] if prev else 0.0
 
                 def net(x):
+                    # as the API's batched path: on the CPU, chunks of pairs of about
+                    # nacnet.api.CPU_CHUNK_MATCHES matches (cache-sized), one call elsewhere
+                    step = x.shape[0] if device.type != "cpu" else max(1, api.CPU_CHUNK_MATCHES // x.shape[1])
                     with torch.inference_mode():
-                        return wrap(x)
+                        return [wrap(x[i:i + step]) for i in range(0, x.shape[0], step)]
 
                 def fwd(x):
                     with torch.inference_mode():
@@ -335,16 +339,18 @@ def report(args, device, started, load_before, load_after, ssrc, confs, tables, 
         "(weighted eight-point in every block); `end to end` = `estimate_relative_pose` (pixels in, "
         "result dict out: validation, normalization, network, DLT, inliers, cheirality pose, "
         f"degeneracy checks); `batched` = per pair, batch of {args.batch} (`NACNetExport` / "
-        "`estimate_relative_pose_batch`). GFLOP = analytic FLOPs per pair (network matmuls + DLT "
-        "moment matrices); `% of matmul` = achieved GFLOP/s of the batched network over the measured "
-        "N x d @ d x d matmul throughput of the same d (same thread count). OpenCV rows: the whole "
+        "`estimate_relative_pose_batch`; on the CPU both run the network in chunks of pairs of about "
+        f"{api.CPU_CHUNK_MATCHES} matches, as the API does). GFLOP = analytic FLOPs per pair (network "
+        "matmuls + DLT moment matrices); `% of matmul` = the network's achieved GFLOP/s (analytic "
+        "network FLOPs / time), single pair and batched, over the measured N x d @ d x d matmul "
+        "throughput of the same d (same thread count). OpenCV rows: the whole "
         "`nacnet.eval.baselines.estimate` call (findEssentialMat + recoverPose) in the end-to-end column.",
     ]
     mm_key = {128: "N x d @ d x d (4000 x 128 x 128)", 512: "N x d @ d x d (4000 x 512 x 512)"}
     for threads, gf, rows in tables:
         lines += ["", f"### torch threads: {threads}", "",
                   "| method | N | GFLOP/pair | net, 1 pair | net+DLT, 1 pair | end to end, 1 pair | net, batched | "
-                  "end to end, batched | % of matmul (batched net) | repeats |",
+                  "end to end, batched | % of matmul, GFLOP/s (net 1 pair / batched) | repeats |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
             if "cv" in r:
@@ -352,11 +358,14 @@ def report(args, device, started, load_before, load_after, ssrc, confs, tables, 
                 continue
             d = confs[r["model"]]["dim"]
             ref = gf.get(mm_key.get(d, ""), gf["square 2048"])
-            if math.isnan(r["per_pair_netB"]):
-                frac = "-"
-            else:
-                achieved = r["net_flops"] / (r["per_pair_netB"] / 1e3) / 1e9
-                frac = f"{100 * achieved / ref:.0f} % ({achieved:.1f} GFLOP/s)"
+            fracs = []
+            for key in ("net1", "per_pair_netB"):
+                if math.isnan(r[key]):
+                    fracs.append("-")
+                else:
+                    achieved = r["net_flops"] / (r[key] / 1e3) / 1e9
+                    fracs.append(f"{100 * achieved / ref:.0f} % ({achieved:.0f})")
+            frac = " / ".join(fracs)
             lines.append(
                 f"| nacnet, {r['model']} | {r['N']} | {r['flops'] / 1e9:.2f} | {_ms(r['net1'])} | {_ms(r['fwd1'])} | "
                 f"{_ms(r['e2e1'])} | {_ms(r['per_pair_netB'])} | {_ms(r['per_pair_e2eB'])} | {frac} | {r['repeats']} |")
