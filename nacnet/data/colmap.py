@@ -76,9 +76,14 @@ def posed_views(rec: Any) -> dict[int, ColmapView]:
     """Every image of ``rec`` that has a pose, by image id."""
     views = {}
     for image_id, image in rec.images.items():
-        if not image.has_pose:
+        # pycolmap >= 3.12: has_pose and the method cam_from_world(); older: registered / a property
+        posed = getattr(image, "has_pose", None)
+        if posed is None:
+            posed = getattr(image, "registered", True)
+        if not posed:
             continue
-        T = image.cam_from_world()
+        T = image.cam_from_world
+        T = T() if callable(T) else T
         views[int(image_id)] = ColmapView(
             image_id=int(image_id), name=str(image.name), camera=image.camera,
             R=np.asarray(T.rotation.matrix(), dtype=np.float64), t=np.asarray(T.translation, dtype=np.float64),

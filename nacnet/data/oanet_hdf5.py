@@ -101,9 +101,9 @@ class LabelCache:
     matches themselves. Labels are computed on *all* stored matches, so ratio filtering and
     ``max_matches`` reuse the same entries.
 
-    Cost: 18 bytes per GT inlier plus about 30 bytes per pair (SQLite row and B-tree overhead),
-    i.e. about 3.6 KB for a 2000-match pair with 10 % inliers: roughly 2 GB for the 541k pairs
-    of YFCC train (whose HDF5 file is 33 GB).
+    Cost (measured): 18 bytes per GT inlier plus 0.5-1.5 KB of SQLite page overhead per pair,
+    e.g. 4.1 KB for a 2000-match pair with 200 inliers and 12.3 KB with 600: about 2.2 GB for the
+    541k pairs of YFCC train at 10 % inliers (its HDF5 file is 33 GB).
 
     Each row is written in its own transaction (atomic: an interrupted run never leaves a
     partial entry); several DataLoader workers may read and write at once (SQLite's file
