@@ -284,7 +284,7 @@ class ImagePairDataset(Dataset):
             raise ValueError("precompute needs the disk cache (cache=True)")
         if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 0:
             raise ValueError(f"num_workers: expected a non-negative integer, got {num_workers!r}")
-        from tqdm.auto import tqdm
+        from tqdm import tqdm  # not tqdm.auto: its notebook variant iterates the loader twice
 
         images = sorted({p.path0 for p in self.pairs} | {p.path1 for p in self.pairs})
         total = 0

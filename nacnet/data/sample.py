@@ -86,9 +86,10 @@ def make_sample(
     Extra keyword arguments are stored as they are.
     """
     R64 = _tensor(R, torch.float64, "R", (3, 3))
-    t64 = _tensor(t, torch.float64, "t", (3,)) if np.size(np.asarray(t)) == 3 else None
-    if t64 is None:
-        t64 = _tensor(np.asarray(t).reshape(-1), torch.float64, "t", (3,))
+    t_arr = t.detach().cpu().numpy() if torch.is_tensor(t) else np.asarray(t)
+    if t_arr.size != 3:
+        raise ValueError(f"t: expected 3 values (shape (3,) or (3, 1)), got shape {t_arr.shape}")
+    t64 = _tensor(t_arr.reshape(3), torch.float64, "t", (3,))
     tn = torch.linalg.norm(t64)
     if not torch.isfinite(tn) or tn <= 0:
         raise ValueError("t: ground-truth translation must be finite and non-zero")
