@@ -852,6 +852,7 @@ def _run_benchmark(
     from tqdm.auto import tqdm
 
     sets_out = []
+    counts = {"computed": 0, "resumed": 0}
     for source in sources:
         n = len(source) if config.max_pairs is None else min(len(source), config.max_pairs)
         stores: dict[str, _PairStore | None] = {}
@@ -872,6 +873,7 @@ def _run_benchmark(
                 if not todo:
                     for v in variants:
                         memory[v.label][i] = stores[v.label].records[i]
+                    counts["resumed"] += len(variants)
                     rec0 = memory[variants[0].label][i]
                     if "_set_stats" in rec0:
                         for k, val in rec0["_set_stats"].items():
@@ -885,7 +887,9 @@ def _run_benchmark(
                     store = stores[v.label]
                     if store is not None and i in store.records:
                         memory[v.label][i] = store.records[i]
+                        counts["resumed"] += 1
                         continue
+                    counts["computed"] += 1
                     probe = mem["network" if v.method in NETWORK_METHODS else "classical"]
                     probe.start()
                     est = estimators[v.label](sample)
@@ -930,6 +934,7 @@ def _run_benchmark(
             "machine": _machine(),
             "versions": _versions(),
             "wall_time_s": time.time() - started,
+            "pair_estimates": counts,
             "config": _config_dict(config),
             "model": model_info,
             "threads": {"opencv": 1, "torch": torch.get_num_threads()},
@@ -1023,7 +1028,9 @@ def render_markdown(result: Mapping[str, Any]) -> str:
     lines = [
         "# nacnet benchmark",
         "",
-        f"- Date: {meta['date']}; wall time {meta['wall_time_s']:.0f} s",
+        f"- Date: {meta['date']}; wall time {meta['wall_time_s']:.0f} s"
+        + (f" ({meta['pair_estimates']['resumed']} of {sum(meta['pair_estimates'].values())} pair estimates reused "
+           "from the resume store)" if meta.get("pair_estimates", {}).get("resumed") else ""),
         f"- Machine: {mach['cpu']}, {mach['cores']} cores, {mach['system']}"
         + (f", GPU {mach['gpu']}" if mach.get("gpu") else "")
         + (f"; load average at the end {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min)" if load else ""),

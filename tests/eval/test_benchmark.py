@@ -323,8 +323,10 @@ def test_deterministic_resumable_and_sweep(lund_door, tmp_path):
     times_c = [p["time_s"] for r in c["sets"][0]["variants"] for p in r["pairs"]]
     assert times_c[0] == times_a[0]  # pair 0 of opencv-ransac@0.5px came from the store
     assert sum(tc == ta for tc, ta in zip(times_c, times_a)) >= len(times_a) - 1  # only one pair rerun
+    assert c["meta"]["pair_estimates"] == {"computed": 1, "resumed": len(times_a) - 1}
     d = bm.run_benchmark([lund_door], _config(**cfg), out_dir=tmp_path / "a")  # nothing left to compute
     assert [p["time_s"] for r in d["sets"][0]["variants"] for p in r["pairs"]] == times_c
+    assert d["meta"]["pair_estimates"] == {"computed": 0, "resumed": len(times_a)}
 
 
 def test_cli_user_errors(tmp_path, capsys):
