@@ -7,7 +7,9 @@ model:
 loss:
   blocks: last
   noise: true
-  beta_in: 1.0  # the paper's weights (beta_out 10, beta_in 1) = the official code's stage 2
+  beta_in: 10.0  # balanced as in stage 1. The paper's 10:1 (beta_in 1) was tried for this small,
+  # briefly trained model and made it too conservative: held-out inlier recall 0.41, synthetic
+  # validation F1 0.03 and mAP@5 0, vs 0.93 / 0.82 / 15.6 % balanced (nacnet/weights/nacnet-cpu-v1.md)
 data:
   train:
     clean_inliers: false
