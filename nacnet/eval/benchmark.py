@@ -756,7 +756,8 @@ def _load_model(config: BenchmarkConfig) -> tuple[torch.nn.Module, dict[str, Any
     model = load_pretrained(path, device=config.device)
     info = {"weights": config.weights or DEFAULT_WEIGHTS, "weights_path": str(path),
             "weights_digest": file_digest(path), "model_conf": dict(model.conf),
-            "num_parameters": int(model.num_parameters())}
+            "num_parameters": int(model.num_parameters()),
+            "training_data": (getattr(model, "meta", None) or {}).get("data")}
     return model, info
 
 
@@ -1053,6 +1054,9 @@ def render_markdown(result: Mapping[str, Any]) -> str:
         m = meta["model"]
         lines.append(f"- nacnet weights: `{m.get('weights')}` ({m.get('num_parameters')} parameters), "
                      f"device {cfg['device']}, torch threads {meta['threads']['torch']}.")
+        if isinstance(m.get("training_data"), dict):
+            lines.append("- nacnet training data (from the weights file; sets seen in training are no test sets): "
+                         + "; ".join(f"{k}: {v}" for k, v in m["training_data"].items()) + ".")
     if cfg.get("max_pairs"):
         lines.append(f"- Only the first {cfg['max_pairs']} pairs of each set.")
     lines.append("")
