@@ -200,6 +200,8 @@ def machine_info(device: torch.device) -> dict[str, str]:
         "threads": f"torch {torch.get_num_threads()} (default), OpenCV 1 (baselines protocol)",
         "versions": f"Python {platform.python_version()}, torch {torch.__version__}, OpenCV {cv2.__version__}, "
                     f"numpy {np.__version__}",
+        "env": ", ".join(f"{k}={os.environ[k]}" for k in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "OMP_NUM_THREADS",
+                                                           "MKL_NUM_THREADS") if k in os.environ) or "none set",
     }
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
@@ -325,7 +327,7 @@ def report(args, device, started, load_before, load_after, ssrc, confs, tables, 
         f"Date: {started}. Command: `python benchmarks/speed.py {' '.join(sys.argv[1:])}`".rstrip() + ".",
         f"Machine: {info['cpu']}; device {device}" + (f" ({info['gpu']})" if "gpu" in info else "") + ".",
         f"Threads: torch default {default_threads}; tables below per torch thread count; OpenCV 1 thread "
-        f"(baselines protocol). {info['versions']}.",
+        f"(baselines protocol). OpenMP environment: {info['env']}. {info['versions']}.",
         f"Load average (shared machine): before {load_before}, after {load_after}.",
         f"Shipped config from: {ssrc}. Models are random-init: the network's time does not depend on the "
         "weights, but a random model marks (nearly) every match an inlier, so the pose step (cheirality: "

@@ -111,6 +111,7 @@ __all__ = [
     "get_default_model",
     "check_keypoints",
     "check_intrinsics",
+    "CPU_CHUNK_MATCHES",
 ]
 
 MIN_MATCHES = 8  # the weighted eight-point solver
@@ -747,7 +748,9 @@ def estimate_relative_pose_batch(
     min_inliers: int = MIN_INLIERS,
     checks: bool = True,
 ) -> list[dict[str, Any]]:
-    """Relative poses of many pairs in one network call (the fast path; GPU when the model is there).
+    """Relative poses of many pairs at once (one network call on a GPU; on a CPU cache-sized chunks
+    of pairs, :data:`CPU_CHUNK_MATCHES` matches per call, which is faster per pair than one call
+    over a large batch). Validation, normalization, pose and checks run batched.
 
     Args:
         kpts0, kpts1: either lists of B arrays ``(N_i, 2)`` (numpy / torch / lists; the pairs may
