@@ -241,6 +241,8 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
     model = NACNet(**conf["model"])
     if state is None and tc["init_from"]:
         _init_from(model, tc["init_from"])
+        if info.is_main:
+            LOGGER.info("initialised from %s (weights only; fresh optimizer and schedule)", tc["init_from"])
     if state is not None:
         model.load_state_dict(state["model"], strict=True)
     model.to(device)
