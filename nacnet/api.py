@@ -64,7 +64,9 @@ Degeneracy checks (``checks=True``; cheap, on the predicted inliers, normalized 
    eight-point solver cannot determine E from a plane. (Calibration of 3: on synthetic scenes
    with 0-1 px noise the ratio is 2.2-2.7 for pure rotations and planes and >= 29 for general
    scenes; on the 596 development pairs that OpenCV MAGSAC++ solves, with its E and inliers,
-   9 pairs have a ratio <= 3, 7 of them with a MAGSAC++ pose error > 4 deg.)
+   9 pairs have a ratio <= 3, 7 of them with a MAGSAC++ pose error > 4 deg. With the shipped
+   ``nacnet-cpu-v1`` on 284 development pairs, checks 4-8 failed 100 pairs, all with a protocol
+   pose error >= 12.8 deg, and left mAP@5 unchanged on each set.)
 7. rank: the inliers' epipolar constraints have rank < 8 (exact duplicates of < 8 distinct
    matches): E is not determined;
 8. cheirality: fewer than ``min_inliers`` inliers in front of both cameras.
