@@ -34,6 +34,7 @@ if [ "${COMPOSE_ONLY:-0}" = 1 ]; then
     echo "COMPOSE_ONLY=1: composing RESULTS.md from the results already in $OUT" >&2
 else
     uptime > "$OUT/uptime_before.txt"
+    echo "$(git rev-parse --short HEAD 2>/dev/null || echo unknown)$(git diff --quiet HEAD -- nacnet benchmarks 2>/dev/null || echo '+local changes')" > "$OUT/commit.txt"
     nice -n 10 "${BENCH_CMD[@]}"
     if [ "${REUSE_CHECKS:-0}" = 1 ] && [ -f "$OUT/check_own.json" ] && [ -f "$OUT/check_nacnet.json" ]; then
         echo "REUSE_CHECKS=1: keeping $OUT/check_own.json and $OUT/check_nacnet.json" >&2
@@ -49,7 +50,7 @@ LOAD_AFTER=$(cat "$OUT/uptime_after.txt" 2>/dev/null || echo unknown)
 export OUT DATA LOAD_BEFORE LOAD_AFTER REUSE_CHECKS
 export CHECK_TEXT="nice -n 10 ${CHECK_OWN[*]}; nice -n 10 ${CHECK_NAC[*]}"
 export CPU_MODEL="$(lscpu | sed -n 's/^Model name: *//p' | head -1), $(nproc) cores"
-export GIT_COMMIT="$(git rev-parse --short HEAD 2>/dev/null || echo unknown)$(git diff --quiet HEAD -- nacnet benchmarks 2>/dev/null || echo '+local changes')"
+export GIT_COMMIT="$(cat "$OUT/commit.txt" 2>/dev/null || echo unknown)"  # the code the benchmark ran
 "$PY" - <<'EOF'
 """Compose benchmarks/RESULTS.md from the benchmark's results.json and the check JSONs."""
 import json
@@ -280,7 +281,8 @@ for s in sets:
     m = re.search(rf"^## {re.escape(s['name'])}\n(.*?)(?=^## |\Z)", md, flags=re.S | re.M)
     if m:
         L.append(f"### {s['name']}")
-        L.append(m.group(1).strip())
+        # the USAC identity notes are summarised above
+        L.extend(ln for ln in m.group(1).strip().splitlines() if "gave bit-identical poses" not in ln)
         L.append("")
 
 # history: keep the old rows, add this run
@@ -292,6 +294,7 @@ if record.exists():
         hist_rows = [ln for ln in h.group(1).splitlines() if ln.startswith("| 20")]
 labels = [r["method"] for r in rows(sets[0])]
 mean = {lab: np.mean([next(r for r in rows(s) if r["method"] == lab)["summary"]["mAP@5"] for s in sets]) for lab in labels}
+hist_rows = [ln for ln in hist_rows if not ln.startswith(f"| {meta['date']} |")]  # a re-composition replaces its row
 hist_rows.append(f"| {meta['date']} | {os.environ['GIT_COMMIT']} | "
                  + ", ".join(f"{lab} {100 * mean[lab]:.1f}" for lab in labels) + " |")
 L.append("## History")
