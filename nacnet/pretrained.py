@@ -68,21 +68,52 @@ def _atomic_torch_save(obj: Any, path: Path) -> None:
         raise
 
 
+def _plain(obj: Any, where: str) -> Any:
+    """A copy of ``obj`` as plain data that ``torch.load(weights_only=True)`` reads: str / int /
+    float subclasses (e.g. ``torch.__version__``) and numpy scalars are converted; anything else
+    that is not plain raises ValueError."""
+    if obj is None or type(obj) in (bool, int, float, str):
+        return obj
+    if isinstance(obj, bool):
+        return bool(obj)
+    if isinstance(obj, str):
+        return str(obj)
+    if isinstance(obj, int):
+        return int(obj)
+    if isinstance(obj, float):
+        return float(obj)
+    if type(obj).__module__ == "numpy" and hasattr(obj, "item") and getattr(obj, "ndim", 1) == 0:
+        return _plain(obj.item(), where)
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v, f"{where}[{i}]") for i, v in enumerate(obj)]
+    if isinstance(obj, dict):
+        out = {}
+        for k, v in obj.items():
+            if not isinstance(k, str):
+                raise ValueError(f"save_weights: {where} has a non-string key {k!r}")
+            out[str(k)] = _plain(v, f"{where}[{k!r}]")
+        return out
+    raise ValueError(f"save_weights: {where} must hold plain data (str, numbers, bool, None, lists, dicts), "
+                     f"got {type(obj).__name__}; convert it, e.g. str(value)")
+
+
 def save_weights(model: NACNet, path: str | os.PathLike, meta: dict[str, Any] | None = None) -> Path:
     """Write ``model``'s weights and config to ``path`` atomically (temp file, then rename).
 
     ``meta`` must hold plain data (str, numbers, lists, dicts) so that the file loads with
     ``weights_only=True``.
     """
+    model = getattr(model, "module", model)  # unwrap DistributedDataParallel
     if not isinstance(model, NACNet):
         raise ValueError(f"save_weights: expected a NACNet, got {type(model).__name__}")
-    model = getattr(model, "module", model)
+    meta = _plain(dict(meta or {}), "meta")
     obj = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
-        "model_conf": {k: v for k, v in model.conf.items() if k != "mute_noise"},
+        # mute_noise is kept: a stage-1 model's noise heads are untrained and must stay muted
+        "model_conf": dict(model.conf),
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
-        "meta": dict(meta or {}),
+        "meta": meta,
     }
     p = Path(path)
     _atomic_torch_save(obj, p)
