@@ -162,16 +162,18 @@ def load_pretrained(
     """
     obj = read_weights(name_or_path)
     model = NACNet(**obj["model_conf"])
-    missing, unexpected = model.load_state_dict(obj["state_dict"], strict=False)
-    if missing or unexpected:
+    expected = model.state_dict()
+    state = obj["state_dict"]
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    wrong = [f"{k}: {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in expected.items()
+             if k in state and (not torch.is_tensor(state[k]) or state[k].shape != v.shape)]
+    if missing or unexpected or wrong:
         raise ValueError(
-            f"weights do not fit the model config {obj['model_conf']}: missing {list(missing)[:5]}, "
-            f"unexpected {list(unexpected)[:5]}"
+            f"weights do not fit the model config {obj['model_conf']}: missing {missing[:3]}, "
+            f"unexpected {unexpected[:3]}, wrong shapes {wrong[:3]} (file from another config?)"
         )
-    try:
-        model.load_state_dict(obj["state_dict"], strict=True)
-    except RuntimeError as exc:  # shape mismatches
-        raise ValueError(f"weights do not fit the model config: {str(exc).splitlines()[0]}") from None
+    model.load_state_dict(state, strict=True)
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     model.meta = obj.get("meta", {})

@@ -588,9 +588,6 @@ def test_load_pretrained_wrong_config(tmp_path):
             load_pretrained(p)
 
 
-@pytest.mark.xfail(strict=True, raises=RuntimeError,
-                   reason="nacnet/pretrained.py: load_state_dict(strict=False) raises RuntimeError on shape "
-                          "mismatches before the readable ValueError; remove this marker once it is caught")
 def test_load_pretrained_config_shape_mismatch(tmp_path):
     m = tiny_model()
     obj = {"format": FORMAT, "format_version": 1, "model_conf": {"dim": 32, "num_res_blocks": 1, "num_nac_blocks": 2},

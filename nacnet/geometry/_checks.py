@@ -35,6 +35,20 @@ def check_batch(a: torch.Tensor, b: torch.Tensor, name_a: str, name_b: str, dims
     """Check that the batch dims (all but the last ``dims_*``) of two tensors broadcast."""
     ba, bb = a.shape[: a.dim() - dims_a], b.shape[: b.dim() - dims_b]
     try:
-        torch.broadcast_shapes(ba, bb)
-    except RuntimeError:
+        broadcast_shapes(ba, bb)
+    except ValueError:
         raise ValueError(f"{name_a} has batch shape {tuple(ba)} but {name_b} has batch shape {tuple(bb)}") from None
+
+
+def broadcast_shapes(*shapes: tuple[int, ...]) -> tuple[int, ...]:
+    """Broadcast shape of ``shapes`` (numpy rules); ``ValueError`` if they do not broadcast.
+
+    (``torch.broadcast_shapes`` imports sympy on first use, a 2 s delay in the first call.)"""
+    nd = max((len(s) for s in shapes), default=0)
+    out = []
+    for i in range(nd):
+        dims = {s[len(s) - nd + i] for s in shapes if len(s) - nd + i >= 0} - {1}
+        if len(dims) > 1:
+            raise ValueError(f"shapes {[tuple(s) for s in shapes]} do not broadcast")
+        out.append(dims.pop() if dims else 1)
+    return tuple(out)

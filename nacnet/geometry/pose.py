@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import torch
 
-from nacnet.geometry._checks import check_batch, check_points, check_tensor
+from nacnet.geometry._checks import broadcast_shapes, check_batch, check_points, check_tensor
 
 _W = ((0.0, 1.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
 
@@ -39,7 +39,7 @@ def triangulate_dlt_depths(x: torch.Tensor, R: torch.Tensor, t: torch.Tensor) ->
     P0 = torch.eye(3, 4, dtype=x.dtype, device=x.device)
     p, q, pt, qt = (v.unsqueeze(-1) for v in x.unbind(-1))  # (..., N, 1)
     r = [p * P0[2] - P0[0], q * P0[2] - P0[1], pt * P1[..., 2, :] - P1[..., 0, :], qt * P1[..., 2, :] - P1[..., 1, :]]
-    shape = torch.broadcast_shapes(*(v.shape for v in r))
+    shape = broadcast_shapes(*(v.shape for v in r))
     rows = torch.stack([v.expand(shape) for v in r], dim=-2)  # (..., N, 4, 4)
     M = rows.transpose(-1, -2) @ rows
     X = torch.linalg.eigh(M)[1][..., :, 0]  # (..., N, 4)

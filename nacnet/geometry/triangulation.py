@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import torch
 
-from nacnet.geometry._checks import check_batch, check_points, check_tensor
+from nacnet.geometry._checks import broadcast_shapes, check_batch, check_points, check_tensor
 
 
 def _polymul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Product of polynomials with ascending coefficients along the last dim."""
     na, nb = a.shape[-1], b.shape[-1]
-    shape = torch.broadcast_shapes(a.shape[:-1], b.shape[:-1]) + (na + nb - 1,)
+    shape = broadcast_shapes(a.shape[:-1], b.shape[:-1]) + (na + nb - 1,)
     out = a.new_zeros(shape)
     for i in range(na):
         out[..., i : i + nb] += a[..., i : i + 1] * b
