@@ -1,6 +1,6 @@
 """Image-pair folders: ``pairs.txt`` with ground-truth poses plus the images, matched with SIFT.
 
-A *set folder* holds ``pairs.txt`` and the images it names (see ``/work/shared/data/README.md``
+A *set folder* holds ``pairs.txt`` and the images it names (see ``../shared/data/README.md``
 for the development sets). ``pairs.txt`` is SuperGlue's ``*_pairs_with_gt.txt`` format, one pair
 per line, 38 whitespace-separated columns::
 

@@ -28,7 +28,7 @@ Methods (:data:`METHODS`):
     options): LO-RANSAC with the five-point solver, then non-linear refinement of (R, t) on
     the inliers (Cauchy loss); threshold ``max_epipolar_error`` in pixels.
 
-OpenCV protocol (as ``/work/shared/data/baselines_dev.md``): ``findEssentialMat`` on
+OpenCV protocol (as ``../shared/data/baselines_dev.md``): ``findEssentialMat`` on
 *normalized* coordinates ``K^-1 [u, v, 1]`` with an identity camera matrix, threshold
 ``threshold_px / mean(fx0, fy0, fx1, fy1)``, ``prob=0.999``, ``maxIters=1000``, then
 ``cv2.recoverPose`` (cheirality check) on the RANSAC inliers. When ``findEssentialMat``
@@ -121,7 +121,7 @@ _OPENCV_FLAGS: dict[str, str] = {
 
 # Default thresholds in pixels, tuned by mean mAP@5 over the six development sets (instantngp_fox,
 # lund_door, middlebury_dino, astrovision_vesta, strecha_castlep30, strecha_herzjesusp25), sweep
-# 0.5 / 1 / 2 px; source: /work/shared/data/baselines_dev.md, "Tuned thresholds" line
+# 0.5 / 1 / 2 px; source: ../shared/data/baselines_dev.md, "Tuned thresholds" line
 # (tools/baselines.py --tune, 2026-12-13, OpenCV 4.14.0, PoseLib 2.0.5).
 # For ratio-test filtered input (ratio < 0.8, the default input of the classical methods):
 DEFAULT_THRESHOLDS_PX: dict[str, float] = {

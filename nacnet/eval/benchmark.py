@@ -357,7 +357,7 @@ def resolve_sources(paths: Sequence[str | os.PathLike], config: BenchmarkConfig)
         sets = list_sets(p)
         if not sets:
             raise ValueError(f"{p}: no {PAIRS_FILE} in this folder or its sub-folders; expected an image-pair "
-                             "folder (see /work/shared/data/README.md for the format)")
+                             "folder (see the SuperGlue pairs format in the nacnet docs, docs/data.md)")
         for s in sets:
             ds = ImagePairDataset(s, max_keypoints=config.max_keypoints, cache_dir=config.cache_dir)
             key = hash_key("folder", str(s.resolve()), file_digest(s / PAIRS_FILE), config.max_keypoints,
