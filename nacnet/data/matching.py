@@ -22,9 +22,13 @@ and the OpenCV version, so a changed file or setting is never served stale.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import re
+import sys
+import tempfile
 from pathlib import Path
-from typing import Any, Literal, Union
+from typing import Any, Iterator, Literal, Union
 
 import cv2
 import numpy as np
@@ -60,15 +64,70 @@ def _read_file(path: Path) -> np.ndarray:
     if len(data) == 0:
         raise ValueError(f"image file is empty: {path}")
     buf = np.frombuffer(data, dtype=np.uint8)
-    # the flags of cv2.imread's default reading (EXIF orientation applied) but keeping 16-bit depth
-    img = cv2.imdecode(buf, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+    # the flags of cv2.imread's default reading (EXIF orientation applied) but keeping 16-bit depth;
+    # the codecs' own messages (libpng, libjpeg, libtiff, OpenCV's log) are captured, so that a
+    # bad file gives one error, not extra lines on stderr
+    with _captured_stderr() as chatter:
+        img = cv2.imdecode(buf, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+    text = "".join(chatter)
     if img is None:
-        raise ValueError(f"could not decode image (not an image, unsupported format or corrupt): {path}")
+        fmt = next((name for sig, name in _SIGNATURES if data.startswith(sig)), None)
+        what = (f"corrupt or truncated {fmt} file" if fmt
+                else "could not decode image (not an image, unsupported format or corrupt)")
+        detail = _codec_message(text)
+        raise ValueError(f"{what}: {path}" + (f" ({detail})" if detail else ""))
     if data[:2] == b"\xff\xd8":
         # OpenCV's JPEG decoder fills a truncated file with grey and only prints a warning;
         # PIL raises on it, so use it to verify the entropy-coded data is complete.
         _verify_jpeg(path)
+    if text:  # a readable image with codec warnings: pass them on as before
+        try:
+            os.write(2, text.encode("utf-8", "replace"))
+        except OSError:
+            pass
     return img
+
+
+# leading bytes of the formats OpenCV reads, to name the format of a file it cannot decode
+_SIGNATURES = (
+    (b"\xff\xd8", "JPEG"), (b"\x89PNG\r\n\x1a\n", "PNG"), (b"II*\x00", "TIFF"), (b"MM\x00*", "TIFF"),
+    (b"BM", "BMP"), (b"RIFF", "WebP"), (b"\x00\x00\x00\x0cjP  ", "JPEG 2000"), (b"\xffO\xffQ", "JPEG 2000"),
+)
+
+
+@contextlib.contextmanager
+def _captured_stderr() -> Iterator[list[str]]:
+    """Redirect file descriptor 2 (where C libraries write) to a temporary file for the block;
+    the captured text is appended to the yielded list on exit. Without a usable fd 2, nothing
+    is captured."""
+    out: list[str] = []
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError, AttributeError):
+        yield out
+        return
+    try:
+        with tempfile.TemporaryFile() as tmp:
+            os.dup2(tmp.fileno(), 2)
+            try:
+                yield out
+            finally:
+                os.dup2(saved, 2)
+                tmp.seek(0)
+                out.append(tmp.read().decode("utf-8", "replace"))
+    finally:
+        os.close(saved)
+
+
+def _codec_message(text: str) -> str:
+    """The first message of a codec's stderr output, without OpenCV's log prefix, shortened."""
+    for line in text.splitlines():
+        line = re.sub(r"^\[\s*\w+:\d+@[\d.]+\]\s+global\s+\S+\s+\S+\s+", "", line.strip())
+        line = re.sub(r"^.*\berror: \(-?\d+:[^)]*\)\s*", "", line)
+        if line:
+            return line if len(line) <= 160 else line[:157] + "..."
+    return ""
 
 
 def _verify_jpeg(path: Path) -> None:
