@@ -79,6 +79,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.debug:
             raise
         msg = str(exc) if not isinstance(exc, KeyError) else f"missing key {exc}"
+        # one line, whatever the message (a YAML parser's error spans several)
+        msg = " ".join(part.strip() for part in msg.splitlines() if part.strip()) or type(exc).__name__
         print(f"nacnet {args.command}: error: {msg}", file=sys.stderr)
         return 2
 
