@@ -99,6 +99,9 @@ def run(args: argparse.Namespace) -> int:
         resume=not args.no_resume,
         progress=not args.no_progress,
     )
+    from nacnet.commands.estimate import _check_output_dir
+
+    _check_output_dir(args.out, "--out")
     argv = sys.argv[1:]
     if "benchmark" in argv:  # the real command line
         command = "nacnet " + " ".join(shlex.quote(a) for a in argv[argv.index("benchmark"):])

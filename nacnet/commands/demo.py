@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nacnet.commands.estimate import _atomic_write_text, add_model_arguments, load_model, pose_error_vs_gt
+from nacnet.commands.estimate import (_atomic_write_text, _check_output_dir, add_model_arguments, load_model,
+                                      pose_error_vs_gt)
 
 HELP = "run nacnet and OpenCV RANSAC on the bundled image pair; print pose errors, write a figure"
 
@@ -43,9 +44,7 @@ def run(args: argparse.Namespace) -> int:
     from nacnet.eval.baselines import default_threshold_px, estimate, ratio_filter
     from nacnet.viz import save_pair_figure
 
-    out_dir = Path(args.out).expanduser()
-    if out_dir.exists() and not out_dir.is_dir():
-        raise NotADirectoryError(f"--out: not a folder: {out_dir}")
+    out_dir = _check_output_dir(args.out, "--out")
     pair = read_pairs_file(DEMO_DIR / "pairs.txt")[0]
     model = load_model(args.weights, args.device)
     R_gt, t_gt = pair.R, pair.t / np.linalg.norm(pair.t)

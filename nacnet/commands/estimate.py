@@ -183,17 +183,37 @@ def _atomic_write_text(path: Path, text: str) -> None:
         raise
 
 
-def _check_output_path(path: str | None, what: str) -> Path | None:
-    """Fail before any work if an output cannot be written."""
+def _check_output_path(path: str | os.PathLike | None, what: str) -> Path | None:
+    """Fail before any work if an output file cannot be written: its folder is created (as the
+    write would) and a temporary file is made and removed there."""
     if path is None:
         return None
     p = Path(path).expanduser()
     if p.is_dir():
         raise IsADirectoryError(f"{what}: expected a file name, got a directory: {p}")
-    parent = p.parent if str(p.parent) else Path(".")
-    if parent.exists() and not os.access(parent, os.W_OK):
-        raise PermissionError(f"{what}: cannot write into {parent}")
+    _check_writable_dir(p.parent if str(p.parent) else Path("."), what, p)
     return p
+
+
+def _check_output_dir(path: str | os.PathLike, what: str) -> Path:
+    """Fail before any work if an output folder cannot be created or written into."""
+    p = Path(path).expanduser()
+    if p.exists() and not p.is_dir():
+        raise NotADirectoryError(f"{what}: not a folder: {p}")
+    _check_writable_dir(p, what, p)
+    return p
+
+
+def _check_writable_dir(folder: Path, what: str, target: Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        reason = exc.strerror or str(exc)
+        if isinstance(exc, (FileExistsError, NotADirectoryError)):
+            reason = "a parent of it is a file, not a folder"
+        raise type(exc)(f"{what}: cannot write {target}: {reason}") from None
 
 
 def _jsonable(v: Any) -> Any:

@@ -48,12 +48,13 @@ def check_export(model, path, sizes=(100, 1000), seed: int = 0) -> float:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from nacnet.commands.estimate import load_model
+    from nacnet.commands.estimate import _check_output_path, load_model
     from nacnet.export import export_onnx
 
     out = Path(args.out)
     if out.suffix.lower() != ".onnx":
         raise ValueError(f"OUT: expected a file name ending in .onnx, got {out}")
+    _check_output_path(out, "OUT")
     model = load_model(args.weights, "cpu")
     export_onnx(model, out, opset=args.opset)
     conf = {k: model.conf[k] for k in ("dim", "num_res_blocks", "num_nac_blocks")}

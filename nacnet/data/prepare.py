@@ -92,6 +92,10 @@ def _check_out(out: str | os.PathLike, overwrite: bool) -> Path:
         raise IsADirectoryError(f"output path is a folder: {out}")
     if not out.parent.exists():
         raise FileNotFoundError(f"output folder does not exist: {out.parent}")
+    if not out.parent.is_dir():
+        raise NotADirectoryError(f"cannot write {out}: {out.parent} is a file, not a folder")
+    if not os.access(out.parent, os.W_OK | os.X_OK):
+        raise PermissionError(f"cannot write {out}: no write permission in {out.parent}")
     return out
 
 
