@@ -114,11 +114,15 @@ __all__ = [
     "check_keypoints",
     "check_intrinsics",
     "CPU_CHUNK_MATCHES",
+    "MAX_NORMALIZED",
+    "MAX_INTRINSIC",
 ]
 
 MIN_MATCHES = 8  # the weighted eight-point solver
 MAX_MATCHES = 8192  # matches the network sees per pair (more are subsampled, see module docstring)
 MIN_SPREAD = 1e-3  # normalized: std of the inliers across their best-fit line, per view
+MAX_NORMALIZED = 1e6  # largest |normalized coordinate| accepted (a real camera: order 1; 1e6 ~ 89.99994 deg)
+MAX_INTRINSIC = 1e8  # largest |entry| of K (pixels) accepted
 DEGENERATE_RATIO = 3.0  # a rotation / homography that fits nearly as well as E (median residuals) ...
 DEGENERATE_ABS = 1e-4  # ... plus this (normalized, ~0.1 px at f = 1000 px) explains the inliers
 RANK_RTOL = 1e-12  # second-smallest / largest eigenvalue of the inliers' DLT moment matrix
@@ -143,7 +147,7 @@ def get_default_model(device: str | torch.device | None = None) -> NACNet:
     weights."""
     from nacnet.pretrained import DEFAULT_WEIGHTS, WEIGHTS_DIR, list_pretrained, load_pretrained
 
-    dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = _parse_device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
     key = str(dev)
     if key not in _MODEL_CACHE:
         if not (WEIGHTS_DIR / f"{DEFAULT_WEIGHTS}.pt").exists():
@@ -154,6 +158,14 @@ def get_default_model(device: str | torch.device | None = None) -> NACNet:
                 "(CLI: --weights PATH)")
         _MODEL_CACHE[key] = load_pretrained(DEFAULT_WEIGHTS, dev)
     return _MODEL_CACHE[key]
+
+
+def _parse_device(device: str | torch.device) -> torch.device:
+    try:
+        return torch.device(device)
+    except (RuntimeError, TypeError, ValueError) as exc:
+        raise ValueError(f"device: expected e.g. 'cpu', 'cuda' or 'cuda:1', got {device!r} "
+                         f"({str(exc).splitlines()[0][:80]})") from None
 
 
 def _model_device(model: NACNet) -> torch.device:
@@ -172,7 +184,7 @@ def _resolve_model(model: NACNet | None, device: str | torch.device | None) -> t
         raise ValueError(f"model: expected a nacnet.NACNet (or None for the shipped one), got {type(model).__name__}")
     mdev = _model_device(model)
     if device is not None:
-        dev = torch.device(device)
+        dev = _parse_device(device)
         if dev.type != mdev.type or (dev.index is not None and mdev.index is not None and dev.index != mdev.index):
             raise ValueError(f"device={str(dev)!r} but the model is on {str(mdev)!r}; move the model "
                              "(model.to(device)) or leave device=None")
@@ -248,6 +260,9 @@ def check_intrinsics(K: Any, name: str, device: torch.device | None = None) -> t
                          f"in pixels, got shape {tuple(t.shape)}")
     if not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name}: intrinsics contain NaN or inf")
+    if bool((t.abs() > MAX_INTRINSIC).any()):
+        raise ValueError(f"{name}: entries up to {t.abs().max().item():.3g}; expected pixel intrinsics with "
+                         f"|K| <= {MAX_INTRINSIC:g}")
     last = torch.tensor([0.0, 0.0, 1.0], dtype=t.dtype, device=t.device)
     if bool(((t[..., 2, :] - last).abs() > 1e-9).any()) or bool((t[..., 1, 0].abs() > 1e-9).any()):
         raise ValueError(f"{name}: expected an upper-triangular pinhole matrix with last row (0, 0, 1), got "
@@ -342,6 +357,18 @@ def _forward_chunked(model: NACNet, x: torch.Tensor, mask: torch.Tensor) -> dict
                 v = torch.cat([v, pad], 1)
             outs[k].append(v)
     return {k: torch.cat(v, 0) if len(v) > 1 else v[0] for k, v in outs.items()}
+
+
+def _check_magnitude(x: torch.Tensor, mask: torch.Tensor, what: str) -> None:
+    """ValueError when a real match of ``x (B, N, 4)`` exceeds :data:`MAX_NORMALIZED` in magnitude
+    (the float32 network and the float64 checks overflow long before a real camera gets there)."""
+    mag = torch.where(mask[..., None], x, torch.zeros_like(x)).abs().amax(dim=(1, 2)) if x.numel() else None
+    if mag is not None and bool((mag > MAX_NORMALIZED).any()):
+        b = int(torch.argmax(mag))
+        where = f" (pair {b})" if x.shape[0] > 1 else ""
+        raise ValueError(f"{what} reach {mag[b].item():.3g} in magnitude{where}; expected at most "
+                         f"{MAX_NORMALIZED:g} (order 1 for a real camera): are the keypoints and K in pixels of "
+                         "the same image?")
 
 
 def _masked_median(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
@@ -466,6 +493,7 @@ def estimate_from_normalized(
         mask = mask.to(dev).bool()
     if not bool(torch.isfinite(torch.where(mask[..., None], x, torch.zeros_like(x))).all()):
         raise ValueError("x: normalized matches contain NaN or inf")
+    _check_magnitude(x, mask, "x: normalized matches")
     count = mask.sum(1)
 
     order, M = _subsample_order(mask, max_matches, seed)
@@ -633,6 +661,7 @@ def _run(k0: torch.Tensor, k1: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor,
          ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Normalize once, run the core, map the denoised matches back to pixels, copy to the host."""
     x = torch.cat([to_normalized(k0, K0), to_normalized(k1, K1)], -1)  # (B, N, 4) float64
+    _check_magnitude(x, mask, "kpts / K: the normalized keypoints K^-1 [u, v, 1]")
     focal = 0.25 * (K0[:, 0, 0] + K0[:, 1, 1] + K1[:, 0, 0] + K1[:, 1, 1])
     core = estimate_from_normalized(x, model, mask, max_matches=max_matches, seed=seed,
                                     min_inliers=min_inliers, checks=checks, focal=focal)
