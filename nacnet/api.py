@@ -43,7 +43,10 @@ Input policies (bad input raises ``ValueError`` naming the argument and what was
   bool, complex, object and string dtypes, ragged lists, shapes ``(N, 3)``, ``(2, N)``, 1-D, and
   NaN / inf rows are errors; ``len(kpts0) != len(kpts1)`` is an error.
 - intrinsics: ``(3, 3)``, finite, upper triangular with last row ``(0, 0, 1)``, ``fx, fy > 0``
-  (skew allowed); otherwise an error (singular, negative focal, NaN...).
+  (skew allowed), entries at most :data:`MAX_INTRINSIC` (1e8) in magnitude; otherwise an error
+  (singular, negative focal, NaN...). Normalized keypoints ``K^-1 [u, v, 1]`` beyond
+  :data:`MAX_NORMALIZED` (1e6; a real camera gives order 1) are an error (keypoints and K not
+  in the same pixels).
 - fewer than 8 matches (including 0): no error, ``success=False`` with a reason (the weighted
   eight-point solver needs 8); the network is not run.
 
