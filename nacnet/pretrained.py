@@ -14,6 +14,7 @@ Shipped weights live in ``nacnet/weights/<name>.pt`` with versioned names (e.g.
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -126,9 +127,7 @@ def read_weights(path: str | os.PathLike) -> dict[str, Any]:
     try:
         obj = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # truncated, not a torch file, unpickling refused, ...
-        first = (str(exc).strip().splitlines() or [""])[0][:160]
-        raise ValueError(f"{p}: not a readable nacnet weights file (corrupt or truncated? "
-                         f"{type(exc).__name__}: {first})") from None
+        raise ValueError(f"{p}: not a readable nacnet weights file ({_load_error(p, exc)})") from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         # a training checkpoint also carries the model: accept it
         if isinstance(obj, dict) and obj.get("format") == "nacnet-checkpoint" and "model" in obj:
@@ -147,6 +146,25 @@ def read_weights(path: str | os.PathLike) -> dict[str, Any]:
     return obj
 
 
+def _load_error(p: Path, exc: Exception) -> str:
+    """Why ``torch.load`` failed on ``p``, in one short sentence."""
+    try:
+        with open(p, "rb") as f:
+            head = f.read(4)
+    except OSError:
+        head = b"?"
+    if not head:
+        return "the file is empty"
+    if head != b"PK\x03\x04" and head[:1] != b"\x80":  # torch.save's zip container, or a legacy pickle
+        return "not a file written by torch.save: corrupt, or another format"
+    text = str(exc)
+    # torch's weights_only refusal is a paragraph; its cause follows "WeightsUnpickler error:"
+    m = re.search(r"WeightsUnpickler error:\s*(.+?)(?:\n\s*\n|$)", text, re.S)
+    detail = " ".join((m.group(1) if m else text).split())
+    detail = detail if len(detail) <= 160 else detail[:157] + "..."
+    return f"corrupt or truncated? {type(exc).__name__}: {detail}"
+
+
 def load_pretrained(
     name_or_path: str | os.PathLike | None = None, device: str | torch.device | None = None
 ) -> NACNet:
@@ -160,7 +178,8 @@ def load_pretrained(
         The :class:`nacnet.NACNet` with the weights loaded; its ``meta`` attribute holds the
         file's metadata.
     """
-    obj = read_weights(name_or_path)
+    path = resolve_weights(name_or_path)
+    obj = read_weights(path)
     model = NACNet(**obj["model_conf"])
     expected = model.state_dict()
     state = obj["state_dict"]
@@ -170,7 +189,7 @@ def load_pretrained(
              if k in state and (not torch.is_tensor(state[k]) or state[k].shape != v.shape)]
     if missing or unexpected or wrong:
         raise ValueError(
-            f"weights do not fit the model config {obj['model_conf']}: missing {missing[:3]}, "
+            f"{path}: weights do not fit the model config {obj['model_conf']}: missing {missing[:3]}, "
             f"unexpected {unexpected[:3]}, wrong shapes {wrong[:3]} (file from another config?)"
         )
     model.load_state_dict(state, strict=True)
