@@ -112,6 +112,8 @@ def read_pairs_file(path: str | os.PathLike, image_root: str | os.PathLike | Non
             zero translation, nonzero EXIF rotation flag).
     """
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"pairs file expected, got a folder: {path}")
     if not path.is_file():
         raise FileNotFoundError(f"pairs file not found: {path}")
     root = Path(image_root) if image_root is not None else path.parent
