@@ -233,6 +233,8 @@ class SyntheticConfig:
     @classmethod
     def from_dict(cls, conf: Mapping[str, Any] | None) -> "SyntheticConfig":
         """Build from a (YAML) mapping; unknown keys raise ValueError, missing ones keep defaults."""
+        if conf is not None and not isinstance(conf, Mapping):
+            raise ValueError(f"SyntheticConfig: expected a mapping of field -> value, got {type(conf).__name__}")
         conf = dict(conf or {})
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(conf) - names)
