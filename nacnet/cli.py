@@ -42,7 +42,9 @@ def _load(module: str):
         raise
 
 
-def build_parser() -> tuple[argparse.ArgumentParser, dict]:
+def build_parser(selected: str | None = None) -> tuple[argparse.ArgumentParser, dict]:
+    """The parser; only ``selected``'s arguments are built (all of them if None), so that
+    ``nacnet --help`` and each subcommand pay only for their own imports."""
     from nacnet import __version__
 
     parser = argparse.ArgumentParser(
@@ -59,13 +61,17 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
         if module is None:
             continue
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
-        module.add_arguments(p)
+        if selected is None or selected == name:
+            module.add_arguments(p)
         modules[name] = module
     return parser, modules
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser, modules = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    names = {name for name, _ in SUBCOMMANDS}
+    selected = next((a for a in argv if a in names), "")  # "": no subcommand, build none
+    parser, modules = build_parser(selected)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
