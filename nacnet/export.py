@@ -19,7 +19,6 @@ algorithm as :func:`nacnet.geometry.weighted_eight_point`, in float64 numpy) and
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
@@ -29,6 +28,7 @@ import torch
 from torch import nn
 
 from nacnet.models.nacnet import NACNet
+from nacnet.io import atomic_path
 
 INPUT_NAME = "x"
 OUTPUT_NAMES = ("logits", "confidence", "x_denoised")
@@ -88,24 +88,14 @@ def export_onnx(
     x = (torch.rand(1, int(example_matches), 4, generator=g) - 0.5)
     dyn = {INPUT_NAME: {0: "batch", 1: "num_matches"}, "logits": {0: "batch", 1: "num_matches"},
            "confidence": {0: "batch", 1: "num_matches"}, "x_denoised": {0: "batch", 1: "num_matches"}}
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        with warnings.catch_warnings(), torch.no_grad():
-            # the TorchScript-based exporter (dynamo=False): needs no extra package (the dynamo
-            # exporter needs onnxscript); its deprecation warning is not for our users
-            warnings.simplefilter("ignore", DeprecationWarning)
-            warnings.simplefilter("ignore", UserWarning)
-            torch.onnx.export(wrapper, (x,), tmp, dynamo=False, input_names=[INPUT_NAME],
-                              output_names=list(OUTPUT_NAMES), dynamic_axes=dyn, opset_version=opset,
-                              do_constant_folding=True)
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_path(p) as tmp, warnings.catch_warnings(), torch.no_grad():
+        # the TorchScript-based exporter (dynamo=False): needs no extra package (the dynamo
+        # exporter needs onnxscript); its deprecation warning is not for our users
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", UserWarning)
+        torch.onnx.export(wrapper, (x,), str(tmp), dynamo=False, input_names=[INPUT_NAME],
+                          output_names=list(OUTPUT_NAMES), dynamic_axes=dyn, opset_version=opset,
+                          do_constant_folding=True)
     return p
 
 

@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from nacnet.io import atomic_path
 from nacnet.models.nacnet import NACNet, default_conf
 
 FORMAT = "nacnet-weights"
@@ -50,23 +50,6 @@ def resolve_weights(name_or_path: str | os.PathLike | None = None) -> Path:
         avail = ", ".join(list_pretrained()) or "none"
         raise FileNotFoundError(f"no shipped weights named {name_or_path!r} (available: {avail})")
     return shipped
-
-
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def _plain(obj: Any, where: str) -> Any:
@@ -117,7 +100,8 @@ def save_weights(model: NACNet, path: str | os.PathLike, meta: dict[str, Any] | 
         "meta": meta,
     }
     p = Path(path)
-    _atomic_torch_save(obj, p)
+    with atomic_path(p, fsync=True) as tmp:
+        torch.save(obj, tmp)
     return p
 
 

@@ -10,12 +10,13 @@ coordinates at pixel centres).
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
+
+from nacnet.io import atomic_path
 
 ImageLike = Any  # a file path or an (H, W[, C]) array
 
@@ -198,17 +199,8 @@ def save_figure(fig: Any, path: str | os.PathLike) -> Path:
         p.parent.mkdir(parents=True, exist_ok=True)
     if p.is_dir():
         raise IsADirectoryError(f"expected an image file name, got a directory: {p}")
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            fig.savefig(f, format=fmt)
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_path(p) as tmp:
+        fig.savefig(tmp, format=fmt)
     return p
 
 

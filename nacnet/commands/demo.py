@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nacnet.commands.estimate import (_atomic_write_text, _check_output_dir, add_model_arguments, load_model,
-                                      pose_error_vs_gt)
+from nacnet.commands.estimate import _check_output_dir, add_model_arguments, load_model, pose_error_vs_gt
+from nacnet.io import atomic_write_text
 
 HELP = "run nacnet and OpenCV RANSAC on the bundled image pair; print pose errors, write a figure"
 
@@ -94,6 +94,6 @@ def run(args: argparse.Namespace) -> int:
                           "err_R_deg": err_cv[0], "err_t_deg": err_cv[1], "num_inliers": cv["num_inliers"],
                           "time_s": cv["time_s"]},
     }
-    _atomic_write_text(out_dir / "demo.json", json.dumps(summary, indent=1) + "\n")
+    atomic_write_text(out_dir / "demo.json", json.dumps(summary, indent=1) + "\n")
     print(f"wrote {png} and {out_dir / 'demo.json'}")
     return 0

@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from nacnet.io import atomic_write_text
+
 HELP = "estimate the relative pose (E, R, t) of two images with NACNet"
 
 EXIF_FALLBACK_FACTOR = 1.2  # f_px = 1.2 * max(w, h) when nothing else is known
@@ -166,21 +168,6 @@ def find_pair(pairs_file: str | os.PathLike, img0: str, img1: str) -> tuple[Any,
 
 def _fmt_matrix(M: np.ndarray, indent: str = "  ") -> str:
     return "\n".join(indent + " ".join(f"{v: .6f}" for v in row) for row in np.atleast_2d(M))
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def _check_output_path(path: str | os.PathLike | None, what: str) -> Path | None:
@@ -354,7 +341,7 @@ def run(args: argparse.Namespace) -> int:
         if gt is not None:
             out["ground_truth"] = {"source": gt["source"], "R": gt["R"].tolist(), "t": gt["t"].tolist(),
                                    "err_R_deg": err[0], "err_t_deg": err[1]}
-        _atomic_write_text(json_path, json.dumps(out, indent=1) + "\n")
+        atomic_write_text(json_path, json.dumps(out, indent=1) + "\n")
         print(f"wrote {json_path}")
     if not res["success"]:
         print(f"nacnet estimate: no pose: {res['reason']}", file=sys.stderr)

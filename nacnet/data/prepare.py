@@ -24,7 +24,6 @@ The file is written to a temporary file in the output folder and moved into plac
 from __future__ import annotations
 
 import os
-import uuid
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +34,7 @@ import torch
 
 from nacnet.data.matching import DEFAULT_MAX_KEYPOINTS, MAX_IMAGE_SIZE, match_images
 from nacnet.geometry import essential_from_pose, symmetric_epipolar_distance, to_normalized
+from nacnet.io import atomic_path
 
 OANET_LABEL_THRESHOLD = 1e-4  # OANet's inlier label: squared symmetric epipolar distance < 1e-4
 FORMAT_TAG = "oanet-v1"
@@ -156,9 +156,8 @@ def write_oanet_hdf5(
     from nacnet.data.oanet_hdf5 import OANET_KEYS
 
     out = _check_out(out, overwrite)
-    tmp = out.parent / f".{out.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
     names: list[str] = []
-    try:
+    with atomic_path(out) as tmp:
         with h5py.File(tmp, "w") as f:
             groups = {k: f.create_group(k) for k in OANET_KEYS}
             for i, rec in enumerate(tqdm(records, total=total, desc=desc, disable=not progress)):
@@ -175,13 +174,6 @@ def write_oanet_hdf5(
             f.attrs["num_pairs"] = len(names)
             for k, v in (attrs or {}).items():
                 f.attrs[k] = v
-        os.replace(tmp, out)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
     return len(names)
 
 

@@ -1,0 +1,55 @@
+"""Atomic file writes: a temp file in the destination's folder, then ``os.replace``.
+
+A reader never sees a half-written file, and an interrupted or failed write (disk full, a
+crash, Ctrl-C) leaves the previous version of the file intact and no temp file behind.
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike, *, fsync: bool = False) -> Iterator[Path]:
+    """Context manager yielding a temporary path to write; on success it replaces ``path``.
+
+    The temp file is created empty in ``path``'s folder (created if needed) with the usual
+    permissions (``0o666`` minus the umask). With ``fsync`` the data are flushed to disk before
+    the rename (for checkpoints that must survive a power loss). On any exception the temp file
+    is removed and the exception propagates.
+    """
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.parent / f".{p.name}.{os.getpid()}.{uuid.uuid4().hex[:12]}.tmp"
+    os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+    try:
+        yield tmp
+        if fsync:
+            fd = os.open(tmp, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, fsync: bool = False) -> Path:
+    """Write ``data`` to ``path`` atomically. Returns the path."""
+    with atomic_path(path, fsync=fsync) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str, *, fsync: bool = False) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically. Returns the path."""
+    return atomic_write_bytes(path, text.encode("utf-8"), fsync=fsync)
