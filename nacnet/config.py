@@ -51,6 +51,11 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "data": {
         "root": "${NACNET_SHARED_DATA:-../shared/data}",  # root of the image-pair set folders
         # (``image_pairs`` sources whose ``root`` is null use it)
+        "prepare": False,  # compute every sample of the synthetic / image_pairs sources (with
+        # cache: true; training and validation) once at the start and keep them in memory, read
+        # from / written to a disk cache, so no step computes labels (nacnet.training.data)
+        "prepare_cache_dir": None,  # where prepared samples are cached (null = $NACNET_CACHE
+        # or ~/.cache/nacnet; entries under train-samples/)
         "train": {
             "sources": {},  # name -> source (SOURCE_SCHEMAS); mixed by their ``weight``
             "max_matches": 0,  # random subset of at most this many matches per pair (0 = all)
@@ -76,10 +81,14 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "grad_clip": 0.5,  # max global gradient norm (0 = no clipping)
         "model_loss_start": 0,  # steps trained on the classification loss alone before the
         # model (and noise) losses are switched on (OANet's geometry-loss warm-up)
+        "loss_schedule": [],  # loss changes during training: a list of mappings, each with a
+        # ``step`` and loss keys (e.g. {step: 2000, beta_in: 3.0}); from that step on those keys
+        # override the ``loss`` section (later entries win)
         "init_from": None,  # weights or checkpoint to start from (weights only; fresh optimizer)
         "device": "auto",  # "auto" (CUDA if available, else CPU), "cpu", "cuda", "cuda:1", ...
         "num_workers": 0,  # DataLoader worker processes per training process (0 = in-process)
-        "threads": 0,  # torch intra-op threads per process (0 = torch's default)
+        "threads": 0,  # torch intra-op threads per process (0 = torch's default); see
+        # docs/training.md for OMP_WAIT_POLICY on shared machines
         "deterministic": True,  # torch.use_deterministic_algorithms (warn-only on CUDA)
         "log_every": 10,  # steps between scalar logs (TensorBoard, tqdm postfix)
         "val_every": 500,  # steps between validations (0 = only at the end)
@@ -402,9 +411,27 @@ def _check_values(conf: dict[str, Any]) -> None:
             raise ValueError(f"config key 'data.{split}.max_matches': must be >= 0")
     if conf["data"]["val"]["batch_size"] < 1 or conf["data"]["val"]["max_pairs"] < 0:
         raise ValueError("config keys 'data.val.batch_size' >= 1 and 'data.val.max_pairs' >= 0 expected")
+    _check_loss_schedule(t["loss_schedule"])
     aug = conf["data"]["train"]["augment"]
     if aug is not None and not isinstance(aug, Mapping):
         raise ValueError(f"config key 'data.train.augment': expected a mapping or null, got {aug!r}")
+
+
+def _check_loss_schedule(schedule: Any) -> None:
+    for i, entry in enumerate(schedule):
+        where = f"config key 'train.loss_schedule[{i}]'"
+        if not isinstance(entry, Mapping):
+            raise ValueError(f"{where}: expected a mapping with 'step' and loss keys, got {entry!r}")
+        step = entry.get("step")
+        if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+            raise ValueError(f"{where}: 'step' must be a non-negative integer, got {step!r}")
+        for k, v in entry.items():
+            if k == "step":
+                continue
+            if k not in default_loss_conf:
+                raise ValueError(f"unknown config key 'train.loss_schedule[{i}].{k}' (a loss key)"
+                                 f"{close_matches_hint(k, list(default_loss_conf))}")
+            entry[k] = _check_type(f"train.loss_schedule[{i}].{k}", default_loss_conf[k], v)
 
 
 def load_config(path: str | os.PathLike | None = None, overrides: Sequence[str] | Mapping[str, Any] = ()) -> dict[str, Any]:

@@ -1,7 +1,8 @@
 """Datasets and loaders of a training run, built from the resolved config.
 
 - :func:`build_source`: one data source (``synthetic``, ``image_pairs``, ``hdf5``) as a dataset
-  of sample dicts (:mod:`nacnet.data.sample`), optionally cached in memory.
+  of sample dicts (:mod:`nacnet.data.sample`), optionally cached in memory, or (``data.prepare``)
+  *prepared*: every sample computed once up front and stored on disk (:class:`PreparedSource`).
 - :class:`TrainTransform`: what happens to each training sample, with the sample's own generator
   (:meth:`nacnet.data.mix.MixSchedule.rng`): augmentation (``data.train.augment``, by
   :class:`nacnet.data.augment.Augment`), a random subset of at most ``max_matches`` matches,
@@ -13,6 +14,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import random
 from pathlib import Path
@@ -28,6 +30,12 @@ from nacnet.data.sample import collate
 
 # keys a training / validation batch needs (others are dropped before collate)
 TRAIN_KEYS = ("name", "source", "x", "x_clean", "labels", "E", "R", "t", "virtual")
+
+# what a prepared sample keeps: the training keys (the augmentations need no more)
+PREPARED_KEYS = ("x", "x_clean", "labels", "E", "R", "t", "virtual")
+PREPARED_FORMAT = "nacnet-prepared-samples"
+PREPARED_VERSION = 1
+PREPARED_NAMESPACE = "train-samples"
 
 
 class MemoryCache(Dataset):
@@ -46,6 +54,131 @@ class MemoryCache(Dataset):
         if i not in self._items:
             self._items[i] = self.dataset[i]
         return {k: (v.clone() if torch.is_tensor(v) else v) for k, v in self._items[i].items()}
+
+
+def code_digest() -> str:
+    """Digest of the code a sample depends on (every module of :mod:`nacnet.data` and
+    :mod:`nacnet.geometry`): prepared samples of another code version are never reused."""
+    import nacnet
+
+    pkg = Path(nacnet.__file__).resolve().parent
+    h = hashlib.blake2b(digest_size=16)
+    for sub in ("data", "geometry"):
+        for f in sorted((pkg / sub).glob("*.py")):
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+class PreparedSource(Dataset):
+    """Every item of ``dataset`` computed once, reduced to :data:`PREPARED_KEYS` (plus ``name``)
+    and kept in memory as a few packed tensors; read from / written to a disk cache entry.
+
+    A training step then costs no label computation (OTM), SIFT cache read or synthetic
+    generation: an item is a slice of the packed tensors (copies, so a transform can never
+    alter the store). The result is exactly what ``dataset[i]`` gives, restricted to those keys.
+
+    Args:
+        dataset: the source (items are sample dicts from :func:`nacnet.data.sample.make_sample`).
+        path: the cache file (``None``: no disk cache, compute in memory). A missing or
+            unreadable file (or one of another format / length) is recomputed and rewritten
+            atomically.
+        desc: label of the progress bar.
+        progress: show a tqdm bar while computing.
+    """
+
+    def __init__(self, dataset: Dataset, path: str | os.PathLike | None = None, desc: str = "samples",
+                 progress: bool = True) -> None:
+        self.path = Path(path) if path is not None else None
+        n = len(dataset)  # type: ignore[arg-type]
+        store = self._load(self.path, n) if self.path is not None else None
+        self.loaded = store is not None
+        if store is None:
+            store = self._compute(dataset, n, desc, progress)
+            if self.path is not None:
+                from nacnet.training.checkpoint import atomic_save
+
+                try:
+                    atomic_save(store, self.path)
+                except OSError:  # a read-only or full cache only costs the next run the time
+                    pass
+        self._store = store
+        self._offsets = store["offsets"].tolist()
+
+    @staticmethod
+    def _compute(dataset: Dataset, n: int, desc: str, progress: bool) -> dict[str, Any]:
+        from tqdm.auto import tqdm
+
+        items: list[dict[str, Any]] = []
+        for i in tqdm(range(n), desc=f"preparing {desc}", unit="pair", disable=not progress, leave=False):
+            s = dataset[i]
+            missing = [k for k in PREPARED_KEYS if k not in s]
+            if missing:
+                raise ValueError(f"{desc}: item {i} lacks key(s) {missing} (expected a sample dict)")
+            items.append(s)
+        counts = [int(s["x"].shape[0]) for s in items]
+        offsets = torch.tensor([0] + list(np.cumsum(counts)), dtype=torch.long)
+        per_match = ("x", "x_clean", "labels")
+        store: dict[str, Any] = {"format": PREPARED_FORMAT, "format_version": PREPARED_VERSION,
+                                 "names": [str(s.get("name", "")) for s in items], "offsets": offsets}
+        for k in PREPARED_KEYS:
+            vals = [s[k] for s in items]
+            store[k] = torch.cat(vals) if k in per_match else torch.stack(vals)
+        return store
+
+    @staticmethod
+    def _load(path: Path, n: int) -> dict[str, Any] | None:
+        if not path.is_file():
+            return None
+        try:
+            store = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception:  # unreadable or cut: recompute
+            return None
+        ok = (isinstance(store, dict) and store.get("format") == PREPARED_FORMAT
+              and store.get("format_version") == PREPARED_VERSION and len(store.get("names", ())) == n
+              and all(k in store for k in PREPARED_KEYS + ("offsets",)))
+        return store if ok else None
+
+    def __len__(self) -> int:
+        return len(self._store["names"])
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        i = int(i)
+        if not 0 <= i < len(self):
+            raise IndexError(f"item {i} out of range for {len(self)} prepared samples")
+        a, b = self._offsets[i], self._offsets[i + 1]
+        st = self._store
+        out: dict[str, Any] = {"name": st["names"][i]}
+        for k in PREPARED_KEYS:
+            out[k] = (st[k][a:b] if k in ("x", "x_clean", "labels") else st[k][i]).clone()
+        return out
+
+
+def _source_key(src: Mapping[str, Any], data_root: str) -> str:
+    """Cache key of a source's prepared samples: its config (what changes the samples), the
+    content of its input files (``pairs.txt`` and images of image-pair sets) and
+    :func:`code_digest`."""
+    from nacnet.data.cache import file_digest, hash_key
+
+    keep = {k: v for k, v in src.items() if k not in ("weight", "cache", "cache_dir", "root", "sets", "exclude")}
+    parts: list[Any] = [PREPARED_VERSION, code_digest(), sorted(keep.items(), key=lambda kv: kv[0])]
+    if src["type"] == "image_pairs":
+        from nacnet.data.image_pairs import read_pairs_file
+
+        for folder in _sets_of(src, data_root):
+            pairs = read_pairs_file(folder / "pairs.txt", image_root=folder)
+            images = sorted({p.path0 for p in pairs} | {p.path1 for p in pairs})
+            parts += [folder.name, file_digest(folder / "pairs.txt")] + [file_digest(f) for f in images]
+    return hash_key(*parts)
+
+
+def prepared_path(src: Mapping[str, Any], data_root: str, cache_dir: str | os.PathLike | None = None) -> Path:
+    """Where the prepared samples of a resolved source config are cached:
+    ``<cache root>/train-samples/<key>.pt`` (cache root: ``cache_dir``, else ``$NACNET_CACHE``,
+    else ``~/.cache/nacnet``)."""
+    from nacnet.data.cache import cache_root
+
+    return cache_root(cache_dir) / PREPARED_NAMESPACE / f"{_source_key(src, data_root)}.pt"
 
 
 def _sets_of(src: Mapping[str, Any], data_root: str) -> list[Path]:
@@ -70,8 +203,14 @@ def _sets_of(src: Mapping[str, Any], data_root: str) -> list[Path]:
     return out
 
 
-def build_source(src: Mapping[str, Any], data_root: str) -> Dataset:
-    """The dataset of one resolved source config (see :data:`nacnet.config.SOURCE_SCHEMAS`)."""
+def build_source(src: Mapping[str, Any], data_root: str, prepare: bool = False,
+                 cache_dir: str | os.PathLike | None = None, progress: bool = True, name: str = "") -> Dataset:
+    """The dataset of one resolved source config (see :data:`nacnet.config.SOURCE_SCHEMAS`).
+
+    With ``prepare`` (``data.prepare``), a ``synthetic`` or ``image_pairs`` source whose
+    ``cache`` is true becomes a :class:`PreparedSource` (all samples computed once, disk cache
+    under ``cache_dir``, see :func:`prepared_path`); ``hdf5`` sources are never prepared (too
+    large; their labels have their own disk cache)."""
     kind = src["type"]
     if kind == "synthetic":
         from nacnet.data.synthetic import SyntheticConfig, SyntheticPairs
@@ -99,6 +238,8 @@ def build_source(src: Mapping[str, Any], data_root: str) -> Dataset:
         raise ValueError(f"unknown data source type {kind!r}")
     if len(ds) == 0:  # type: ignore[arg-type]
         raise ValueError(f"data source {dict(src)} has no pairs")
+    if prepare and cache:
+        return PreparedSource(ds, prepared_path(src, data_root, cache_dir), desc=name or kind, progress=progress)
     return MemoryCache(ds) if cache else ds
 
 
@@ -167,7 +308,8 @@ def build_train_dataset(conf: Mapping[str, Any]) -> MixedDataset:
     if not sources:
         raise ValueError("data.train.sources: no source with a positive weight")
     names = sorted(sources)
-    datasets = [build_source(sources[n], d["root"]) for n in names]
+    datasets = [build_source(sources[n], d["root"], d["prepare"], d["prepare_cache_dir"],
+                             conf["train"]["progress"], name=n) for n in names]
     transform = TrainTransform(d["train"]["max_matches"], d["train"]["clean_inliers"],
                                build_augment(d["train"]["augment"]))
     return MixedDataset(datasets, [sources[n]["weight"] for n in names], seed=conf["seed"],
@@ -192,8 +334,14 @@ def build_val_batches(conf: Mapping[str, Any]) -> list[dict[str, Any]]:
     v = d["val"]
     batches: list[dict[str, Any]] = []
     for name in sorted(v["sources"]):
-        src = dict(v["sources"][name], cache=False) if v["sources"][name]["type"] != "hdf5" else v["sources"][name]
-        ds = build_source(src, d["root"])
+        src = v["sources"][name]
+        if src["type"] == "hdf5":
+            ds = build_source(src, d["root"])
+        elif d["prepare"]:  # the same disk cache as training sources (all pairs, computed once)
+            ds = build_source(dict(src, cache=True), d["root"], True, d["prepare_cache_dir"],
+                              conf["train"]["progress"], name=f"validation {name}")
+        else:
+            ds = build_source(dict(src, cache=False), d["root"])
         n = len(ds) if not v["max_pairs"] else min(len(ds), v["max_pairs"])  # type: ignore[arg-type]
         samples = []
         for i in range(n):

@@ -3,8 +3,9 @@
 One optimizer step per global batch (``train.batch_size`` pairs, split evenly over the DDP
 processes); every schedule is in steps. Per step:
 
-1. forward the batch, :class:`nacnet.losses.NACNetLoss` (classification only during the first
-   ``train.model_loss_start`` steps);
+1. forward the batch, :class:`nacnet.losses.NACNetLoss` with the ``loss`` section as changed by
+   ``train.loss_schedule`` up to this step (:func:`loss_conf_at`; classification only during the
+   first ``train.model_loss_start`` steps);
 2. backward, global gradient norm clipped at ``train.grad_clip``;
 3. if the loss or the gradient norm is not finite (on any rank: the flag is all-reduced so the
    ranks stay in sync), the optimizer step is skipped, counted and logged; otherwise Adam steps;
@@ -55,7 +56,9 @@ LOGGER = logging.getLogger("nacnet.training")
 # config keys that may differ between a run and its resumption (they do not change the result)
 RESUME_MUTABLE = ("train.steps", "train.val_every", "train.log_every", "train.checkpoint_every",
                   "train.progress", "train.tensorboard", "train.num_workers", "train.out_dir",
-                  "train.device")
+                  "train.device", "train.threads", "data.prepare", "data.prepare_cache_dir")
+# (train.threads changes only the floating-point summation order; data.prepare gives the same
+# samples, computed up front)
 
 
 class _TqdmHandler(logging.Handler):
@@ -99,6 +102,20 @@ def _lr_factor(milestones: list[int], gamma: float):
         return gamma ** sum(1 for m in ms if step >= m)
 
     return factor
+
+
+def loss_conf_at(conf: Mapping[str, Any], step: int) -> dict[str, Any]:
+    """The loss config in force at ``step``: the ``loss`` section, updated by every
+    ``train.loss_schedule`` entry with ``entry["step"] <= step`` (in step order, later entries
+    win), with the model and noise weights 0 before ``train.model_loss_start``."""
+    out = dict(conf["loss"])
+    tc = conf["train"]
+    for entry in sorted(tc.get("loss_schedule", []), key=lambda e: e["step"]):
+        if entry["step"] <= step:
+            out.update({k: v for k, v in entry.items() if k != "step"})
+    if step < tc.get("model_loss_start", 0):
+        out.update(weight_model=0.0, weight_noise=0.0)
+    return out
 
 
 def _unwrap(model: torch.nn.Module) -> NACNet:
@@ -256,8 +273,18 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
     optimizer = torch.optim.Adam(params, lr=tc["lr"], betas=tuple(tc["adam_betas"]), eps=tc["adam_eps"],
                                  weight_decay=tc["weight_decay"])
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_factor(tc["lr_milestones"], tc["lr_gamma"]))
-    loss_fn = NACNetLoss(**conf["loss"])
-    loss_warm = NACNetLoss(**{**conf["loss"], "weight_model": 0.0, "weight_noise": 0.0})
+    loss_fns: dict[str, NACNetLoss] = {}
+
+    def loss_at(s: int) -> NACNetLoss:
+        lc = loss_conf_at(conf, s)
+        key = json.dumps(lc, sort_keys=True)
+        if key not in loss_fns:
+            loss_fns[key] = NACNetLoss(**lc)
+        return loss_fns[key]
+
+    loss_at(0)  # a bad loss config fails before any data is built
+    for entry in tc["loss_schedule"]:
+        loss_at(entry["step"])
 
     step, num_skipped, skipped_steps = 0, 0, []
     best = {"metric": tc["select_metric"], "value": None, "step": None}
@@ -341,9 +368,11 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
             for k, v in metrics.items():
                 if not k.endswith("num_pairs"):
                     writer.add_scalar(f"val/{k}", v, step)
-        LOGGER.info("step %d: validation %s=%.4f (best %.4f at step %s), mAP@5/10/20 %.3f/%.3f/%.3f, F1 %.3f "
-                    "(%d pairs, %.1fs)", step, key, value, best["value"], best["step"], metrics["mAP@5"],
-                    metrics["mAP@10"], metrics["mAP@20"], metrics["f1"], int(metrics["num_pairs"]), dt)
+        LOGGER.info("step %d: validation %s=%.4f (best %.4f at step %s), mAP@5/10/20 %.3f/%.3f/%.3f, "
+                    "precision %.3f, recall %.3f, F1 %.3f, outlier confidence %.3f (%d pairs, %.1fs)", step, key,
+                    value, best["value"], best["step"], metrics["mAP@5"], metrics["mAP@10"], metrics["mAP@20"],
+                    metrics["precision"], metrics["recall"], metrics["f1"], metrics["outlier_confidence"],
+                    int(metrics["num_pairs"]), dt)
         return metrics
 
     from tqdm.auto import tqdm
@@ -354,6 +383,15 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
         LOGGER.info("training %s: %d parameters, steps %d..%d, global batch %d, %d process(es) on %s, out %s",
                     conf["name"], model.num_parameters(), start_step, tc["steps"], tc["batch_size"],
                     info.world_size, device, out)
+        policy = os.environ.get("OMP_WAIT_POLICY")
+        LOGGER.info("torch threads per process %d, OMP_WAIT_POLICY=%s, load average %s", torch.get_num_threads(),
+                    policy if policy is not None else "(unset)",
+                    "/".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a")
+        if device.type == "cpu" and torch.get_num_threads() > 1 and (policy or "").upper() != "PASSIVE":
+            LOGGER.warning("%d torch threads with OpenMP's spin-wait policy: on a machine shared with other "
+                           "processes a step can run 10-40x slower; set OMP_WAIT_POLICY=PASSIVE before starting "
+                           "Python, or use train.threads=1 (with torchrun for several processes); see "
+                           "docs/training.md", torch.get_num_threads())
     t_start = time.time()
     t_log, pairs_log = time.time(), 0
     last_val: dict[str, float] = {}
@@ -364,8 +402,7 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
     for batch in loader:
         batch = to_device(batch, device)
         pred = net(batch)
-        fn = loss_warm if step < tc["model_loss_start"] else loss_fn
-        losses = fn(pred, batch)
+        losses = loss_at(step)(pred, batch)
         total = losses["total"]
         optimizer.zero_grad(set_to_none=True)
         total.backward()

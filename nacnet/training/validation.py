@@ -8,6 +8,9 @@ against the SPEC labels. Metrics (fractions in [0, 1]):
 - ``mAP@5``, ``mAP@10``, ``mAP@20`` (OANet, :func:`nacnet.eval.metrics.pose_map`);
 - ``AUC@5``, ``AUC@10``, ``AUC@20`` (SuperGlue, :func:`nacnet.eval.metrics.pose_auc`);
 - ``precision``, ``recall``, ``f1`` (per pair, averaged; 0 when fewer than 4 predicted inliers);
+- ``outlier_confidence``: the share of the weighted eight-point's confidence that lies on GT
+  outliers (the sum of the last block's ``confidence`` over them; per pair, averaged). The
+  solver needs it near 0: it is what a wrong match contributes to the DLT;
 - ``median_error`` (degrees), ``num_pairs``;
 
 over all validation pairs (plain keys) and per source (``<source>/mAP@5``, ...).
@@ -29,7 +32,7 @@ def _metrics(errors: np.ndarray, cls: list[dict[str, float]]) -> dict[str, float
     out: dict[str, float] = {}
     out.update(pose_map(errors))
     out.update(pose_auc(errors))
-    for k in ("precision", "recall", "f1"):
+    for k in ("precision", "recall", "f1", "outlier_confidence"):
         out[k] = float(np.mean([c[k] for c in cls])) if cls else 0.0
     out["median_error"] = float(np.median(errors)) if len(errors) else 180.0
     out["num_pairs"] = float(len(errors))
@@ -40,7 +43,7 @@ def _metrics(errors: np.ndarray, cls: list[dict[str, float]]) -> dict[str, float
 def predict_batches(model: torch.nn.Module, batches: Sequence[dict[str, Any]],
                     device: torch.device) -> list[dict[str, Any]]:
     """Per pair: ``name``, ``source``, ``error`` (deg), ``err_R``, ``err_t``, ``precision``,
-    ``recall``, ``f1``, ``num_inliers``."""
+    ``recall``, ``f1``, ``num_inliers``, ``outlier_confidence``."""
     was_training = model.training
     model.eval()
     rows: list[dict[str, Any]] = []
@@ -52,11 +55,13 @@ def predict_batches(model: torch.nn.Module, batches: Sequence[dict[str, Any]],
             err = pose_error(ev["err_R"].cpu().numpy(), ev["err_t"].cpu().numpy())
             inl = ev["inliers"].cpu().numpy()
             labels = batch["labels"].numpy()
+            conf = pred["confidence"].double().cpu().numpy()
             for i, n in enumerate(batch["num_matches"].tolist()):
                 c = classification_scores(inl[i, :n], labels[i, :n])
                 rows.append({"name": batch["name"][i], "source": batch["source"][i], "error": float(err[i]),
                              "err_R": float(ev["err_R"][i]), "err_t": float(ev["err_t"][i]),
-                             "num_inliers": int(inl[i, :n].sum()), **c})
+                             "num_inliers": int(inl[i, :n].sum()),
+                             "outlier_confidence": float(conf[i, :n][~labels[i, :n].astype(bool)].sum()), **c})
     finally:
         model.train(was_training)
     return rows

@@ -1,0 +1,101 @@
+"""Prepared samples (``data.prepare``): computed once, equal to the source's own samples, reused
+from the disk cache, recomputed when unreadable; training with them gives the same weights."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import Dataset
+
+from nacnet.config import resolve_config
+from nacnet.data.synthetic import SyntheticConfig, SyntheticPairs
+from nacnet.pretrained import read_weights
+from nacnet.training import train
+from nacnet.training.data import PREPARED_KEYS, PreparedSource, build_train_dataset, prepared_path
+
+SYN = {"num_matches": [40, 90]}
+
+
+class _Counting(Dataset):
+    """A source that counts how many items were computed."""
+
+    def __init__(self, ds):
+        self.ds, self.calls = ds, 0
+
+    def __len__(self):
+        return len(self.ds)
+
+    def __getitem__(self, i):
+        self.calls += 1
+        return self.ds[i]
+
+
+def _source(n=5, seed=21):
+    return SyntheticPairs(SyntheticConfig.from_dict(SYN), num_pairs=n, seed=seed)
+
+
+def test_prepared_items_equal_the_source_items(tmp_path):
+    src = _source()
+    prep = PreparedSource(src, tmp_path / "p.pt", progress=False)
+    assert len(prep) == len(src) and not prep.loaded
+    for i in range(len(src)):
+        ref, got = src[i], prep[i]
+        assert got["name"] == ref["name"]
+        assert set(got) == {"name", *PREPARED_KEYS}
+        for k in PREPARED_KEYS:
+            assert got[k].dtype == ref[k].dtype and torch.equal(got[k], ref[k]), k
+    # items are copies: changing one does not change the store
+    item = prep[0]
+    item["x"].zero_()
+    assert torch.equal(prep[0]["x"], src[0]["x"])
+    with pytest.raises(IndexError):
+        prep[len(src)]
+
+
+def test_disk_cache_is_reused_and_an_unreadable_entry_recomputed(tmp_path):
+    path = tmp_path / "p.pt"
+    first = _Counting(_source())
+    PreparedSource(first, path, progress=False)
+    assert first.calls == 5 and path.is_file()
+    again = _Counting(_source())
+    prep = PreparedSource(again, path, progress=False)
+    assert again.calls == 0 and prep.loaded
+    assert torch.equal(prep[3]["labels"], _source()[3]["labels"])
+    path.write_bytes(b"not a torch file")
+    broken = _Counting(_source())
+    prep = PreparedSource(broken, path, progress=False)
+    assert broken.calls == 5 and not prep.loaded
+    # an entry of another length (e.g. a stale file) is not used either
+    other = _Counting(_source(n=3))
+    assert PreparedSource(other, path, progress=False).loaded is False and other.calls == 3
+
+
+def test_cache_key_follows_what_changes_the_samples(tmp_path):
+    conf = resolve_config({"data": {"train": {"sources": {"s": {"type": "synthetic", "num_pairs": 4, "seed": 1}}}}})
+    src = conf["data"]["train"]["sources"]["s"]
+    root = conf["data"]["root"]
+    p = prepared_path(src, root, tmp_path)
+    assert p.parent == tmp_path / "train-samples"
+    assert prepared_path(dict(src, weight=7.0), root, tmp_path) == p  # the mix weight does not change samples
+    assert prepared_path(dict(src, seed=2), root, tmp_path) != p
+    assert prepared_path(dict(src, num_pairs=5), root, tmp_path) != p
+    assert prepared_path(dict(src, config={"num_matches": [10, 20]}), root, tmp_path) != p
+
+
+def test_training_with_prepared_samples_gives_the_same_weights(tmp_path, tiny_config):
+    raw = tiny_config(steps=4, batch_size=4)
+    raw["data"]["train"]["augment"] = {"subset": [30, 80], "swap_prob": 0.5, "rotate_prob": 0.5,
+                                       "max_rotation_deg": 30.0}
+    plain = train(resolve_config(raw), out_dir=tmp_path / "plain")
+    raw["data"]["prepare"] = True
+    raw["data"]["prepare_cache_dir"] = str(tmp_path / "cache")
+    conf = resolve_config(raw)
+    ds = build_train_dataset(conf)
+    assert all(isinstance(s, PreparedSource) for s in ds.sources)
+    prepared = train(conf, out_dir=tmp_path / "prepared")
+    assert list((tmp_path / "cache" / "train-samples").glob("*.pt"))
+    a = read_weights(plain["weights"])["state_dict"]
+    b = read_weights(prepared["weights"])["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert np.isclose(plain["final_val"]["f1"], prepared["final_val"]["f1"])
