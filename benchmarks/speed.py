@@ -1,14 +1,19 @@
 #!/usr/bin/env python
 """Speed of nacnet vs OpenCV RANSAC / MAGSAC++ on the same matches, in one run.
 
-    python benchmarks/speed.py [--device cpu|cuda] [--out benchmarks/SPEED.md]
+    python benchmarks/speed.py [--device cpu|cuda] [--out benchmarks/RESULTS.md]
+
+The report replaces the ``## Speed`` section of ``--out`` (between the markers
+``<!-- speed:begin -->`` and ``<!-- speed:end -->``; hand-written notes after the end marker
+are kept) or, for a file without that section, is inserted before ``## History`` / appended.
 
 Measures milliseconds per pair for N = 500, 1000, 2000, 4000 matches:
 
-- two model sizes: the shipped config (read from the shipped weights if present, else from
-  ``nacnet/configs/cpu-stage1.yaml``, else dim 128 / 4 residual blocks / 3 NAC blocks) and the
-  paper size (``NACNet()``: dim 512, 6 residual blocks, 3 NAC blocks); random init (the time
-  does not depend on the weights);
+- two model sizes: the shipped model (the shipped weights, ``nacnet.load_pretrained()``; if
+  none are shipped, its config from ``nacnet/configs/cpu-stage1.yaml`` with random init) and the
+  paper size (``NACNet()``: dim 512, 6 residual blocks, 3 NAC blocks; random init: the network's
+  time does not depend on the weights, but the end-to-end time does, through the number of
+  matches the model passes to the cheirality check);
 - per model: network only (the NAC blocks, no solver), network + weighted eight-point (the
   model's forward, one 9x9 eigen-solve per block), and end to end (pixels in, result dicts out:
   validation, normalization, network, DLT, inliers, cheirality pose, degeneracy checks:
@@ -63,6 +68,16 @@ K = np.array([[900.0, 0.0, 511.5], [0.0, 900.0, 383.5], [0.0, 0.0, 1.0]])
 
 # ----------------------------------------------------------------------------------------------
 # setup
+
+
+def shipped_model(device: torch.device) -> tuple[NACNet, str]:
+    """The shipped model (trained weights if shipped, else its config at random init) and its source."""
+    from nacnet.pretrained import DEFAULT_WEIGHTS, WEIGHTS_DIR, load_pretrained
+
+    if (WEIGHTS_DIR / f"{DEFAULT_WEIGHTS}.pt").exists():
+        return load_pretrained(device=device).eval(), f"shipped weights {DEFAULT_WEIGHTS} (trained)"
+    conf, src = shipped_config()
+    return NACNet(**conf).eval().to(device), src + ", random init"
 
 
 def shipped_config() -> tuple[dict[str, int], str]:
@@ -223,10 +238,11 @@ def run(args: argparse.Namespace) -> str:
     load_before = load_avg()
     default_threads = torch.get_num_threads()
     torch.manual_seed(0)
-    sconf, ssrc = shipped_config()
+    smodel, ssrc = shipped_model(device)
+    sconf = smodel.conf
     models = {
-        f"shipped config (dim {sconf['dim']}, {sconf['num_res_blocks']} res, {sconf['num_nac_blocks']} NAC)":
-            NACNet(**sconf).eval().to(device),
+        f"shipped model (dim {sconf['dim']}, {sconf['num_res_blocks']} res, {sconf['num_nac_blocks']} NAC)":
+            smodel,
         "paper size (dim 512, 6 res, 3 NAC)": NACNet().eval().to(device),
     }
     confs = {name: {k: m.conf[k] for k in ("dim", "num_res_blocks", "num_nac_blocks")} for name, m in models.items()}
@@ -322,17 +338,18 @@ def _ms(v: float) -> str:
 def report(args, device, started, load_before, load_after, ssrc, confs, tables, flop_check, default_threads) -> str:
     info = machine_info(device)
     lines = [
-        "# Speed: nacnet vs OpenCV RANSAC / MAGSAC++ (same matches, same run)",
+        "Speed of nacnet vs OpenCV RANSAC / MAGSAC++ (same matches, same run), written by "
+        "`benchmarks/speed.py`.",
         "",
         f"Date: {started}. Command: `python benchmarks/speed.py {' '.join(sys.argv[1:])}`".rstrip() + ".",
         f"Machine: {info['cpu']}; device {device}" + (f" ({info['gpu']})" if "gpu" in info else "") + ".",
         f"Threads: torch default {default_threads}; tables below per torch thread count; OpenCV 1 thread "
         f"(baselines protocol). OpenMP environment: {info['env']}. {info['versions']}.",
         f"Load average (shared machine): before {load_before}, after {load_after}.",
-        f"Shipped config from: {ssrc}. Models are random-init: the network's time does not depend on the "
-        "weights, but a random model marks (nearly) every match an inlier, so the pose step (cheirality: "
-        "4 candidates x a 4x4 eigen-solve per inlier) runs on all N matches: the worst case; a trained "
-        "model passes only its inliers (typically 10-30 % of SIFT nearest-neighbour matches).",
+        f"Shipped model: {ssrc}. Paper size: random init (no paper-size weights are shipped): the "
+        "network's time does not depend on the weights, but a random model marks (nearly) every match an "
+        "inlier, so its pose step (cheirality: 4 candidates x a 4x4 eigen-solve per inlier) runs on all N "
+        "matches, the worst case; a trained model passes only the matches it predicts inliers.",
         f"Inputs: synthetic pixel matches, 70 % outliers, 0.5 px noise; batch = {args.batch} pairs of equal N. "
         "Times: median of the repeats after one warm-up call (timed repeats in the last column; "
         f"cells predicted to take over {args.max_call:g} s per call are skipped).",
@@ -386,7 +403,8 @@ def report(args, device, started, load_before, load_after, ssrc, confs, tables, 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    p.add_argument("--out", default=str(REPO / "benchmarks" / "SPEED.md"), help="report file (Markdown)")
+    p.add_argument("--out", default=str(REPO / "benchmarks" / "RESULTS.md"),
+                   help="Markdown record whose '## Speed' section is (re)written (default benchmarks/RESULTS.md)")
     p.add_argument("--sizes", type=int, nargs="+", default=list(SIZES), help="numbers of matches N")
     p.add_argument("--batch", type=int, default=16, help="pairs per batch (default 16)")
     p.add_argument("--repeats", type=int, default=5, help="timed calls per cell at most (default 5)")
@@ -405,11 +423,34 @@ def main(argv: list[str] | None = None) -> int:
     text = run(args)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    old = out.read_text() if out.exists() else ""
+    new = merge_section(old, text)
     tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(text)
+    tmp.write_text(new)
     os.replace(tmp, out)
     print(text)
     return 0
+
+
+BEGIN, END = "<!-- speed:begin -->", "<!-- speed:end -->"
+
+
+def merge_section(old: str, report_text: str) -> str:
+    """``old`` with its ``## Speed`` generated block replaced by ``report_text``.
+
+    The block between :data:`BEGIN` and :data:`END` is replaced; anything after :data:`END`
+    (hand-written notes) is kept. Without markers a new ``## Speed`` section is inserted before
+    ``## History`` (or appended).
+    """
+    block = f"{BEGIN}\n{report_text.strip()}\n{END}"
+    if BEGIN in old and END in old and old.index(BEGIN) < old.index(END):
+        i, j = old.index(BEGIN), old.index(END) + len(END)
+        return old[:i] + block + old[j:]
+    section = f"## Speed\n\n{block}\n\n"
+    k = old.find("\n## History")
+    if k >= 0:
+        return old[:k + 1] + section + old[k + 1:]
+    return (old.rstrip() + "\n\n" if old.strip() else "") + section
 
 
 if __name__ == "__main__":

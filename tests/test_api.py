@@ -608,13 +608,16 @@ def test_no_warning_for_normal_sizes(model):
 @pytest.mark.slow
 def test_speed_script_smoke(tmp_path):
     """benchmarks/speed.py end to end on tiny sizes (the real measurement is not a test)."""
-    out = tmp_path / "SPEED.md"
+    out = tmp_path / "RESULTS.md"
+    out.write_text("# record\n\n## Accuracy\n\nkeep me\n\n## History\n\n| 2026 | row |\n")
     proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "speed.py"), "--sizes", "40", "--batch", "2",
                            "--repeats", "1", "--cell-budget", "0.05", "--cv-iters", "50", "--threads", "1", "--flop-n", "40",
                            "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=REPO)
     assert proc.returncode == 0, proc.stderr[-2000:]
     text = out.read_text()
-    for needed in ("| nacnet, shipped config", "| nacnet, paper size", "| opencv-ransac (50 iters) | 40",
+    # the speed section goes before the history and leaves the rest of the record alone
+    assert text.index("keep me") < text.index("## Speed") < text.index("## History") < text.index("| 2026 | row |")
+    for needed in ("| nacnet, shipped model", "| nacnet, paper size", "| opencv-ransac (50 iters) | 40",
                    "| opencv-magsac (50 iters) | 40", "GFLOP/s", "FlopCounterMode", "Load average"):
         assert needed in text
     # the analytic FLOP count agrees with torch's FlopCounterMode (printed side by side)
@@ -622,3 +625,18 @@ def test_speed_script_smoke(tmp_path):
 
     for a, c in re.findall(r"network ([0-9.]+) GFLOP analytic vs ([0-9.]+) counted", text):
         assert float(a) == pytest.approx(float(c), rel=1e-6)
+
+
+def test_speed_section_merge_keeps_notes():
+    """A rerun replaces only the generated block of '## Speed'; notes after it survive."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("speed", REPO / "benchmarks" / "speed.py")
+    speed = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(speed)
+    first = speed.merge_section("# r\n\n## A\n\nx\n", "table one")
+    assert first == "# r\n\n## A\n\nx\n\n## Speed\n\n<!-- speed:begin -->\ntable one\n<!-- speed:end -->\n\n"
+    noted = first.replace("<!-- speed:end -->\n", "<!-- speed:end -->\n\nmy notes\n")
+    second = speed.merge_section(noted, "table two")
+    assert "table one" not in second and "table two" in second and "my notes" in second
+    assert second.count("## Speed") == 1

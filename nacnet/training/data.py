@@ -204,19 +204,25 @@ def _sets_of(src: Mapping[str, Any], data_root: str) -> list[Path]:
 
 
 def build_source(src: Mapping[str, Any], data_root: str, prepare: bool = False,
-                 cache_dir: str | os.PathLike | None = None, progress: bool = True, name: str = "") -> Dataset:
+                 cache_dir: str | os.PathLike | None = None, progress: bool = True, name: str = "",
+                 key: str = "") -> Dataset:
     """The dataset of one resolved source config (see :data:`nacnet.config.SOURCE_SCHEMAS`).
 
     With ``prepare`` (``data.prepare``), a ``synthetic`` or ``image_pairs`` source whose
     ``cache`` is true becomes a :class:`PreparedSource` (all samples computed once, disk cache
     under ``cache_dir``, see :func:`prepared_path`); ``hdf5`` sources are never prepared (too
-    large; their labels have their own disk cache)."""
+    large; their labels have their own disk cache). ``key`` (e.g. ``data.train.sources.syn``)
+    prefixes config errors so that they name the key to fix."""
     kind = src["type"]
     if kind == "synthetic":
         from nacnet.data.synthetic import SyntheticConfig, SyntheticPairs
 
-        ds: Dataset = SyntheticPairs(SyntheticConfig.from_dict(src["config"]), num_pairs=src["num_pairs"],
-                                     seed=src["seed"])
+        try:
+            syn_conf = SyntheticConfig.from_dict(src["config"])
+        except (ValueError, TypeError) as e:  # name the config key the user has to fix
+            where = f"{key}.config" if key else "synthetic source config"
+            raise ValueError(f"{where}: {e}") from None
+        ds: Dataset = SyntheticPairs(syn_conf, num_pairs=src["num_pairs"], seed=src["seed"])
         cache = src["cache"]
     elif kind == "image_pairs":
         from nacnet.data.image_pairs import ImagePairDataset
@@ -309,7 +315,7 @@ def build_train_dataset(conf: Mapping[str, Any]) -> MixedDataset:
         raise ValueError("data.train.sources: no source with a positive weight")
     names = sorted(sources)
     datasets = [build_source(sources[n], d["root"], d["prepare"], d["prepare_cache_dir"],
-                             conf["train"]["progress"], name=n) for n in names]
+                             conf["train"]["progress"], name=n, key=f"data.train.sources.{n}") for n in names]
     transform = TrainTransform(d["train"]["max_matches"], d["train"]["clean_inliers"],
                                build_augment(d["train"]["augment"]))
     return MixedDataset(datasets, [sources[n]["weight"] for n in names], seed=conf["seed"],
@@ -335,13 +341,14 @@ def build_val_batches(conf: Mapping[str, Any]) -> list[dict[str, Any]]:
     batches: list[dict[str, Any]] = []
     for name in sorted(v["sources"]):
         src = v["sources"][name]
+        key = f"data.val.sources.{name}"
         if src["type"] == "hdf5":
-            ds = build_source(src, d["root"])
+            ds = build_source(src, d["root"], key=key)
         elif d["prepare"]:  # the same disk cache as training sources (all pairs, computed once)
             ds = build_source(dict(src, cache=True), d["root"], True, d["prepare_cache_dir"],
-                              conf["train"]["progress"], name=f"validation {name}")
+                              conf["train"]["progress"], name=f"validation {name}", key=key)
         else:
-            ds = build_source(dict(src, cache=False), d["root"])
+            ds = build_source(dict(src, cache=False), d["root"], key=key)
         n = len(ds) if not v["max_pairs"] else min(len(ds), v["max_pairs"])  # type: ignore[arg-type]
         samples = []
         for i in range(n):

@@ -68,6 +68,18 @@ def test_augment_section_reaches_the_samples(tiny_config):
         build_train_dataset(resolve_config(bad))
 
 
+def test_synthetic_config_errors_name_the_key(tiny_config):
+    """A bad value or a typo inside a synthetic source's config names the full config key."""
+    bad = tiny_config()
+    bad["data"]["train"]["sources"]["syn"]["config"] = {"inlier_ratio": [0.5, 2.0]}
+    with pytest.raises(ValueError, match=r"^data\.train\.sources\.syn\.config: inlier_ratio: expected a range"):
+        build_train_dataset(resolve_config(bad))
+    typo = tiny_config()
+    typo["data"]["train"]["sources"]["syn"]["config"] = {"num_matche": [60, 120]}
+    with pytest.raises(ValueError, match=r"data\.train\.sources\.syn\.config\.num_matche'; did you mean 'num_matches'"):
+        resolve_config(typo)
+
+
 def test_cpu_config_data_from_the_shared_sets(shared_data, monkeypatch):
     """The CPU config's sources resolve against the shared data (no training: SIFT may be slow)."""
     monkeypatch.setenv("NACNET_SHARED_DATA", shared_data)
