@@ -9,7 +9,7 @@ from nacnet.geometry import pose_errors, pose_from_essential, rotation_angle, we
 def test_agrees_with_cv2_recoverPose():
     rng = np.random.default_rng(0)
     B, N = 6, 300
-    xs, Es, Rs, ts = [], [], [], []
+    xs, Rs, ts = [], [], []
     for _ in range(B):
         x, R, t, _ = scene_np(rng, N, noise=1e-3)
         x[:60, 2:] = rng.uniform(-0.4, 0.4, (60, 2))  # outliers
