@@ -246,3 +246,18 @@ def test_python_m_nacnet_demo_help():
     proc = subprocess.run([sys.executable, "-m", "nacnet", "demo", "--help"], capture_output=True, text=True,
                           cwd=repo, env={**os.environ, "PYTHONPATH": str(repo)}, timeout=120)
     assert proc.returncode == 0 and "--weights" in proc.stdout and "--out" in proc.stdout
+
+
+def test_missing_image_is_reported_before_torch_is_imported(tmp_path):
+    """`nacnet estimate /missing ...` answers at once: the path check runs before the heavy imports."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom nacnet.cli import main\n"
+            "try:\n    rc = main(['estimate', sys.argv[1], sys.argv[1]])\nexcept SystemExit as e:\n    rc = e.code\n"
+            "print(rc, 'torch' in sys.modules)")
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "missing.jpg")], capture_output=True,
+                          text=True, timeout=120, env=env)
+    assert proc.stdout.split() == ["2", "False"], proc.stdout + proc.stderr
+    assert proc.stderr.strip().splitlines() == [f"nacnet estimate: error: image not found: {tmp_path / 'missing.jpg'}"]

@@ -246,9 +246,7 @@ def pose_error_vs_gt(result: dict[str, Any], R_gt: np.ndarray, t_gt: np.ndarray)
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    from nacnet.api import estimate_relative_pose
-    from nacnet.data import matching
-
+    # cheap checks first: a missing image or a bad flag is reported before torch is imported
     json_path = _check_output_path(args.json, "--json")
     viz_path = _check_output_path(args.viz, "--viz")
     for p in (args.img0, args.img1):
@@ -256,6 +254,9 @@ def run(args: argparse.Namespace) -> int:
             raise FileNotFoundError(f"image not found: {p}")
     if args.K1 is not None and args.K0 is None:
         raise ValueError("--K1 given without --K0")
+
+    from nacnet.api import estimate_relative_pose
+    from nacnet.data import matching
     K0 = parse_intrinsics(args.K0, "--K0") if args.K0 is not None else None
     K1 = parse_intrinsics(args.K1, "--K1") if args.K1 is not None else K0
     gt = None
