@@ -29,12 +29,12 @@ import copy
 import difflib
 import os
 import re
-import uuid
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import yaml
 
+from nacnet.io import atomic_write_text
 from nacnet.losses import default_loss_conf
 from nacnet.models.nacnet import default_conf as default_model_conf
 
@@ -452,20 +452,7 @@ def save_config(conf: Mapping[str, Any], path: str | os.PathLike) -> Path:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     text = yaml.safe_dump(_plain(conf), sort_keys=False, default_flow_style=None)
-    tmp = p.parent / f".{p.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # honours the umask
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    atomic_write_text(p, text, fsync=True)
     return p
 
 

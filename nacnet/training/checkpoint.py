@@ -24,12 +24,13 @@ from __future__ import annotations
 
 import os
 import random
-import uuid
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from nacnet.io import atomic_path
 
 FORMAT = "nacnet-checkpoint"
 FORMAT_VERSION = 1
@@ -62,20 +63,9 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
     previous content, and the error is raised.
     """
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.parent / f".{p.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
-    try:
+    with atomic_path(p, fsync=True) as tmp:
         with open(tmp, "wb") as f:
             _write(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise
     _fsync_dir(p.parent)
     return p
 
