@@ -8,7 +8,7 @@ A weights file is a ``torch.save``'d dict, loaded with ``weights_only=True`` (no
 - ``meta``: plain data about its training (data, steps, time, validation numbers, ...).
 
 Shipped weights live in ``nacnet/weights/<name>.pt`` with versioned names (e.g.
-``nacnet-cpu-v1``) and a model card ``<name>.md`` beside them.
+``nacnet-cpu-v2``) and a model card ``<name>.md`` beside them.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from nacnet.models.nacnet import NACNet, default_conf
 FORMAT = "nacnet-weights"
 FORMAT_VERSION = 1
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-DEFAULT_WEIGHTS = "nacnet-cpu-v1"
+DEFAULT_WEIGHTS = "nacnet-cpu-v2"
 
 
 def list_pretrained() -> list[str]:

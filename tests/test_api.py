@@ -518,7 +518,7 @@ def test_model_none_without_shipped_weights(monkeypatch, tmp_path):
     monkeypatch.setattr(pretrained, "WEIGHTS_DIR", tmp_path)
     monkeypatch.setattr(api, "_MODEL_CACHE", {})
     k0, k1, _, _ = scene(20)
-    with pytest.raises(FileNotFoundError, match="shipped weights 'nacnet-cpu-v1'.*not installed.*load_pretrained"):
+    with pytest.raises(FileNotFoundError, match=f"shipped weights '{pretrained.DEFAULT_WEIGHTS}'.*not installed.*load_pretrained"):
         estimate_relative_pose(k0, k1, K_A, K_B)
 
 
