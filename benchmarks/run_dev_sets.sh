@@ -6,7 +6,7 @@
 # Usage: benchmarks/run_dev_sets.sh            (from anywhere; about 10-20 min on 2 cores)
 # Environment: PYTHON (default .venv/bin/python), DATA (default ../shared/data),
 #   OUT (default ~/.cache/nacnet/benchmarks/dev: kept, so a rerun resumes), WEIGHTS (nacnet
-#   weights name or path; default: the shipped nacnet-cpu-v1 if present), METHODS (override),
+#   weights name or path; default: the shipped default weights if present), METHODS (override),
 #   SHUFFLES (match orders of the RANSAC spread check, default 10), REUSE_CHECKS=1 (keep the
 #   check results already in $OUT instead of recomputing them, ~20 min), COMPOSE_ONLY=1 (run
 #   nothing, rewrite RESULTS.md from the results in $OUT).

@@ -68,14 +68,18 @@ Degeneracy checks (``checks=True``; cheap, on the predicted inliers, normalized 
    with 0-1 px noise the ratio is 2.2-2.7 for pure rotations and planes and >= 29 for general
    scenes; on the 596 development pairs that OpenCV MAGSAC++ solves, with its E and inliers,
    9 pairs have a ratio <= 3, 7 of them with a MAGSAC++ pose error > 4 deg. With the shipped
-   ``nacnet-cpu-v1`` on 284 development pairs, checks 4-8 failed 100 pairs, all with a protocol
+   ``nacnet-cpu-v1`` (the first shipped weights) on 284 development pairs, checks 4-8 failed 100 pairs, all with a protocol
    pose error >= 12.8 deg, and left mAP@5 unchanged on each set.)
 7. rank: the inliers' epipolar constraints have rank < 8 (exact duplicates of < 8 distinct
    matches): E is not determined;
 8. cheirality: fewer than ``min_inliers`` inliers in front of both cameras.
 
 A pose that passes but with fewer than half of its inliers in front of both cameras carries a
-``warning``. With ``checks=False`` only the lineage's protocol applies (rules 1, 2 and at least
+``warning``; so does one with fewer than :data:`FEW_INLIERS` (30) inliers: an E fits a few
+random matches well enough to pass the checks (measured with ``nacnet-cpu-v2`` on uniform
+noise: 20 of 300 sets of 30-300 matches passed, all with 8-23 "inliers"; 0 of 60 sets of 500
+or 2000 matches), so such a pose cannot be told from noise. Real pairs of 2000 SIFT matches
+keep hundreds of inliers (at least 443 on the held-out scenes). With ``checks=False`` only the lineage's protocol applies (rules 1, 2 and at least
 one inlier in front: :func:`nacnet.eval.protocol.pose_from_prediction`).
 
 Large N: the network is a set function (per-pair means), so a pair is never cut into chunks.
@@ -109,6 +113,7 @@ __all__ = [
     "DEGENERATE_RATIO",
     "DEGENERATE_ABS",
     "INCONSISTENT_MIN",
+    "FEW_INLIERS",
     "RESULT_KEYS",
     "estimate_relative_pose",
     "estimate_relative_pose_batch",
@@ -131,6 +136,7 @@ DEGENERATE_ABS = 1e-4  # ... plus this (normalized, ~0.1 px at f = 1000 px) expl
 RANK_RTOL = 1e-12  # second-smallest / largest eigenvalue of the inliers' DLT moment matrix
 INCONSISTENT_MIN = 1e-2  # normalized: median Sampson distance of the inliers to E
 WEAK_CHEIRALITY = 0.5  # warn when fewer than this share of the inliers is in front
+FEW_INLIERS = 30  # warn below this many inliers: an eight-point fit to so few can fit pure noise
 
 RESULT_KEYS = (
     "E", "R", "t", "E_raw", "inliers", "scores", "confidence", "kpts0_denoised", "kpts1_denoised",
@@ -598,6 +604,10 @@ def estimate_from_normalized(
             if n_good_l[b] < WEAK_CHEIRALITY * n_in_l[b]:
                 warn = (f"only {n_good_l[b]} of {n_in_l[b]} inliers are in front of both cameras; "
                         "the pose may be unreliable")
+            if n_in_l[b] < FEW_INLIERS:
+                few = (f"only {n_in_l[b]} inliers: too few to tell a geometry from noise (an E can fit "
+                       f"up to ~{FEW_INLIERS} random matches); verify the pose")
+                warn = f"{warn}; {few}" if warn else few
         if order is not None and max_matches is not None and n > max_matches:
             note = (f"the network ran on a random subset of {max_matches} of the {n} matches (seed {seed}); "
                     "the others are scored by their Sampson distance to its E")

@@ -274,6 +274,35 @@ def test_api_pure_noise_shipped_model_seeds(shipped):
         assert "look like noise" in res["reason"] or "inlier" in res["reason"], res["reason"]
 
 
+def test_api_small_pure_noise_never_a_silent_pose(shipped):
+    """Pure noise of 30-300 matches: the shipped model keeps a few "inliers" and an E can fit
+    them; such a result is either a failure or carries the few-inliers warning, never a plain
+    pose."""
+    for seed in range(60):
+        rng = np.random.default_rng(7000 + seed)
+        n = (30, 50, 100, 150, 200, 300)[seed % 6]
+        res = estimate_relative_pose(rng.uniform(0, 640, (n, 2)), rng.uniform(0, 480, (n, 2)), K_A, K_B,
+                                     model=shipped)
+        assert_no_nan_pose(res)
+        if res["success"]:
+            assert res["num_inliers"] < nacnet.api.FEW_INLIERS and "too few to tell a geometry from noise" in res["warning"]
+
+
+def test_api_few_inliers_warning_on_a_clean_scene(oracle):
+    """A correct pose from 12 clean matches is returned, with the few-inliers warning (the
+    warning does not depend on the model); 200 matches give none."""
+    k0, k1, R, t = scene(12, seed=4)
+    res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle)
+    assert res["success"] and res["num_inliers"] == 12
+    assert "only 12 inliers: too few to tell a geometry from noise" in res["warning"]
+    cos = (np.trace(np.asarray(res["R"]).T @ R) - 1) / 2  # the pose itself is the exact one
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 1e-3
+    assert np.degrees(np.arccos(np.clip(abs(np.dot(res["t"], t / np.linalg.norm(t))), -1, 1))) < 1e-3
+    k0, k1, R, t = scene(200, seed=4)
+    res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle)
+    assert res["success"] and res["warning"] == ""
+
+
 @pytest.mark.parametrize("kwargs, match", [
     (dict(max_matches=3), "max_matches: expected an integer >= 8"),
     (dict(max_matches=1.5), "max_matches"),
