@@ -745,7 +745,11 @@ def estimate_relative_pose(
         raise ValueError("K0, K1: expected (3, 3) matrices for a single pair "
                          "(use estimate_relative_pose_batch for stacks)")
     n = k0.shape[0]
-    if n < MIN_MATCHES:  # nothing to run the network on
+    if n < MIN_MATCHES:  # nothing to run the network on (but the same magnitude rule as below)
+        if n:
+            x = torch.cat([to_normalized(k0.double(), K0t.double()), to_normalized(k1.double(), K1t.double())], -1)
+            _check_magnitude(x[None], torch.ones(1, n, dtype=torch.bool, device=dev),
+                             "kpts / K: the normalized keypoints K^-1 [u, v, 1]")
         return _too_few(k0, k1)
     _warn_subsampled([n], max_matches, seed)
     mask = torch.ones(1, n, dtype=torch.bool, device=dev)

@@ -7,6 +7,13 @@ import os
 import numpy as np
 import pytest
 import torch
+from hypothesis import settings
+
+# Property tests draw the same examples on every run (CI must not fail on a fresh random draw);
+# HYPOTHESIS_PROFILE=explore draws new random examples each run, to hunt for counterexamples.
+settings.register_profile("ci", derandomize=True, database=None)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 os.environ.setdefault("NACNET_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "nacnet-tests"))
 SHARED_DATA = os.environ.get(

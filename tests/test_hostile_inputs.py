@@ -288,6 +288,18 @@ def test_api_small_pure_noise_never_a_silent_pose(shipped):
             assert res["num_inliers"] < nacnet.api.FEW_INLIERS and "too few to tell a geometry from noise" in res["warning"]
 
 
+@pytest.mark.parametrize("n", [1, 7])
+def test_api_too_few_huge_keypoints_raise_like_many(model, n):
+    """Fewer than 8 matches at 1e300 px: the same magnitude ValueError as for 8 or more (found by
+    hypothesis: the too-few result returned float32 denoised keypoints of inf)."""
+    k = np.full((n, 2), 1e300)
+    with pytest.raises(ValueError, match=r"normalized keypoints K\^-1 \[u, v, 1\] reach 1\.28e\+297 in magnitude"):
+        estimate_relative_pose(k, np.zeros((n, 2)), K_A, K_B, model=model)
+    res = estimate_relative_pose(np.ones((n, 2)), np.zeros((n, 2)), K_A, K_B, model=model)
+    assert_no_nan_pose(res)
+    assert res["reason"] == f"only {n} match(es); the eight-point solver needs at least 8"
+
+
 def test_api_few_inliers_warning_on_a_clean_scene(oracle):
     """A correct pose from 12 clean matches is returned, with the few-inliers warning (the
     warning does not depend on the model); 200 matches give none."""
