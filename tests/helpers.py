@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import torch
+
+from nacnet import NACNet
 
 
 def rotation_np(rng: np.random.Generator, max_deg: float = 30.0) -> np.ndarray:
@@ -33,3 +36,16 @@ def essential_np(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
     E = tx @ R
     return E / np.linalg.norm(E)
+
+
+def tiny_model(all_inlier: bool = False, seed: int = 0) -> NACNet:
+    """A seeded dim-16 NACNet for API tests; ``all_inlier``: every match is classified an
+    inlier (outlier logit bias -30) and the noise heads are muted, so the pose comes from the
+    weighted eight-point on all matches (exact on noise-free input)."""
+    torch.manual_seed(seed)
+    m = NACNet(dim=16, num_res_blocks=1, num_nac_blocks=2).eval()
+    if all_inlier:
+        with torch.no_grad():
+            m.blocks[-1].cls_head[2].bias[0] = -30.0  # outlier logit: every match an inlier
+        m.set_mute_noise(True)
+    return m

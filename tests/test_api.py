@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import rotation_np
+from helpers import rotation_np, tiny_model
 from nacnet import NACNet
 from nacnet.api import (
     MIN_MATCHES,
@@ -36,16 +36,6 @@ from nacnet.pretrained import FORMAT, load_pretrained, save_weights
 REPO = Path(__file__).resolve().parents[1]
 K_A = np.array([[800.0, 0.0, 319.5], [0.0, 780.0, 239.5], [0.0, 0.0, 1.0]])
 K_B = np.array([[950.0, 0.0, 330.0], [0.0, 950.0, 250.0], [0.0, 0.0, 1.0]])
-
-
-def tiny_model(all_inlier: bool = False, seed: int = 0) -> NACNet:
-    torch.manual_seed(seed)
-    m = NACNet(dim=16, num_res_blocks=1, num_nac_blocks=2).eval()
-    if all_inlier:
-        with torch.no_grad():
-            m.blocks[-1].cls_head[2].bias[0] = -30.0  # outlier logit: every match an inlier
-        m.set_mute_noise(True)
-    return m
 
 
 @pytest.fixture(scope="module")

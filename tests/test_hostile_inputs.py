@@ -37,7 +37,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from helpers import rotation_np
+from helpers import rotation_np, tiny_model
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -75,16 +75,6 @@ PROPS = settings(max_examples=15, deadline=None, suppress_health_check=list(Heal
 
 # ----------------------------------------------------------------------------------------------
 # models and scenes
-
-
-def tiny_model(all_inlier: bool = False, seed: int = 0) -> NACNet:
-    torch.manual_seed(seed)
-    m = NACNet(dim=16, num_res_blocks=1, num_nac_blocks=2).eval()
-    if all_inlier:
-        with torch.no_grad():
-            m.blocks[-1].cls_head[2].bias[0] = -30.0  # outlier logit: every match an inlier
-        m.set_mute_noise(True)
-    return m
 
 
 @pytest.fixture(scope="module")
