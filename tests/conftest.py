@@ -48,3 +48,19 @@ def shared_data() -> str:
     if not os.path.isdir(path):
         pytest.skip(f"shared data not found at {path}")
     return path
+
+
+@pytest.fixture(scope="module")
+def model():
+    """A seeded random dim-16 NACNet (``helpers.tiny_model()``)."""
+    from helpers import tiny_model
+
+    return tiny_model()
+
+
+@pytest.fixture(scope="module")
+def oracle():
+    """A dim-16 NACNet that classifies every match an inlier (``helpers.tiny_model(all_inlier=True)``)."""
+    from helpers import tiny_model
+
+    return tiny_model(all_inlier=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -49,3 +51,23 @@ def tiny_model(all_inlier: bool = False, seed: int = 0) -> NACNet:
             m.blocks[-1].cls_head[2].bias[0] = -30.0  # outlier logit: every match an inlier
         m.set_mute_noise(True)
     return m
+
+
+def write_odd_images(folder, src: np.ndarray) -> dict:
+    """Valid images in the formats the readers must handle, made from the BGR uint8 image
+    ``src``: ``gray`` (1 channel), ``rgba`` (alpha 200), ``16bit`` (uint16, x257), ``tiny``
+    (16 x 16); PNG files in ``folder``. Returns name -> path."""
+    import cv2
+
+    folder = Path(folder)
+    images = {
+        "gray": cv2.cvtColor(src, cv2.COLOR_BGR2GRAY),
+        "rgba": np.dstack([src, np.full(src.shape[:2], 200, np.uint8)]),
+        "16bit": src.astype(np.uint16) * 257,
+        "tiny": cv2.resize(src, (16, 16), interpolation=cv2.INTER_AREA),
+    }
+    out = {}
+    for name, img in images.items():
+        out[name] = folder / f"{name}.png"
+        cv2.imwrite(str(out[name]), img)
+    return out

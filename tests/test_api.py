@@ -21,7 +21,6 @@ import pytest
 import torch
 
 from helpers import rotation_np, tiny_model
-from nacnet import NACNet
 from nacnet.api import (
     MIN_MATCHES,
     RESULT_KEYS,
@@ -36,16 +35,6 @@ from nacnet.pretrained import FORMAT, load_pretrained, save_weights
 REPO = Path(__file__).resolve().parents[1]
 K_A = np.array([[800.0, 0.0, 319.5], [0.0, 780.0, 239.5], [0.0, 0.0, 1.0]])
 K_B = np.array([[950.0, 0.0, 330.0], [0.0, 950.0, 250.0], [0.0, 0.0, 1.0]])
-
-
-@pytest.fixture(scope="module")
-def model() -> NACNet:
-    return tiny_model()
-
-
-@pytest.fixture(scope="module")
-def oracle() -> NACNet:
-    return tiny_model(all_inlier=True)
 
 
 def project(X: np.ndarray, K: np.ndarray) -> np.ndarray:

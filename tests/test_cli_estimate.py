@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 
+from helpers import write_odd_images
 from nacnet import NACNet
 from nacnet.cli import main
 from nacnet.commands.estimate import approximate_intrinsics, exif_focal_35mm, parse_intrinsics
@@ -119,14 +120,7 @@ def _write_images(tmp_path: Path) -> dict[str, Path]:
     files["text"].write_text("this is not an image\n")
     files["dir"] = tmp_path / "a_folder"
     files["dir"].mkdir()
-    files["gray"] = tmp_path / "gray.png"
-    cv2.imwrite(str(files["gray"]), cv2.cvtColor(src, cv2.COLOR_BGR2GRAY))
-    files["rgba"] = tmp_path / "rgba.png"
-    cv2.imwrite(str(files["rgba"]), np.dstack([src, np.full(src.shape[:2], 200, np.uint8)]))
-    files["16bit"] = tmp_path / "16bit.png"
-    cv2.imwrite(str(files["16bit"]), src.astype(np.uint16) * 257)
-    files["tiny"] = tmp_path / "tiny.png"
-    cv2.imwrite(str(files["tiny"]), cv2.resize(src, (16, 16), interpolation=cv2.INTER_AREA))
+    files.update(write_odd_images(tmp_path, src))
     return files
 
 

@@ -37,7 +37,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from helpers import rotation_np, tiny_model
+from helpers import rotation_np, tiny_model, write_odd_images
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -75,16 +75,6 @@ PROPS = settings(max_examples=15, deadline=None, suppress_health_check=list(Heal
 
 # ----------------------------------------------------------------------------------------------
 # models and scenes
-
-
-@pytest.fixture(scope="module")
-def model() -> NACNet:
-    return tiny_model()
-
-
-@pytest.fixture(scope="module")
-def oracle() -> NACNet:
-    return tiny_model(all_inlier=True)
 
 
 @pytest.fixture(scope="module")
@@ -482,14 +472,7 @@ def files(tmp_path_factory) -> dict[str, Path]:
     f["text_img"].write_text("this is not an image\n")
     f["folder"] = d / "a_folder"
     f["folder"].mkdir()
-    f["gray"] = d / "gray.png"
-    cv2.imwrite(str(f["gray"]), cv2.cvtColor(src, cv2.COLOR_BGR2GRAY))
-    f["rgba"] = d / "rgba.png"
-    cv2.imwrite(str(f["rgba"]), np.dstack([src, np.full(src.shape[:2], 200, np.uint8)]))
-    f["16bit"] = d / "16bit.png"
-    cv2.imwrite(str(f["16bit"]), src.astype(np.uint16) * 257)
-    f["tiny"] = d / "tiny.png"
-    cv2.imwrite(str(f["tiny"]), cv2.resize(src, (16, 16), interpolation=cv2.INTER_AREA))
+    f.update(write_odd_images(d, src))
     # pairs files and set folders
     f["pairs_bad"] = d / "bad_pairs.txt"
     f["pairs_bad"].write_text("# a comment\n" + _pairs_line(c3="x") + "\n")

@@ -1098,21 +1098,16 @@ def _render_sweep(result: Mapping[str, Any]) -> list[str]:
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     lines.append("")
     ths = sorted({th for d in sw["mean_mAP@5_over_sets"].values() for th in d}, key=float)
-    lines.append(f"Mean mAP@5 (%) over the {len(sets)} set(s), per threshold (px):")
-    lines.append("")
-    lines.append("| method | " + " | ".join(f"{t} px" for t in ths) + " |")
-    lines.append("|" + "---|" * (len(ths) + 1))
-    for m, d in sw["mean_mAP@5_over_sets"].items():
-        lines.append(f"| {m} | " + " | ".join(_pct(d.get(t)) for t in ths) + " |")
-    lines.append("")
     n_pairs = sum(s["num_pairs"] for s in result["sets"])
-    lines.append(f"mAP@5 (%) pooled over all {n_pairs} pairs (each pair counts once), per threshold (px):")
-    lines.append("")
-    lines.append("| method | " + " | ".join(f"{t} px" for t in ths) + " |")
-    lines.append("|" + "---|" * (len(ths) + 1))
-    for m, d in sw["pooled_mAP@5"].items():
-        lines.append(f"| {m} | " + " | ".join(_pct(d.get(t)) for t in ths) + " |")
-    lines.append("")
+    for key, title in (("mean_mAP@5_over_sets", f"Mean mAP@5 (%) over the {len(sets)} set(s)"),
+                       ("pooled_mAP@5", f"mAP@5 (%) pooled over all {n_pairs} pairs (each pair counts once)")):
+        lines.append(f"{title}, per threshold (px):")
+        lines.append("")
+        lines.append("| method | " + " | ".join(f"{t} px" for t in ths) + " |")
+        lines.append("|" + "---|" * (len(ths) + 1))
+        for m, d in sw[key].items():
+            lines.append(f"| {m} | " + " | ".join(_pct(d.get(t)) for t in ths) + " |")
+        lines.append("")
     for s in result["sets"]:
         rows = [r for r in s["variants"] if r["method"] in CLASSICAL_METHODS]
         lines.append(f"### {s['name']}: all thresholds")
