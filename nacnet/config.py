@@ -90,6 +90,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "threads": 0,  # torch intra-op threads per process (0 = torch's default); see
         # docs/training.md for OMP_WAIT_POLICY on shared machines
         "deterministic": True,  # torch.use_deterministic_algorithms (warn-only on CUDA)
+        "precision": "fp32",  # "fp32" or "bf16": the network's set layers under bf16 autocast
+        # (AMX CPUs, bf16 GPUs; geometry stays float32/float64, see nacnet.models.nacnet); a run
+        # may be resumed with the other precision (weights and optimizer state are float32)
         "log_every": 10,  # steps between scalar logs (TensorBoard, tqdm postfix)
         "val_every": 500,  # steps between validations (0 = only at the end)
         "checkpoint_every": 100,  # steps between writes of last.pt
@@ -397,6 +400,9 @@ def _check_values(conf: dict[str, Any]) -> None:
     for key in ("val_every", "num_workers", "threads", "model_loss_start"):
         if t[key] < 0:
             raise ValueError(f"config key 'train.{key}': must be >= 0, got {t[key]}")
+    if not isinstance(t["precision"], str) or t["precision"].lower() not in ("fp32", "bf16"):
+        raise ValueError(f"config key 'train.precision': expected 'fp32' or 'bf16', got {t['precision']!r}")
+    t["precision"] = t["precision"].lower()
     if t["lr"] <= 0:
         raise ValueError(f"config key 'train.lr': must be > 0, got {t['lr']}")
     if t["grad_clip"] < 0:

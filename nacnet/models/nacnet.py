@@ -14,6 +14,15 @@ Architecture (SPEC "Network"):
 - Confidence (paper eq. 2): ``C_i = Yhat_i exp(W_i) / sum_j Yhat_j exp(W_j)`` with ``Yhat`` the
   inlier probability, computed as a masked softmax of ``log Yhat + W``.
 - Weighted eight-point on ``(x_hat, C)`` gives each block's E; the last block's is the output.
+
+Precision (:meth:`NACNet.set_precision`): ``"fp32"`` runs everything in float32. ``"bf16"`` runs
+the d x d set layers and the heads' hidden layers under ``torch.autocast(dtype=bfloat16)`` (the
+CPU's AMX / the GPU's tensor cores), and keeps in float32 what carries geometry: the input
+coordinates and the input set layer (4 -> d, whose inputs differ at 1e-3 of values of order 1,
+below bf16's 3 significant digits), the residual stream ``h`` (a float32 tensor plus a bf16
+update is float32), the heads' output layers (d -> 2, d -> 4), ``delta``, ``x - delta``, the
+confidences' softmax; the weighted eight-point runs in float64 either way. Parameters stay
+float32 (autocast casts copies), so weights and checkpoints do not depend on the precision.
 """
 
 from __future__ import annotations
@@ -36,6 +45,53 @@ default_conf: dict[str, Any] = {
     "layer_norm_eps": 1e-5,  # LayerNorm epsilon of the set layers
     "mute_noise": False,  # force delta = 0 (noise-free stage 1, or a no-denoising ablation)
 }
+
+
+PRECISIONS = ("fp32", "bf16")
+
+
+def check_precision(precision: str, where: str = "precision") -> str:
+    """``precision`` if it is one of :data:`PRECISIONS`, else a ``ValueError`` naming ``where``."""
+    if not isinstance(precision, str) or precision.lower() not in PRECISIONS:
+        raise ValueError(f"{where}: expected one of {list(PRECISIONS)}, got {precision!r}")
+    return precision.lower()
+
+
+def bf16_supported(device: torch.device | str) -> bool:
+    """Whether bf16 autocast is supported and fast on ``device``: a CUDA GPU with native bf16
+    (``torch.cuda.is_bf16_supported``), or a CPU with bf16 matrix instructions (AMX or
+    AVX512-BF16, as listed in ``/proc/cpuinfo``; elsewhere bf16 is emulated and slower)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    if device.type != "cpu":
+        return False
+    return _cpu_has_bf16()
+
+
+_CPU_BF16: bool | None = None
+
+
+def _cpu_has_bf16() -> bool:
+    global _CPU_BF16
+    if _CPU_BF16 is None:
+        flags: set[str] = set()
+        try:
+            with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+                for line in f:
+                    if line.startswith("flags"):
+                        flags = set(line.split(":", 1)[1].split())
+                        break
+        except OSError:
+            pass
+        _CPU_BF16 = bool(flags & {"amx_bf16", "avx512_bf16"})
+    return _CPU_BF16
+
+
+def _linear_fp32(layer: nn.Linear, h: torch.Tensor) -> torch.Tensor:
+    """``layer(h)`` in float32 whatever autocast is in force (a small output layer)."""
+    with torch.autocast(h.device.type, enabled=False):
+        return F.linear(h.float(), layer.weight, layer.bias)
 
 
 def masked_mean(h: torch.Tensor, mask: torch.Tensor | None, count: torch.Tensor | None) -> torch.Tensor:
@@ -76,6 +132,8 @@ class ResidualSetBlock(nn.Module):
 class NACBlock(nn.Module):
     """Set encoder + classification head + noise head (one noise-aware consensus block)."""
 
+    bf16_input_layer = False  # run the input set layer under bf16 autocast too (measured: no)
+
     def __init__(self, conf: dict[str, Any]):
         super().__init__()
         d, eps = conf["dim"], conf["layer_norm_eps"]
@@ -92,18 +150,24 @@ class NACBlock(nn.Module):
         count: torch.Tensor | None,
         latent: torch.Tensor | None,
         mute_noise: bool,
+        bf16: bool = False,
     ) -> dict[str, torch.Tensor]:
-        h = self.input_layer(x, mask, count)
+        dev = x.device.type
+        with torch.autocast(dev, dtype=torch.bfloat16, enabled=bf16 and self.bf16_input_layer):
+            h = self.input_layer(x, mask, count)
         if latent is not None:
             h = h + latent
-        for block in self.res_blocks:
-            h = block(h, mask, count)
-        c = self.cls_head(h)
+        with torch.autocast(dev, dtype=torch.bfloat16, enabled=bf16):
+            for block in self.res_blocks:
+                h = block(h, mask, count)
+            c_hidden = self.cls_head[1](self.cls_head[0](h))
+            n_hidden = None if mute_noise else self.noise_head[1](self.noise_head[0](h))
+        c = _linear_fp32(self.cls_head[2], c_hidden)
         logit_out, w = c[..., 0], c[..., 1]
-        if mute_noise:
+        if n_hidden is None:
             delta = torch.zeros_like(x)
         else:
-            delta = self.noise_head(h) * self.noise_scale
+            delta = _linear_fp32(self.noise_head[2], n_hidden) * self.noise_scale
         x_hat = x - delta
         score = F.logsigmoid(-logit_out) + w  # log(Yhat exp(W))
         if mask is not None:
@@ -158,6 +222,13 @@ class NACNet(nn.Module):
         if int(self.conf["num_res_blocks"]) < 0:
             raise ValueError(f"NACNet: num_res_blocks must be >= 0, got {self.conf['num_res_blocks']}")
         self.blocks = nn.ModuleList([NACBlock(self.conf) for _ in range(self.conf["num_nac_blocks"])])
+        self.precision = "fp32"
+
+    def set_precision(self, precision: str) -> "NACNet":
+        """``"fp32"`` or ``"bf16"`` (see the module docstring for what runs in bf16); returns
+        the model. Not part of the weights: a runtime setting, like ``train()``/``eval()``."""
+        self.precision = check_precision(precision, "NACNet.set_precision")
+        return self
 
     @property
     def mute_noise(self) -> bool:
@@ -185,11 +256,14 @@ class NACNet(nn.Module):
         else:
             count = None
         mute = bool(data.get("mute_noise", self.conf["mute_noise"]))
+        bf16 = self.precision == "bf16"
+        if x.dtype != torch.float32 and bf16:
+            raise ValueError(f"NACNet: precision bf16 expects float32 input matches, got {x.dtype}")
         outs = []
         latent = None
         h = x
         for block in self.blocks:
-            o = block(h, mask, count, latent, mute)
+            o = block(h, mask, count, latent, mute, bf16)
             latent, h = o["latent"], o["x_denoised"]
             if mask is not None:
                 m = mask.to(x.dtype)

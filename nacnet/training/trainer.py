@@ -45,7 +45,7 @@ import torch
 from nacnet.config import diff_configs, save_config
 from nacnet.data.sample import to_device
 from nacnet.losses import NACNetLoss
-from nacnet.models.nacnet import NACNet
+from nacnet.models.nacnet import NACNet, bf16_supported
 from nacnet.training import checkpoint as ckpt
 from nacnet.training import distributed as ddp
 from nacnet.training.data import build_train_dataset, build_train_loader, build_val_batches
@@ -56,9 +56,11 @@ LOGGER = logging.getLogger("nacnet.training")
 # config keys that may differ between a run and its resumption (they do not change the result)
 RESUME_MUTABLE = ("train.steps", "train.val_every", "train.log_every", "train.checkpoint_every",
                   "train.progress", "train.tensorboard", "train.num_workers", "train.out_dir",
-                  "train.device", "train.threads", "data.prepare", "data.prepare_cache_dir")
+                  "train.device", "train.threads", "train.precision", "data.prepare",
+                  "data.prepare_cache_dir")
 # (train.threads changes only the floating-point summation order; data.prepare gives the same
-# samples, computed up front)
+# samples, computed up front; train.precision changes the rounding of the forward pass, and the
+# weights and optimizer state are float32 in both, so a run may switch at a resume)
 
 
 class _TqdmHandler(logging.Handler):
@@ -263,6 +265,13 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
     if state is not None:
         model.load_state_dict(state["model"], strict=True)
     model.to(device)
+    model.set_precision(tc["precision"])
+    if tc["precision"] == "bf16" and not bf16_supported(device):
+        if device.type != "cpu":
+            raise ValueError(f"train.precision=bf16: {device} has no bf16 support; use train.precision=fp32")
+        if info.is_main:
+            LOGGER.warning("train.precision=bf16: this CPU has no bf16 matrix instructions (AMX / AVX512-BF16); "
+                           "bf16 is emulated and likely slower than fp32")
     net: torch.nn.Module = model
     if info.enabled:
         from torch.nn.parallel import DistributedDataParallel
@@ -384,7 +393,8 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
                     conf["name"], model.num_parameters(), start_step, tc["steps"], tc["batch_size"],
                     info.world_size, device, out)
         policy = os.environ.get("OMP_WAIT_POLICY")
-        LOGGER.info("torch threads per process %d, OMP_WAIT_POLICY=%s, load average %s", torch.get_num_threads(),
+        LOGGER.info("precision %s, torch threads per process %d, OMP_WAIT_POLICY=%s, load average %s",
+                    tc["precision"], torch.get_num_threads(),
                     policy if policy is not None else "(unset)",
                     "/".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a")
         if device.type == "cpu" and torch.get_num_threads() > 1 and (policy or "").upper() != "PASSIVE":
@@ -483,6 +493,7 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
         "steps_this_run": step - start_step, "wall_time_s": round(wall, 2),
         "pairs_per_s": round((step - start_step) * tc["batch_size"] / max(wall, 1e-9), 3),
         "batch_size": tc["batch_size"], "world_size": info.world_size, "device": str(device),
+        "precision": tc["precision"],
         "num_skipped": num_skipped, "skipped_steps": skipped_steps[:1000],
         "best": best, "final_val": last_val, "peak_rss_mb": round(_peak_rss_mb(), 1),
         "num_parameters": model.num_parameters(), "torch": torch.__version__,
