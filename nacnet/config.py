@@ -96,6 +96,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "log_every": 10,  # steps between scalar logs (TensorBoard, tqdm postfix)
         "val_every": 500,  # steps between validations (0 = only at the end)
         "checkpoint_every": 100,  # steps between writes of last.pt
+        "snapshots": False,  # also keep the weights of every validated step (out_dir/snapshots/)
         "select_metric": "mAP@5",  # validation metric that picks best.pt (higher is better);
         # "mAP@5" is over all validation pairs, "<source>/mAP@5" over one source
         "out_dir": "${NACNET_RUNS:-runs}/nacnet",  # run folder (config, checkpoints, logs)

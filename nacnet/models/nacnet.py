@@ -44,7 +44,39 @@ default_conf: dict[str, Any] = {
     "leaky_slope": 0.1,  # LeakyReLU slope of the noise head
     "layer_norm_eps": 1e-5,  # LayerNorm epsilon of the set layers
     "mute_noise": False,  # force delta = 0 (noise-free stage 1, or a no-denoising ablation)
+    "side_info": [],  # extra input channels per match (beyond the paper): any of SIDE_INFO_KEYS
 }
+
+# side-information channels: name -> key of the sample / batch dict it is read from
+SIDE_INFO_KEYS: dict[str, str] = {"ratio": "ratios", "mutual": "mutual"}
+
+
+def side_info_features(data: dict[str, Any], names: list[str] | tuple[str, ...], shape: tuple[int, int],
+                       dtype: torch.dtype, device: torch.device) -> torch.Tensor | None:
+    """The side-information channels ``(B, N, len(names))`` of a batch dict (``ratios (B, N)``
+    Lowe ratios in (0, 1]; ``mutual (B, N)`` bool), or None when ``names`` is empty.
+
+    Raises:
+        ValueError: a channel's tensor is missing or has the wrong shape, or ratios are not finite.
+    """
+    if not names:
+        return None
+    cols = []
+    for name in names:
+        key = SIDE_INFO_KEYS[name]
+        v = data.get(key)
+        if v is None:
+            raise ValueError(f"NACNet: this model reads the side information {list(names)} and needs "
+                             f"data[{key!r}] of shape {tuple(shape)} (from nacnet.match_images or the sample dict)")
+        if not torch.is_tensor(v):
+            v = torch.as_tensor(v)
+        if tuple(v.shape) != tuple(shape):
+            raise ValueError(f"NACNet: data[{key!r}] must have shape {tuple(shape)}, got {tuple(v.shape)}")
+        v = v.to(device=device, dtype=dtype)
+        if name == "ratio" and not bool(torch.isfinite(v).all()):
+            raise ValueError("NACNet: data['ratios'] has non-finite values (expected Lowe ratios in (0, 1])")
+        cols.append(v)
+    return torch.stack(cols, -1)
 
 
 PRECISIONS = ("fp32", "bf16")
@@ -138,7 +170,7 @@ class NACBlock(nn.Module):
         super().__init__()
         d, eps = conf["dim"], conf["layer_norm_eps"]
         self.noise_scale = float(conf["noise_scale"])
-        self.input_layer = SetLayer(conf["input_dim"], d, eps)
+        self.input_layer = SetLayer(conf["input_dim"] + len(conf["side_info"]), d, eps)
         self.res_blocks = nn.ModuleList([ResidualSetBlock(d, eps) for _ in range(conf["num_res_blocks"])])
         self.cls_head = nn.Sequential(nn.Linear(d, d), nn.Softplus(), nn.Linear(d, 2))
         self.noise_head = nn.Sequential(nn.Linear(d, d), nn.LeakyReLU(conf["leaky_slope"]), nn.Linear(d, conf["input_dim"]))
@@ -151,10 +183,11 @@ class NACBlock(nn.Module):
         latent: torch.Tensor | None,
         mute_noise: bool,
         bf16: bool = False,
+        side: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         dev = x.device.type
         with torch.autocast(dev, dtype=torch.bfloat16, enabled=bf16 and self.bf16_input_layer):
-            h = self.input_layer(x, mask, count)
+            h = self.input_layer(x if side is None else torch.cat([x, side], -1), mask, count)
         if latent is not None:
             h = h + latent
         with torch.autocast(dev, dtype=torch.bfloat16, enabled=bf16):
@@ -192,7 +225,9 @@ class NACNet(nn.Module):
 
     - ``x``: ``(B, N, 4)`` normalized matches ``(p, q, p~, q~)`` (view 0 first);
     - ``mask`` (optional): ``(B, N)`` bool, True for real matches, False for padding;
-    - ``mute_noise`` (optional): bool overriding the model's setting for this call.
+    - ``mute_noise`` (optional): bool overriding the model's setting for this call;
+    - for a model with ``side_info``: ``ratios (B, N)`` (float) and / or ``mutual (B, N)``
+      (bool), the channels it reads (see :func:`side_info_features`).
 
     and returns a dict with the last block's outputs and ``blocks``, a list with one such dict
     per NAC block:
@@ -219,6 +254,11 @@ class NACNet(nn.Module):
         for key in ("dim", "num_nac_blocks", "input_dim"):
             if int(self.conf[key]) < 1:
                 raise ValueError(f"NACNet: {key} must be >= 1, got {self.conf[key]}")
+        side = self.conf["side_info"]
+        if isinstance(side, str) or not isinstance(side, (list, tuple)) or any(n not in SIDE_INFO_KEYS for n in side) \
+                or len(set(side)) != len(side):
+            raise ValueError(f"NACNet: side_info must be a list of distinct names from {sorted(SIDE_INFO_KEYS)}, got {side!r}")
+        self.conf["side_info"] = list(side)
         if int(self.conf["num_res_blocks"]) < 0:
             raise ValueError(f"NACNet: num_res_blocks must be >= 0, got {self.conf['num_res_blocks']}")
         self.blocks = nn.ModuleList([NACBlock(self.conf) for _ in range(self.conf["num_nac_blocks"])])
@@ -255,6 +295,9 @@ class NACNet(nn.Module):
             x = torch.where(mask.unsqueeze(-1), x, torch.zeros_like(x))
         else:
             count = None
+        side = side_info_features(data, self.conf["side_info"], tuple(x.shape[:2]), x.dtype, x.device)
+        if side is not None and mask is not None:
+            side = torch.where(mask.unsqueeze(-1), side, torch.zeros_like(side))
         mute = bool(data.get("mute_noise", self.conf["mute_noise"]))
         bf16 = self.precision == "bf16"
         if x.dtype != torch.float32 and bf16:
@@ -263,7 +306,7 @@ class NACNet(nn.Module):
         latent = None
         h = x
         for block in self.blocks:
-            o = block(h, mask, count, latent, mute, bf16)
+            o = block(h, mask, count, latent, mute, bf16, side)
             latent, h = o["latent"], o["x_denoised"]
             if mask is not None:
                 m = mask.to(x.dtype)

@@ -29,12 +29,13 @@ from nacnet.data.mix import MixBatchSampler, MixedDataset
 from nacnet.data.sample import collate
 
 # keys a training / validation batch needs (others are dropped before collate)
-TRAIN_KEYS = ("name", "source", "x", "x_clean", "labels", "E", "R", "t", "virtual")
+TRAIN_KEYS = ("name", "source", "x", "x_clean", "labels", "ratios", "mutual", "E", "R", "t", "virtual")
 
 # what a prepared sample keeps: the training keys (the augmentations need no more)
-PREPARED_KEYS = ("x", "x_clean", "labels", "E", "R", "t", "virtual")
+PREPARED_KEYS = ("x", "x_clean", "labels", "ratios", "mutual", "E", "R", "t", "virtual")
+PER_MATCH_PREPARED = ("x", "x_clean", "labels", "ratios", "mutual")
 PREPARED_FORMAT = "nacnet-prepared-samples"
-PREPARED_VERSION = 1
+PREPARED_VERSION = 2  # 2: ratios and mutual kept (side-information models)
 PREPARED_NAMESPACE = "train-samples"
 
 
@@ -118,7 +119,7 @@ class PreparedSource(Dataset):
             items.append(s)
         counts = [int(s["x"].shape[0]) for s in items]
         offsets = torch.tensor([0] + list(np.cumsum(counts)), dtype=torch.long)
-        per_match = ("x", "x_clean", "labels")
+        per_match = PER_MATCH_PREPARED
         store: dict[str, Any] = {"format": PREPARED_FORMAT, "format_version": PREPARED_VERSION,
                                  "names": [str(s.get("name", "")) for s in items], "offsets": offsets}
         for k in PREPARED_KEYS:
@@ -150,7 +151,7 @@ class PreparedSource(Dataset):
         st = self._store
         out: dict[str, Any] = {"name": st["names"][i]}
         for k in PREPARED_KEYS:
-            out[k] = (st[k][a:b] if k in ("x", "x_clean", "labels") else st[k][i]).clone()
+            out[k] = (st[k][a:b] if k in PER_MATCH_PREPARED else st[k][i]).clone()
         return out
 
 

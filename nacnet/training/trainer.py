@@ -57,7 +57,7 @@ LOGGER = logging.getLogger("nacnet.training")
 RESUME_MUTABLE = ("train.steps", "train.val_every", "train.log_every", "train.checkpoint_every",
                   "train.progress", "train.tensorboard", "train.num_workers", "train.out_dir",
                   "train.device", "train.threads", "train.precision", "data.prepare",
-                  "data.prepare_cache_dir")
+                  "data.prepare_cache_dir", "train.snapshots")
 # (train.threads changes only the floating-point summation order; data.prepare gives the same
 # samples, computed up front; train.precision changes the rounding of the forward pass, and the
 # weights and optimizer state are float32 in both, so a run may switch at a resume)
@@ -125,17 +125,36 @@ def _unwrap(model: torch.nn.Module) -> NACNet:
 
 
 def _init_from(model: NACNet, path: str) -> None:
+    """Load the weights of ``path`` into ``model`` (same architecture). One difference is
+    allowed: ``model`` reads side-information channels (``model.side_info``) that the source
+    model lacks. The source's input set layers are then widened with zero columns for the new
+    channels, so the new model starts as exactly the source's function of the coordinates."""
     from nacnet.pretrained import read_weights
 
     obj = read_weights(os.path.expanduser(path))
-    mine = {k: v for k, v in model.conf.items() if k != "mute_noise"}
-    theirs = {k: v for k, v in obj["model_conf"].items() if k != "mute_noise"}
+    skip = ("mute_noise", "side_info")
+    mine = {k: v for k, v in model.conf.items() if k not in skip}
+    theirs = {k: v for k, v in obj["model_conf"].items() if k not in skip}
     diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k, mine.get(k)))
     if diff:
         raise ValueError(f"train.init_from={path}: its model config differs in {diff} "
                          f"({ {k: theirs.get(k) for k in diff} } vs this run's { {k: mine.get(k) for k in diff} })")
+    my_side = list(model.conf.get("side_info", []))
+    their_side = list(obj["model_conf"].get("side_info", []))
+    state = dict(obj["state_dict"])
+    if my_side != their_side:
+        if my_side[:len(their_side)] != their_side:
+            raise ValueError(f"train.init_from={path}: its side_info {their_side} is not a prefix of this run's "
+                             f"{my_side} (only new channels after the source's can be added)")
+        base = int(model.conf["input_dim"]) + len(their_side)
+        for k, v in list(state.items()):
+            if ".input_layer." in k and k.endswith((".A.weight", ".B.weight")) and v.dim() == 2 and v.shape[1] == base:
+                pad = torch.zeros(v.shape[0], len(my_side) - len(their_side), dtype=v.dtype)
+                state[k] = torch.cat([v, pad], 1)
+        LOGGER.info("init_from %s: input layers widened with zero columns for side information %s",
+                    path, my_side[len(their_side):])
     try:
-        model.load_state_dict(obj["state_dict"], strict=True)
+        model.load_state_dict(state, strict=True)
     except RuntimeError as exc:
         raise ValueError(f"train.init_from={path}: weights do not fit the model ({str(exc).splitlines()[0]})") from None
 
@@ -373,6 +392,14 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
                 LOGGER.error("step %d: writing %s failed (%s); the previous best checkpoint is intact",
                              step, out / ckpt.BEST, exc)
         _append_jsonl(metrics_path, {"step": step, "type": "val", "time_s": round(dt, 2), **metrics})
+        if tc["snapshots"]:  # weights of every validated step, for learning curves on other data later
+            from nacnet.pretrained import save_weights
+
+            try:
+                save_weights(export_model(model), out / "snapshots" / f"step-{step:07d}.pt",
+                             meta={"step": step, "run": conf["name"], "val": metrics})
+            except OSError as exc:
+                LOGGER.error("step %d: writing the snapshot failed (%s); training goes on", step, exc)
         if writer is not None:
             for k, v in metrics.items():
                 if not k.endswith("num_pairs"):
