@@ -5,26 +5,33 @@ Examples::
     nacnet prepare --from pairs /data/my_set --out my_set-sift-2000.hdf5
     nacnet prepare --from colmap /data/scene/sparse/0 --images /data/scene/images \\
         --out scene-sift-2000.hdf5 --min-covisibility 100 --max-pairs-per-image 10
+    nacnet prepare --from photos /data/my_photos --out ~/sets/my_scene [--format hdf5]
 
-The output is read by :class:`nacnet.data.oanet_hdf5.OANetHDF5Dataset` (and by OANet-style
-code); see ``docs/data.md``.
+``--from pairs/colmap`` write an OANet-layout HDF5 file, read by
+:class:`nacnet.data.oanet_hdf5.OANetHDF5Dataset` (and by OANet-style code). ``--from photos``
+reconstructs a photo folder with pycolmap (:mod:`nacnet.data.photos`) and writes an image-pair
+set folder (the format of ``../shared/data``), plus with ``--format hdf5`` the OANet-layout file
+of its pairs (``SET/<name>-sift-<k>.hdf5``). See ``docs/data.md``.
 """
 
 from __future__ import annotations
 
 import argparse
 
-HELP = "write an OANet-layout HDF5 training/test file from an image-pair folder or a COLMAP reconstruction"
+HELP = ("write an OANet-layout HDF5 training/test file from an image-pair folder or a COLMAP reconstruction, "
+        "or an image-pair set (pseudo-GT, checked) from a folder of photos")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from nacnet.data.matching import DEFAULT_MAX_KEYPOINTS, MAX_IMAGE_SIZE
 
-    parser.add_argument("--from", dest="source", choices=("pairs", "colmap"), required=True,
+    parser.add_argument("--from", dest="source", choices=("pairs", "colmap", "photos"), required=True,
                         help="'pairs': a folder with pairs.txt (SuperGlue format: path0 path1 rot0 rot1 K0 K1 "
-                             "T_0to1) and the images; 'colmap': a COLMAP model folder (cameras, images, points3D)")
-    parser.add_argument("input", metavar="PATH", help="the image-pair folder, or the COLMAP model folder")
-    parser.add_argument("--out", required=True, metavar="FILE.hdf5", help="output file")
+                             "T_0to1) and the images; 'colmap': a COLMAP model folder (cameras, images, points3D); "
+                             "'photos': a folder of photos (DIR/images/ if present), reconstructed with pycolmap")
+    parser.add_argument("input", metavar="PATH", help="the image-pair folder, the COLMAP model folder or the photo folder")
+    parser.add_argument("--out", required=True, metavar="FILE.hdf5|SET",
+                        help="output file; --from photos: the set folder (a second run resumes it)")
     parser.add_argument("--images", metavar="DIR", help="--from colmap: folder the model's image names are relative to")
     parser.add_argument("--pairs-file", metavar="FILE",
                         help="--from pairs: a pairs file other than PATH/pairs.txt (image paths relative to PATH)")
@@ -40,6 +47,55 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache-dir", metavar="DIR", help="feature/match cache (default: $NACNET_CACHE or ~/.cache/nacnet)")
     parser.add_argument("--overwrite", action="store_true", help="replace FILE.hdf5 if it exists")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    g = parser.add_argument_group("--from photos")
+    g.add_argument("--format", choices=("pairs", "hdf5"), default="pairs",
+                   help="'pairs': the set folder only (default); 'hdf5': also SET/<name>-sift-<k>.hdf5 (OANet layout)")
+    g.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
+                   help="exhaustive (unordered photos, default) or sequential (video frames, by name order)")
+    g.add_argument("--max-side", type=int, default=1024,
+                   help="long side (px) for SIFT and of the stored undistorted images (default: %(default)s)")
+    g.add_argument("--camera", choices=("shared", "per-image"), default="shared",
+                   help="shared: one camera per device (EXIF make/model/focal, else image size; default); "
+                        "per-image: one each (internet photos)")
+    g.add_argument("--max-rotation", type=float, default=30.0, metavar="DEG",
+                   help="largest relative rotation of a pair (default: %(default)s)")
+    g.add_argument("--min-baseline", type=float, default=0.01,
+                   help="smallest baseline / scene depth of a pair (default: %(default)s)")
+    g.add_argument("--min-covis", type=float, default=0.3,
+                   help="smallest covisibility (share of one view's 3D points inside the other, min over both; "
+                        "default: %(default)s)")
+    g.add_argument("--check-min-support", type=float, default=None, metavar="RATIO",
+                   help="pseudo-GT check: smallest support ratio (default: the measured rule, see docs/data.md)")
+    g.add_argument("--check-max-rot-err", type=float, default=None, metavar="DEG",
+                   help="pseudo-GT check: largest rotation difference to PoseLib's pose (default: the measured rule)")
+    g.add_argument("--seed", type=int, default=0, help="random seed of the mapper and the check (default 0)")
+
+
+def _run_photos(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from nacnet.data.photos import PairSelection, build_photo_set
+    from nacnet.data.pose_check import CheckRule
+
+    for flag, given in (("--images", args.images is not None), ("--pairs-file", args.pairs_file is not None)):
+        if given:
+            raise ValueError(f"{flag} is not used by --from photos")
+    if args.max_side < 64:
+        raise ValueError(f"--max-side must be at least 64 px, got {args.max_side}")
+    selection = PairSelection(max_rotation_deg=args.max_rotation, min_baseline=args.min_baseline,
+                              min_covisibility=args.min_covis)
+    rule = CheckRule()
+    if args.check_min_support is not None:
+        rule = replace(rule, min_support_ratio=args.check_min_support)
+    if args.check_max_rot_err is not None:
+        rule = replace(rule, max_err_R=args.check_max_rot_err)
+    summary = build_photo_set(args.input, args.out, matcher=args.matcher, max_side=args.max_side, camera=args.camera,
+                              selection=selection, rule=rule, seed=args.seed, cache_dir=args.cache_dir,
+                              progress=not args.no_progress, hdf5=args.format == "hdf5",
+                              max_keypoints=args.max_keypoints)
+    for line in summary.lines():
+        print(line)
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,6 +105,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--max-keypoints must be positive, got {args.max_keypoints}")
     if args.max_size < 1:
         raise ValueError(f"--max-size must be positive, got {args.max_size}")
+    if args.source == "photos":
+        return _run_photos(args)
     common = dict(max_keypoints=args.max_keypoints, max_size=args.max_size, cache_dir=args.cache_dir,
                   progress=not args.no_progress, overwrite=args.overwrite)
     if args.source == "pairs":
