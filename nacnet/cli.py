@@ -27,6 +27,7 @@ SUBCOMMANDS: tuple[tuple[str, str], ...] = (
     ("train", "nacnet.commands.train"),
     ("prepare", "nacnet.commands.prepare"),
     ("export", "nacnet.commands.export"),
+    ("convert", "nacnet.commands.convert"),
 )
 
 USER_ERRORS = (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError,

@@ -20,6 +20,7 @@ from typing import Any
 
 import torch
 
+from nacnet import official
 from nacnet.io import atomic_path
 from nacnet.models.nacnet import NACNet, default_conf
 
@@ -39,7 +40,7 @@ def resolve_weights(name_or_path: str | os.PathLike | None = None) -> Path:
     if name_or_path is None:
         name_or_path = DEFAULT_WEIGHTS
     p = Path(name_or_path).expanduser()
-    if p.suffix == ".pt" or p.exists() or os.sep in str(name_or_path):
+    if p.suffix in (".pt", ".ckpt") or p.exists() or os.sep in str(name_or_path):
         if not p.exists():
             raise FileNotFoundError(f"weights file not found: {p}")
         if p.is_dir():
@@ -109,14 +110,17 @@ def read_weights(path: str | os.PathLike) -> dict[str, Any]:
     """Load and validate a weights file; clear ``ValueError`` if it is corrupt or not ours."""
     p = resolve_weights(path)
     try:
-        obj = torch.load(p, map_location="cpu", weights_only=True)
+        obj = official.torch_load(p)  # weights_only=True (plus argparse.Namespace: plain data)
     except Exception as exc:  # truncated, not a torch file, unpickling refused, ...
-        raise ValueError(f"{p}: not a readable nacnet weights file ({_load_error(p, exc)})") from None
+        raise ValueError(f"{p}: not a readable nacnet weights file or official NACNet checkpoint "
+                         f"({_load_error(p, exc)})") from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         # a training checkpoint also carries the model: accept it
         if isinstance(obj, dict) and obj.get("format") == "nacnet-checkpoint" and "model" in obj:
             obj = {"format": FORMAT, "format_version": FORMAT_VERSION, "model_conf": obj.get("model_conf", {}),
                    "state_dict": obj["model"], "meta": {"checkpoint_step": obj.get("step")}}
+        elif official.looks_like_checkpoint(obj):  # the authors' Lightning .ckpt: converted in memory
+            obj = official.convert_checkpoint(obj, p)
         else:
             raise ValueError(f"{p}: not a nacnet weights file (expected a dict with format={FORMAT!r})")
     if int(obj.get("format_version", 0)) > FORMAT_VERSION:
@@ -156,7 +160,9 @@ def load_pretrained(
 
     Args:
         name_or_path: a shipped weights name (see :func:`list_pretrained`; default
-            :data:`DEFAULT_WEIGHTS`) or the path of a weights file or training checkpoint.
+            :data:`DEFAULT_WEIGHTS`) or the path of a weights file, a training checkpoint or
+            an official NACNet Lightning ``.ckpt`` (converted in memory, stage and noise scale
+            inferred or the published models' values; see :mod:`nacnet.official`).
         device: where to put the model (default: CUDA if available, else CPU).
     Returns:
         The :class:`nacnet.NACNet` with the weights loaded; its ``meta`` attribute holds the

@@ -39,7 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, metavar="DIR",
                         help="output folder: results.md, results.json, curves.png, pairs/ (resume store)")
     parser.add_argument("--weights", default=None, metavar="NAME_OR_PATH",
-                        help="nacnet weights: a shipped name or a .pt path (default: the shipped default)")
+                        help="nacnet weights: a shipped name, a .pt path or an official NACNet .ckpt "
+                             "(default: the shipped default)")
     parser.add_argument("--device", default="cpu", help="torch device of the network (default cpu)")
     parser.add_argument("--threshold", default=None, metavar="PX|METHOD=PX,...",
                         help="pixel threshold override: one number for every thresholded method, or "

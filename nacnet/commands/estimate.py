@@ -67,7 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     """``--weights`` / ``--device`` / ``--seed`` (shared with ``nacnet demo``)."""
     parser.add_argument("--weights", metavar="NAME_OR_PATH", default=None,
-                        help="shipped weights name or a weights file (default: the shipped model)")
+                        help="shipped weights name, a weights file or an official NACNet .ckpt "
+                             "(default: the shipped model)")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1, ... (default: CUDA if available)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the subsampling of very large match sets")
 

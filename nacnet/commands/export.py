@@ -19,7 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", metavar="OUT.onnx", help="file to write")
     parser.add_argument("--format", choices=["onnx"], default="onnx", help="export format (only onnx)")
     parser.add_argument("--weights", metavar="NAME_OR_PATH", default=None,
-                        help="shipped weights name or a weights file (default: the shipped model)")
+                        help="shipped weights name, a weights file or an official NACNet .ckpt "
+                             "(default: the shipped model)")
     parser.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     parser.add_argument("--no-check", action="store_true", help="skip the onnxruntime vs torch check")
 

@@ -752,7 +752,8 @@ def _load_model(config: BenchmarkConfig) -> tuple[torch.nn.Module, dict[str, Any
         path = resolve_weights(config.weights)
     except FileNotFoundError as exc:
         raise FileNotFoundError(f"{exc}; the nacnet methods need weights: pass --weights NAME_OR_PATH "
-                                "(a .pt file from nacnet.pretrained.save_weights or a training checkpoint)") from None
+                                "(a .pt file from nacnet.pretrained.save_weights, a training checkpoint or an "
+                                "official NACNet .ckpt)") from None
     model = load_pretrained(path, device=config.device)
     info = {"weights": config.weights or DEFAULT_WEIGHTS, "weights_path": str(path),
             "weights_digest": file_digest(path), "model_conf": dict(model.conf),

@@ -121,9 +121,10 @@ def _cpu_has_bf16() -> bool:
 
 
 def _linear_fp32(layer: nn.Linear, h: torch.Tensor) -> torch.Tensor:
-    """``layer(h)`` in float32 whatever autocast is in force (a small output layer)."""
+    """``layer(h)`` in the layer's dtype (float32, float64 for a ``.double()`` model) whatever
+    autocast is in force (a small output layer)."""
     with torch.autocast(h.device.type, enabled=False):
-        return F.linear(h.float(), layer.weight, layer.bias)
+        return F.linear(h.to(layer.weight.dtype), layer.weight, layer.bias)
 
 
 def masked_mean(h: torch.Tensor, mask: torch.Tensor | None, count: torch.Tensor | None) -> torch.Tensor:
