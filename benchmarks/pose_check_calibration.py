@@ -10,6 +10,8 @@ kept. Example::
 
     nice -n 10 .venv/bin/python benchmarks/pose_check_calibration.py ../shared/data \\
         --json ~/.cache/nacnet/benchmarks/pose_check_calibration.json
+
+(at most ``--max-pairs-per-set`` pairs per set, evenly spaced over its pairs.txt, default 60).
 """
 
 from __future__ import annotations
@@ -28,11 +30,13 @@ from nacnet.data.pose_check import CheckRule, compare, estimate_pose, passes, pe
 BANDS = {"small": ((1.0, 3.0), (2.0, 5.0)), "null": ((3.0, 10.0), (5.0, 20.0))}
 
 
-def measure(root: str, wrong: int, seed: int, cache_dir: str | None) -> list[dict]:
+def measure(root: str, wrong: int, seed: int, cache_dir: str | None, max_pairs: int | None) -> list[dict]:
     rng = np.random.default_rng(seed)
     records = []
     for folder in list_sets(root):
         pairs = read_pairs_file(folder / "pairs.txt", image_root=folder)
+        if max_pairs is not None and len(pairs) > max_pairs:  # evenly spaced over the file
+            pairs = [pairs[i] for i in np.linspace(0, len(pairs) - 1, max_pairs).round().astype(int)]
         for p in tqdm(pairs, desc=folder.name):
             k0, k1 = ratio_matches(p.path0, p.path1, cache_dir=cache_dir)
             est = estimate_pose(k0, k1, p.K0, p.K1)
@@ -79,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("root", help="folder of set folders with pairs.txt (e.g. ../shared/data)")
     ap.add_argument("--json", required=True, help="per-pair records (reused if present)")
     ap.add_argument("--wrong", type=int, default=10, help="wrong poses per pair and band (default 10)")
+    ap.add_argument("--max-pairs-per-set", type=int, default=60, help="evenly spaced pairs per set (default 60)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cache-dir", default=None)
     args = ap.parse_args(argv)
@@ -86,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     if path.is_file():
         records = json.loads(path.read_text())
     else:
-        records = measure(args.root, args.wrong, args.seed, args.cache_dir)
+        records = measure(args.root, args.wrong, args.seed, args.cache_dir, args.max_pairs_per_set)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(records))
     print(table(records))

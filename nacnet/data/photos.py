@@ -174,11 +174,11 @@ def _exif_device(path: Path) -> tuple[str, str, str] | None:
 
 
 def _image_size(path: Path) -> tuple[int, int]:
-    from PIL import Image, ImageOps
+    from PIL import Image
 
     try:
         with Image.open(path) as im:
-            return ImageOps.exif_transpose(im).size if im.getexif().get(274, 1) != 1 else im.size
+            return im.size
     except (OSError, SyntaxError, ValueError) as exc:
         raise ValueError(f"cannot read image {path}: {exc}") from None
 
@@ -208,12 +208,13 @@ def _pycolmap() -> Any:
     return import_pycolmap()
 
 
-def _db_image_names(db_path: Path) -> set[str]:
+def _db_cameras(db_path: Path) -> dict[str, int]:
+    """Camera id of every image of the database that has keypoints, by name."""
     pycolmap = _pycolmap()
     if not db_path.is_file():
-        return set()
+        return {}
     with pycolmap.Database.open(str(db_path)) as db:
-        return {im.name for im in db.read_all_images() if db.exists_keypoints(im.image_id)}
+        return {im.name: int(im.camera_id) for im in db.read_all_images() if db.exists_keypoints(im.image_id)}
 
 
 def _largest_model(sparse: Path) -> Path | None:
@@ -255,23 +256,25 @@ def reconstruct(
 
     # 1. features, one extraction call per camera group (CameraMode.SINGLE: one camera each)
     t0 = time.perf_counter()
-    done = _db_image_names(db_path)
+    done = _db_cameras(db_path)
     groups = camera_groups(root, names, camera)
-    todo = [[n for n in g if n not in done] for g in groups]
-    todo = [g for g in todo if g]
+    todo = [([n for n in g if n not in done], next((done[n] for n in g if n in done), None)) for g in groups]
+    todo = [(g, cam) for g, cam in todo if g]
     if not todo:
         reused.append("features")
     ext = pycolmap.FeatureExtractionOptions()
     ext.max_image_size = int(max_side)
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "SIMPLE_RADIAL"
-    with tqdm(total=len(names), initial=len(names) - sum(map(len, todo)), desc="SIFT features", unit="img",
+    with tqdm(total=len(names), initial=len(names) - sum(len(g) for g, _ in todo), desc="SIFT features", unit="img",
               disable=not progress) as bar:
-        for g in todo:
+        for g, cam in todo:
+            reader = pycolmap.ImageReaderOptions()
+            reader.camera_model = "SIMPLE_RADIAL"
+            if cam is not None:  # an interrupted extraction: the rest of the group joins its camera
+                reader.existing_camera_id = cam
             pycolmap.extract_features(str(db_path), str(root), image_names=g, camera_mode=pycolmap.CameraMode.SINGLE,
                                       reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
             bar.update(len(g))
-    missing = sorted(set(names) - _db_image_names(db_path))
+    missing = sorted(set(names) - set(_db_cameras(db_path)))
     if len(missing) == len(names):
         raise ValueError(f"pycolmap could not read any image of {root}")
     times["features"] = time.perf_counter() - t0

@@ -186,3 +186,48 @@ def test_check_rule_on_true_gt_and_wrong_poses(shared_data):
             Rw, tw = pose_check.perturb(p.R, p.t, rng)
             ok, why = pose_check.passes(pose_check.compare(Rw, tw, est, k0, k1, p.K0, p.K1), rule)
             assert not ok and why
+
+
+def test_sequential_matcher_and_hdf5(lund, tmp_path):
+    """--matcher sequential on 6 frames in name order, and --format hdf5 (the OANet layout of
+    the kept pairs, read back by OANetHDF5Dataset)."""
+    from nacnet.data.oanet_hdf5 import OANetHDF5Dataset
+
+    photos = lund[0]
+    folder = tmp_path / "seq"
+    folder.mkdir()
+    for p in sorted((photos / "images").iterdir())[:6]:
+        shutil.copy(p, folder / p.name)
+    out = tmp_path / "seq_set"
+    s = build_photo_set(folder, out, matcher="sequential", max_side=256, hdf5=True, max_keypoints=500,
+                        progress=False, log=lambda m: None)
+    assert s.registered == 6 and s.kept > 0
+    assert s.hdf5 == out / "seq_set-sift-500.hdf5"
+    ds = OANetHDF5Dataset(s.hdf5)
+    assert len(ds) == s.kept
+    pairs = read_pairs_file(out / "pairs.txt")
+    np.testing.assert_allclose(ds[0]["R"].double().numpy(), pairs[0].R, atol=1e-6)
+
+
+def test_camera_groups_by_device(tmp_path):
+    from PIL import Image
+
+    from nacnet.data.photos import camera_groups
+
+    def save(name, make, model, size=(64, 48)):
+        im = Image.new("RGB", size)
+        exif = Image.Exif()
+        if make:
+            exif[271], exif[272] = make, model
+        im.save(tmp_path / name, exif=exif)
+
+    save("a.jpg", "Canon", "A10")
+    save("b.jpg", "Canon", "A10")
+    save("c.jpg", "NIKON", "D3X")
+    save("d.jpg", None, None)
+    save("e.jpg", None, None, size=(48, 64))
+    names = ["a.jpg", "b.jpg", "c.jpg", "d.jpg", "e.jpg"]
+    assert camera_groups(tmp_path, names, "shared") == [["a.jpg", "b.jpg"], ["c.jpg"], ["d.jpg"], ["e.jpg"]]
+    assert camera_groups(tmp_path, names, "per-image") == [[n] for n in names]
+    with pytest.raises(ValueError, match="camera"):
+        camera_groups(tmp_path, names, "single")
