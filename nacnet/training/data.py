@@ -57,16 +57,23 @@ class MemoryCache(Dataset):
         return {k: (v.clone() if torch.is_tensor(v) else v) for k, v in self._items[i].items()}
 
 
+# the modules a prepared sample's content depends on (others in nacnet.data, e.g. the photo
+# reconstruction or the COLMAP reader, do not change it and must not invalidate the cache)
+SAMPLE_MODULES = ("data/sample.py", "data/synthetic.py", "data/image_pairs.py", "data/matching.py",
+                  "geometry/*.py")
+
+
 def code_digest() -> str:
-    """Digest of the code a sample depends on (every module of :mod:`nacnet.data` and
-    :mod:`nacnet.geometry`): prepared samples of another code version are never reused."""
+    """Digest of the code a sample depends on (:data:`SAMPLE_MODULES`: the sample builder, the
+    synthetic generator, the image-pair reader, the SIFT matcher and :mod:`nacnet.geometry`):
+    prepared samples of another code version are never reused."""
     import nacnet
 
     pkg = Path(nacnet.__file__).resolve().parent
     h = hashlib.blake2b(digest_size=16)
-    for sub in ("data", "geometry"):
-        for f in sorted((pkg / sub).glob("*.py")):
-            h.update(f.name.encode())
+    for pattern in SAMPLE_MODULES:
+        for f in sorted(pkg.glob(pattern)):
+            h.update(str(f.relative_to(pkg)).encode())
             h.update(f.read_bytes())
     return h.hexdigest()
 

@@ -99,3 +99,24 @@ def test_training_with_prepared_samples_gives_the_same_weights(tmp_path, tiny_co
     b = read_weights(prepared["weights"])["state_dict"]
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert np.isclose(plain["final_val"]["f1"], prepared["final_val"]["f1"])
+
+
+def test_code_digest_follows_the_sample_modules_only(tmp_path, monkeypatch):
+    import nacnet
+    from nacnet.training.data import code_digest
+
+    pkg = tmp_path / "nacnet"
+    for rel in ("data/sample.py", "data/synthetic.py", "data/image_pairs.py", "data/matching.py",
+                "geometry/solver.py", "data/photos.py"):
+        (pkg / rel).parent.mkdir(parents=True, exist_ok=True)
+        (pkg / rel).write_text(f"# {rel}\n")
+    monkeypatch.setattr(nacnet, "__file__", str(pkg / "__init__.py"))
+    d0 = code_digest()
+    (pkg / "data" / "photos.py").write_text("# changed\n")  # not a sample module
+    (pkg / "data" / "colmap.py").write_text("# new\n")
+    assert code_digest() == d0
+    (pkg / "geometry" / "solver.py").write_text("# changed\n")
+    d1 = code_digest()
+    assert d1 != d0
+    (pkg / "data" / "synthetic.py").write_text("# changed\n")
+    assert code_digest() != d1
