@@ -11,6 +11,11 @@ last block and only when enabled (stage 2).
   ``clamp`` (0.1), averaged.
 - :func:`noise_loss`: L2 distance between the denoised and the noise-free matches over the GT
   inliers, per view, averaged over the pair's inliers, the two views summed.
+- :func:`outlier_mass_loss` (beyond the paper, weight ``weight_mass``, 0 = off): ``-log`` of the
+  share of the weighted eight-point's confidence that lies on GT inliers. The weighted DLT is
+  exact on noise-free inliers only when the outliers carry (almost) no weight; this term asks for
+  that directly, with a gradient that does not vanish while E is still far off (where the
+  clamped model loss saturates) and that concentrates on the outliers that carry weight.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ default_loss_conf: dict[str, Any] = {
     "weight_cls": 1.0,  # weight of the whole classification term
     "weight_model": 1.0,  # a_mod
     "weight_noise": 100.0,  # a_ns
+    "weight_mass": 0.0,  # weight of outlier_mass_loss (beyond the paper; 0 = the paper's loss)
     "model_clamp": 0.1,  # clamp of each virtual point's symmetric epipolar distance
     "blocks": "all",  # "all" (stage 1) or "last" (stage 2)
     "noise": False,  # add the noise loss on the last block (stage 2)
@@ -97,6 +103,24 @@ def noise_loss(
     return l0 + l1
 
 
+def outlier_mass_loss(confidence: torch.Tensor, labels: torch.Tensor, mask: torch.Tensor | None = None,
+                      eps: float = 1e-6) -> torch.Tensor:
+    """``-log(sum of the confidence over the GT inliers + eps)`` per pair.
+
+    Args:
+        confidence: ``(B, N)`` weights of the weighted eight-point (sum to 1 per pair);
+        labels: ``(B, N)`` bool GT inliers; mask: ``(B, N)`` bool real matches.
+    Returns:
+        ``(B,)``; 0 for a pair without GT inliers (nothing to put the weight on).
+    """
+    m = labels.bool()
+    if mask is not None:
+        m = m & mask.bool()
+    inlier_mass = (confidence * m.to(confidence.dtype)).sum(-1)
+    loss = -torch.log(inlier_mass.clamp_min(0.0) + eps)
+    return torch.where(m.any(-1), loss, torch.zeros_like(loss))
+
+
 class NACNetLoss(nn.Module):
     """The training loss. ``NACNetLoss(**conf)`` (keys: :data:`default_loss_conf`).
 
@@ -125,15 +149,22 @@ class NACNetLoss(nn.Module):
         out: dict[str, torch.Tensor] = {}
         cls_sum = 0.0
         mod_sum = 0.0
+        mass_sum = 0.0
         first = len(pred["blocks"]) - len(blocks)
         for k, b in enumerate(blocks, start=first):
             l_cls = classification_loss(b["logits"], labels, mask, c["beta_in"], c["beta_out"]).mean()
             l_mod = model_loss(b["E"], virtual, c["model_clamp"]).mean()
+            if c["weight_mass"]:
+                l_mass = outlier_mass_loss(b["confidence"], labels, mask).mean()
+                mass_sum = mass_sum + l_mass
+                out[f"mass/{k}"] = l_mass.detach()
             out[f"cls/{k}"] = l_cls.detach()
             out[f"model/{k}"] = l_mod.detach()
             cls_sum = cls_sum + l_cls
             mod_sum = mod_sum + l_mod
         total = c["weight_cls"] * cls_sum + c["weight_model"] * mod_sum
+        if c["weight_mass"]:
+            total = total + c["weight_mass"] * mass_sum
         if c["noise"]:
             l_ns = noise_loss(pred["blocks"][-1]["x_denoised"], batch["x_clean"], labels, mask).mean()
             total = total + c["weight_noise"] * l_ns

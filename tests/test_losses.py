@@ -69,3 +69,33 @@ def test_unknown_loss_key():
         NACNetLoss(blocks="first")
     with pytest.raises(ValueError):
         NACNetLoss(bta_in=1)
+
+
+def test_outlier_mass_loss_hand_computed():
+    import math
+
+    from nacnet.losses import outlier_mass_loss
+
+    conf = torch.tensor([[0.5, 0.25, 0.25, 0.0], [0.1, 0.2, 0.3, 0.4], [0.5, 0.5, 0.0, 0.0]])
+    labels = torch.tensor([[True, True, False, False], [False, False, False, False], [True, False, True, True]])
+    mask = torch.tensor([[True] * 4, [True] * 4, [True, True, False, False]])
+    got = outlier_mass_loss(conf, labels, mask, eps=0.0)
+    # pair 0: inlier mass 0.75; pair 1: no inliers -> 0; pair 2: padding labels ignored, mass 0.5
+    torch.testing.assert_close(got, torch.tensor([-math.log(0.75), 0.0, -math.log(0.5)]))
+
+
+def test_weight_mass_adds_the_term_and_zero_is_the_papers_loss():
+    from nacnet.losses import NACNetLoss, outlier_mass_loss
+
+    torch.manual_seed(0)
+    B, N = 2, 30
+    conf = torch.softmax(torch.randn(B, N), -1)
+    labels = torch.rand(B, N) < 0.5
+    E = torch.eye(3).expand(B, 3, 3).clone()
+    pred = {"blocks": [{"logits": torch.randn(B, N), "E": E, "confidence": conf,
+                        "x_denoised": torch.zeros(B, N, 4)}]}
+    batch = {"labels": labels, "mask": torch.ones(B, N, dtype=torch.bool), "E": E.double(),
+             "x_clean": torch.zeros(B, N, 4)}
+    plain = NACNetLoss(blocks="last")(pred, batch)["total"]
+    with_mass = NACNetLoss(blocks="last", weight_mass=2.0)(pred, batch)["total"]
+    torch.testing.assert_close(with_mass - plain, 2.0 * outlier_mass_loss(conf, labels).mean())
