@@ -104,7 +104,7 @@ import torch
 
 from nacnet.eval.protocol import MIN_INLIERS, OUTLIER_PROB_THRESHOLD, pose_from_prediction
 from nacnet.geometry import dlt_rows, essential_from_pose, sampson_distance, to_normalized, to_pixels
-from nacnet.models.nacnet import NACNet
+from nacnet.models.nacnet import NACNet, with_precision
 
 __all__ = [
     "MIN_MATCHES",
@@ -184,10 +184,13 @@ def _model_device(model: NACNet) -> torch.device:
         return torch.device("cpu")
 
 
-def _resolve_model(model: NACNet | None, device: str | torch.device | None) -> tuple[NACNet, torch.device]:
+def _resolve_model(model: NACNet | None, device: str | torch.device | None,
+                   precision: str | None = None) -> tuple[NACNet, torch.device]:
+    """The model to run (``precision`` given: a shallow copy in that precision, sharing the
+    weights; the caller's model is not changed) and its device."""
     if model is None:
         model = get_default_model(device)
-        return model, _model_device(model)
+        return with_precision(model, precision), _model_device(model)
     model = getattr(model, "module", model)  # DDP / DataParallel wrappers
     if not isinstance(model, NACNet):
         raise ValueError(f"model: expected a nacnet.NACNet (or None for the shipped one), got {type(model).__name__}")
@@ -197,7 +200,7 @@ def _resolve_model(model: NACNet | None, device: str | torch.device | None) -> t
         if dev.type != mdev.type or (dev.index is not None and mdev.index is not None and dev.index != mdev.index):
             raise ValueError(f"device={str(dev)!r} but the model is on {str(mdev)!r}; move the model "
                              "(model.to(device)) or leave device=None")
-    return model, mdev
+    return with_precision(model, precision), mdev
 
 
 # ----------------------------------------------------------------------------------------------
@@ -710,6 +713,7 @@ def estimate_relative_pose(
     seed: int = 0,
     min_inliers: int = MIN_INLIERS,
     checks: bool = True,
+    precision: str | None = None,
 ) -> dict[str, Any]:
     """Relative pose of one calibrated pair from its pixel matches, with NACNet.
 
@@ -727,6 +731,10 @@ def estimate_relative_pose(
         seed: seed of that subsampling.
         min_inliers: fewer predicted inliers (or inliers in front of both cameras) fail.
         checks: degeneracy checks (module docstring); False: the lineage's protocol only.
+        precision: ``"fp32"``, ``"bf16"`` or ``"auto"`` for this call (None: the model's own
+            setting, :meth:`nacnet.NACNet.set_precision`; the shipped model loads with
+            ``"auto"``: bf16 where the CPU / GPU has bf16 matrix instructions). The pose and
+            every check run in float64 either way; see ``docs/usage.md``, "Precision".
     Returns:
         dict with the keys :data:`RESULT_KEYS` (module docstring): ``E, R, t`` (X1 = R X0 + t,
         ``|t| = 1``; None unless ``success``), ``inliers (N,)`` bool, ``scores (N,)``,
@@ -737,7 +745,7 @@ def estimate_relative_pose(
         FileNotFoundError: ``model=None`` and no shipped weights in this build.
     """
     _check_options(max_matches, seed, min_inliers)
-    model, dev = _resolve_model(model, device)
+    model, dev = _resolve_model(model, device, precision)
     k0, k1 = check_keypoints(kpts0, kpts1, dev)
     K0t = check_intrinsics(K0, "K0", dev)
     K1t = check_intrinsics(K1, "K1", dev)
@@ -795,6 +803,7 @@ def estimate_relative_pose_batch(
     seed: int = 0,
     min_inliers: int = MIN_INLIERS,
     checks: bool = True,
+    precision: str | None = None,
 ) -> list[dict[str, Any]]:
     """Relative poses of many pairs at once (one network call on a GPU; on a CPU cache-sized chunks
     of pairs, :data:`CPU_CHUNK_MATCHES` matches per call, which is faster per pair than one call
@@ -805,7 +814,8 @@ def estimate_relative_pose_batch(
             have different N_i), or padded ``(B, N, 2)`` arrays / tensors with ``mask``.
         K0, K1: ``(3, 3)`` shared by all pairs, ``(B, 3, 3)``, or a list of B ``(3, 3)``.
         mask: for padded input, ``(B, N)`` bool (True = real match); None: all real.
-        model, device, max_matches, seed, min_inliers, checks: as :func:`estimate_relative_pose`.
+        model, device, max_matches, seed, min_inliers, checks, precision: as
+            :func:`estimate_relative_pose`.
     Returns:
         a list of B result dicts as :func:`estimate_relative_pose` returns, in input order; each
         pair's result equals the single-pair call's up to float32 summation order. Per-match
@@ -813,7 +823,7 @@ def estimate_relative_pose_batch(
         denoised = input) for padded input.
     """
     _check_options(max_matches, seed, min_inliers)
-    model, dev = _resolve_model(model, device)
+    model, dev = _resolve_model(model, device, precision)
     if isinstance(kpts0, (list, tuple)):  # one array per pair (a nested list is read the same way)
         if not isinstance(kpts1, (list, tuple)) or len(kpts1) != len(kpts0):
             raise ValueError(f"kpts1: expected a list of {len(kpts0)} arrays like kpts0, got "

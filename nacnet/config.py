@@ -93,6 +93,8 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "precision": "fp32",  # "fp32" or "bf16": the network's set layers under bf16 autocast
         # (AMX CPUs, bf16 GPUs; geometry stays float32/float64, see nacnet.models.nacnet); a run
         # may be resumed with the other precision (weights and optimizer state are float32)
+        "compile": False,  # torch.compile the NAC blocks (NACNet.set_compile; inductor, CPU and
+        # CUDA): a one-time compile at the first step, then faster steps; eager where unavailable
         "log_every": 10,  # steps between scalar logs (TensorBoard, tqdm postfix)
         "val_every": 500,  # steps between validations (0 = only at the end)
         "checkpoint_every": 100,  # steps between writes of last.pt

@@ -22,7 +22,7 @@ import torch
 
 from nacnet import official
 from nacnet.io import atomic_path
-from nacnet.models.nacnet import NACNet, default_conf
+from nacnet.models.nacnet import NACNet, default_conf, resolve_precision
 
 FORMAT = "nacnet-weights"
 FORMAT_VERSION = 1
@@ -154,7 +154,8 @@ def _load_error(p: Path, exc: Exception) -> str:
 
 
 def load_pretrained(
-    name_or_path: str | os.PathLike | None = None, device: str | torch.device | None = None
+    name_or_path: str | os.PathLike | None = None, device: str | torch.device | None = None,
+    precision: str | None = None, compile: bool = False,
 ) -> NACNet:
     """Load NACNet weights offline, ready for inference (``eval()`` mode).
 
@@ -164,6 +165,12 @@ def load_pretrained(
             an official NACNet Lightning ``.ckpt`` (converted in memory, stage and noise scale
             inferred or the published models' values; see :mod:`nacnet.official`).
         device: where to put the model (default: CUDA if available, else CPU).
+        precision: ``"fp32"``, ``"bf16"`` or ``"auto"`` / None (default: bf16 where the device
+            has bf16 matrix instructions, see :func:`nacnet.models.nacnet.resolve_precision`);
+            the model's :meth:`~nacnet.NACNet.set_precision`.
+        compile: run the NAC blocks through ``torch.compile`` (:meth:`~nacnet.NACNet.set_compile`):
+            faster per pair after a one-time compile (tens of seconds on a CPU) at the first
+            call; for many pairs in one process. Eager with one warning where unavailable.
     Returns:
         The :class:`nacnet.NACNet` with the weights loaded; its ``meta`` attribute holds the
         file's metadata.
@@ -186,4 +193,7 @@ def load_pretrained(
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     model.meta = obj.get("meta", {})
+    model.set_precision(resolve_precision(precision, device))
+    if compile:
+        model.set_compile(True)
     return model.to(device).eval()

@@ -42,6 +42,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="nacnet weights: a shipped name, a .pt path or an official NACNet .ckpt "
                              "(default: the shipped default)")
     parser.add_argument("--device", default="cpu", help="torch device of the network (default cpu)")
+    parser.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                        help="network precision (default auto: bf16 where the device has bf16 matrix "
+                             "instructions, else fp32)")
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile the network (one-time compile, then faster per pair)")
     parser.add_argument("--threshold", default=None, metavar="PX|METHOD=PX,...",
                         help="pixel threshold override: one number for every thresholded method, or "
                              "method=px pairs (e.g. opencv-magsac=1,poselib=0.5)")
@@ -89,6 +94,8 @@ def run(args: argparse.Namespace) -> int:
         nacnet_input=args.nacnet_input,
         weights=args.weights,
         device=args.device,
+        precision=args.precision,
+        compile=bool(args.compile),
         torch_threads=args.torch_threads or None,
         seed=args.seed,
         max_pairs=args.max_pairs,

@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
 
     out_dir = _check_output_dir(args.out, "--out")
     pair = read_pairs_file(DEMO_DIR / "pairs.txt")[0]
-    model = load_model(args.weights, args.device)
+    model = load_model(args.weights, args.device, args.precision)
     R_gt, t_gt = pair.R, pair.t / np.linalg.norm(pair.t)
 
     t0 = time.perf_counter()

@@ -65,12 +65,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_model_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--weights`` / ``--device`` / ``--seed`` (shared with ``nacnet demo``)."""
+    """``--weights`` / ``--device`` / ``--seed`` / ``--precision`` (shared with ``nacnet demo``)."""
     parser.add_argument("--weights", metavar="NAME_OR_PATH", default=None,
                         help="shipped weights name, a weights file or an official NACNet .ckpt "
                              "(default: the shipped model)")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1, ... (default: CUDA if available)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the subsampling of very large match sets")
+    parser.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                        help="network precision (default auto: bf16 where the CPU / GPU has bf16 matrix "
+                             "instructions, else fp32; the pose is computed in float64 either way)")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -212,8 +215,9 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
-def load_model(weights: str | None, device: str | None):
-    """The model of ``--weights`` (default: the shipped one), with a readable error."""
+def load_model(weights: str | None, device: str | None, precision: str | None = None):
+    """The model of ``--weights`` (default: the shipped one) in ``--precision`` (None / "auto":
+    :func:`nacnet.models.nacnet.resolve_precision`), with a readable error."""
     import torch
 
     from nacnet.api import get_default_model
@@ -227,8 +231,10 @@ def load_model(weights: str | None, device: str | None):
         if dev.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"--device {device}: CUDA is not available on this machine")
     if weights is None:
-        return get_default_model(device)
-    return load_pretrained(weights, device)
+        from nacnet.models.nacnet import with_precision
+
+        return with_precision(get_default_model(device), precision or "auto")
+    return load_pretrained(weights, device, precision)
 
 
 def pose_error_vs_gt(result: dict[str, Any], R_gt: np.ndarray, t_gt: np.ndarray) -> tuple[float, float]:
@@ -271,7 +277,7 @@ def run(args: argparse.Namespace) -> int:
         if K0 is None:
             K0, K1 = pK0, pK1
             k_note = f"from {pair.source}, line {pair.line}"
-    model = load_model(args.weights, args.device)
+    model = load_model(args.weights, args.device, args.precision)
 
     t0 = time.perf_counter()
     max_size = matching.MAX_IMAGE_SIZE if args.max_size is None else args.max_size

@@ -191,6 +191,11 @@ class BenchmarkConfig:
       defaults ``"ratio"`` (the paper's baselines) and ``"all"`` (the lineage's protocol).
     - ``weights``: nacnet weights name or path (default: the shipped default weights).
     - ``device``: torch device of the network (default ``"cpu"``).
+    - ``precision``: the network's precision, ``"fp32"``, ``"bf16"`` or ``"auto"`` (default:
+      bf16 where the device has bf16 matrix instructions; a ``model`` object passed to
+      :func:`run_benchmark` keeps its own unless this is ``"fp32"`` / ``"bf16"``).
+    - ``compile``: ``torch.compile`` the network (:meth:`nacnet.NACNet.set_compile`); the
+      one-time compile happens in the warm-up, outside the timed pairs.
     - ``torch_threads``: ``torch.set_num_threads`` during the run (default 1, single-threaded as
       the classical methods; None leaves torch's setting); restored afterwards.
     - ``seed``: seed of PoseLib's RANSAC (OpenCV's are fixed internally, see baselines).
@@ -212,6 +217,8 @@ class BenchmarkConfig:
     nacnet_input: str = "all"
     weights: str | None = None
     device: str = "cpu"
+    precision: str = "auto"
+    compile: bool = False
     torch_threads: int | None = 1
     seed: int = 0
     max_pairs: int | None = None
@@ -226,6 +233,12 @@ class BenchmarkConfig:
 
     def __post_init__(self) -> None:
         self.methods = parse_methods(self.methods)
+        if self.precision is None or str(self.precision).lower() == "auto":
+            self.precision = "auto"
+        else:
+            from nacnet.models.nacnet import check_precision
+
+            self.precision = check_precision(self.precision, "precision (fp32, bf16 or auto)")
         self.thresholds_px = parse_thresholds(self.thresholds_px)
         self.sweep_thresholds_px = tuple(_positive_px(v, "sweep threshold") for v in self.sweep_thresholds_px)
         if not self.sweep_thresholds_px:
@@ -686,7 +699,8 @@ class _PairStore:
         self._f.close()
 
 
-def _variant_key(variant: Variant, config: BenchmarkConfig, weights_digest: str | None) -> str:
+def _variant_key(variant: Variant, config: BenchmarkConfig, weights_digest: str | None,
+                 precision: str = "fp32") -> str:
     import cv2
 
     from nacnet import __version__
@@ -703,6 +717,10 @@ def _variant_key(variant: Variant, config: BenchmarkConfig, weights_digest: str 
         parts += [config.opencv_max_iters, config.opencv_prob]
     if variant.method in NETWORK_METHODS:
         parts += [weights_digest, config.device, torch.__version__, config.torch_threads]
+        if precision != "fp32":  # (fp32 records keep the keys they had before precision existed)
+            parts.append(precision)
+        if config.compile:
+            parts.append("compiled")
     return hash_key(*parts)[:16]
 
 
@@ -754,7 +772,7 @@ def _load_model(config: BenchmarkConfig) -> tuple[torch.nn.Module, dict[str, Any
         raise FileNotFoundError(f"{exc}; the nacnet methods need weights: pass --weights NAME_OR_PATH "
                                 "(a .pt file from nacnet.pretrained.save_weights, a training checkpoint or an "
                                 "official NACNet .ckpt)") from None
-    model = load_pretrained(path, device=config.device)
+    model = load_pretrained(path, device=config.device, precision=config.precision, compile=config.compile)
     info = {"weights": config.weights or DEFAULT_WEIGHTS, "weights_path": str(path),
             "weights_digest": file_digest(path), "model_conf": dict(model.conf),
             "num_parameters": int(model.num_parameters()),
@@ -831,7 +849,13 @@ def _run_benchmark(
         if model is None:
             model, model_info = _load_model(config)
         else:
+            from nacnet.models.nacnet import with_precision
+
             model = model.to(config.device).eval()
+            if config.precision != "auto":
+                model = with_precision(model, config.precision)
+            if config.compile:
+                model.set_compile(True)
             digest = hash_key(*(f"{k}:{tuple(v.shape)}:{v.dtype}".encode() + v.detach().cpu().contiguous().numpy().tobytes()
                                 for k, v in model.state_dict().items()))
             model_info = {"weights": "(model object)", "weights_digest": digest, "model_conf": dict(model.conf),
@@ -849,6 +873,9 @@ def _run_benchmark(
 
     out = Path(out_dir) if out_dir is not None else None
     weights_digest = model_info.get("weights_digest") if model_info else None
+    precision = str(getattr(model, "precision", "fp32")) if model_info else "fp32"
+    if model_info:
+        model_info["precision"] = precision
     mem = {"classical": _PeakMemory("cpu"), "network": _PeakMemory(config.device)}
     started = time.time()
     from tqdm.auto import tqdm
@@ -863,7 +890,7 @@ def _run_benchmark(
                 stores[v.label] = None
                 continue
             path = out / "pairs" / f"{_slug(source.name)}-{source.key[:12]}" / \
-                f"{_slug(v.label)}-{_variant_key(v, config, weights_digest)}.jsonl"
+                f"{_slug(v.label)}-{_variant_key(v, config, weights_digest, precision)}.jsonl"
             stores[v.label] = _PairStore(path, config.resume)
         memory: dict[str, dict[int, dict[str, Any]]] = {v.label: {} for v in variants}
         stats = {"num_matches": [], "num_ratio": [], "inlier_ratio_all": [], "inlier_ratio_ratio": []}
@@ -1053,6 +1080,8 @@ def render_markdown(result: Mapping[str, Any]) -> str:
     ]
     if meta.get("model"):
         m = meta["model"]
+        lines.append(f"- nacnet precision: {m.get('precision', 'fp32')} (the network's forward pass; pose and "
+                     "checks in float64).")
         lines.append(f"- nacnet weights: `{m.get('weights')}` ({m.get('num_parameters')} parameters), "
                      f"device {cfg['device']}, torch threads {meta['threads']['torch']}.")
         if isinstance(m.get("training_data"), dict):

@@ -101,6 +101,33 @@ def bf16_supported(device: torch.device | str) -> bool:
     return _cpu_has_bf16()
 
 
+def resolve_precision(precision: str | None, device: torch.device | str) -> str:
+    """``"fp32"`` or ``"bf16"`` for ``device``: ``None`` or ``"auto"`` give ``"bf16"`` where
+    :func:`bf16_supported` (the measured default, see ``benchmarks/RESULTS.md``), else
+    ``"fp32"``; an explicit ``"fp32"`` / ``"bf16"`` is returned as is (bf16 on a CPU without bf16
+    instructions is emulated: correct, slower). Other values: ``ValueError``."""
+    if precision is None or (isinstance(precision, str) and precision.lower() == "auto"):
+        return "bf16" if bf16_supported(device) else "fp32"
+    return check_precision(precision, "precision (fp32, bf16 or auto)")
+
+
+def with_precision(model: "NACNet", precision: str | None) -> "NACNet":
+    """``model`` itself when ``precision`` is None or already its precision, else a shallow copy
+    that shares its parameters and buffers and runs in ``precision`` (the caller's model is not
+    changed)."""
+    if precision is None:
+        return model
+    dev = next(model.parameters()).device
+    p = resolve_precision(precision, dev)
+    if p == model.precision:
+        return model
+    import copy
+
+    out = copy.copy(model)  # shares _parameters / _modules: no weight copy
+    out.precision = p
+    return out
+
+
 _CPU_BF16: bool | None = None
 
 
@@ -125,6 +152,76 @@ def _linear_fp32(layer: nn.Linear, h: torch.Tensor) -> torch.Tensor:
     autocast is in force (a small output layer)."""
     with torch.autocast(h.device.type, enabled=False):
         return F.linear(h.to(layer.weight.dtype), layer.weight, layer.bias)
+
+
+# ----------------------------------------------------------------------------------------------
+# torch.compile of the NAC blocks (NACNet.set_compile)
+
+_COMPILED_FN: Any = None  # the compiled block function, shared by every block and model
+_COMPILE_SEEN: set[tuple] = set()  # call signatures compiled so far (their time is logged once)
+_COMPILE_FAILED: str | None = None  # why compilation is unavailable in this process
+
+
+def _block_call(block: "NACBlock", *args: Any) -> dict[str, torch.Tensor]:
+    return NACBlock.forward(block, *args)
+
+
+def _compiled_forward(block: "NACBlock", x: torch.Tensor, mask: torch.Tensor | None, count: torch.Tensor | None,
+                      latent: torch.Tensor | None, *rest: Any) -> dict[str, torch.Tensor]:
+    """``NACBlock.forward`` through the compiled function (installed as a block's ``forward`` by
+    :meth:`NACNet.set_compile`). The first block's missing latent becomes zeros and a missing
+    mask all-True, so every block and every call, masked or not, shares one compiled graph per
+    (training / inference, precision, noise muting, batch of one / several); shapes are dynamic,
+    so a new number of matches does not recompile. Falls back to eager on a compile failure."""
+    global _COMPILED_FN, _COMPILE_FAILED
+    import logging
+    import time
+
+    if _COMPILE_FAILED is not None or torch.compiler.is_compiling():
+        return NACBlock.forward(block, x, mask, count, latent, *rest)
+    B, N = x.shape[:2]
+    if mask is None:
+        mask = torch.ones(B, N, dtype=torch.bool, device=x.device)
+        count = torch.full((B, 1), float(N), dtype=x.dtype, device=x.device)
+    if latent is None:
+        latent = torch.zeros(B, N, block.input_layer.A.out_features, dtype=x.dtype, device=x.device)
+    if torch.is_inference_mode_enabled():  # one graph whether the inputs were made inside or not
+        x, mask, count, latent = (t if t.is_inference() else t.clone() for t in (x, mask, count, latent))
+    key = (torch.is_grad_enabled(), x.device.type, B == 1, *(r for r in rest if isinstance(r, bool)))
+    if _COMPILED_FN is None:
+        _COMPILED_FN = torch.compile(_block_call, dynamic=True)
+    t0 = time.perf_counter()
+    try:
+        out = _COMPILED_FN(block, x, mask, count, latent, *rest)
+    except Exception as exc:  # no C++ compiler, unsupported platform, an inductor bug, ...
+        _COMPILE_FAILED = f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
+        logging.getLogger("nacnet").warning("nacnet: torch.compile of the set layers failed, running eager (%s)",
+                                            _COMPILE_FAILED)
+        return NACBlock.forward(block, x, mask, count, latent, *rest)
+    if key not in _COMPILE_SEEN:
+        _COMPILE_SEEN.add(key)
+        logging.getLogger("nacnet").info(
+            "nacnet: compiled the NAC blocks for %s on %s (%s, %s) in %.1f s (once per process)",
+            "training" if key[0] else "inference", key[1], "batch of 1" if key[2] else "batch > 1",
+            "bf16" if len(key) > 4 and key[4] else "fp32", time.perf_counter() - t0)
+    return out
+
+
+def compile_available() -> tuple[bool, str]:
+    """Whether :meth:`NACNet.set_compile` can compile here: (True, "") or (False, why). A
+    failure found at a first compiled call also makes this (False, why) afterwards."""
+    if _COMPILE_FAILED is not None:
+        return False, _COMPILE_FAILED
+    try:
+        import torch._dynamo  # noqa: F401
+    except Exception as exc:  # pragma: no cover - platform without dynamo
+        return False, f"torch._dynamo unavailable ({exc})"
+    import shutil
+
+    cxx = shutil.which("g++") or shutil.which("c++") or shutil.which("clang++")
+    if cxx is None:
+        return False, "no C++ compiler (g++ / clang++) on PATH for inductor's CPU kernels"
+    return True, ""
 
 
 def masked_mean(h: torch.Tensor, mask: torch.Tensor | None, count: torch.Tensor | None) -> torch.Tensor:
@@ -269,6 +366,36 @@ class NACNet(nn.Module):
         """``"fp32"`` or ``"bf16"`` (see the module docstring for what runs in bf16); returns
         the model. Not part of the weights: a runtime setting, like ``train()``/``eval()``."""
         self.precision = check_precision(precision, "NACNet.set_precision")
+        return self
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the NAC blocks run through ``torch.compile`` (:meth:`set_compile`)."""
+        return "forward" in self.blocks[0].__dict__
+
+    def set_compile(self, enabled: bool = True) -> "NACNet":
+        """Run the NAC blocks (set encoder, heads, confidences: everything but the float64
+        eight-point) through ``torch.compile`` (inductor; CPU and CUDA), or back to eager.
+
+        Shapes are dynamic: any number of matches runs without a recompile. One graph is built
+        per (training / inference, device, precision, noise muting, batch of one / several), the
+        first call of each pays the compile time (tens of seconds on a CPU; logged once on the
+        ``nacnet`` logger). Where compilation is unavailable (no C++ compiler, a failure at the
+        first call) the model stays eager and one warning says why. Returns the model."""
+        import types
+
+        if enabled:
+            ok, why = compile_available()
+            if not ok:
+                import logging
+
+                logging.getLogger("nacnet").warning("nacnet: torch.compile unavailable, running eager (%s)", why)
+                enabled = False
+        for block in self.blocks:
+            if enabled:
+                block.forward = types.MethodType(_compiled_forward, block)
+            else:
+                block.__dict__.pop("forward", None)
         return self
 
     @property

@@ -56,7 +56,7 @@ LOGGER = logging.getLogger("nacnet.training")
 # config keys that may differ between a run and its resumption (they do not change the result)
 RESUME_MUTABLE = ("train.steps", "train.val_every", "train.log_every", "train.checkpoint_every",
                   "train.progress", "train.tensorboard", "train.num_workers", "train.out_dir",
-                  "train.device", "train.threads", "train.precision", "data.prepare",
+                  "train.device", "train.threads", "train.precision", "train.compile", "data.prepare",
                   "data.prepare_cache_dir", "train.snapshots")
 # (train.threads changes only the floating-point summation order; data.prepare gives the same
 # samples, computed up front; train.precision changes the rounding of the forward pass, and the
@@ -285,6 +285,8 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
         model.load_state_dict(state["model"], strict=True)
     model.to(device)
     model.set_precision(tc["precision"])
+    if tc["compile"]:
+        model.set_compile(True)  # one warning and eager where torch.compile is unavailable
     if tc["precision"] == "bf16" and not bf16_supported(device):
         if device.type != "cpu":
             raise ValueError(f"train.precision=bf16: {device} has no bf16 support; use train.precision=fp32")
@@ -420,8 +422,8 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
                     conf["name"], model.num_parameters(), start_step, tc["steps"], tc["batch_size"],
                     info.world_size, device, out)
         policy = os.environ.get("OMP_WAIT_POLICY")
-        LOGGER.info("precision %s, torch threads per process %d, OMP_WAIT_POLICY=%s, load average %s",
-                    tc["precision"], torch.get_num_threads(),
+        LOGGER.info("precision %s%s, torch threads per process %d, OMP_WAIT_POLICY=%s, load average %s",
+                    tc["precision"], ", compiled NAC blocks" if model.compiled else "", torch.get_num_threads(),
                     policy if policy is not None else "(unset)",
                     "/".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a")
         if device.type == "cpu" and torch.get_num_threads() > 1 and (policy or "").upper() != "PASSIVE":
@@ -466,6 +468,9 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
             scheduler.step()
         step += 1
         pairs_log += tc["batch_size"]
+        if step == start_step + 1 and model.compiled and info.is_main:
+            LOGGER.info("first step %.1f s (includes the one-time torch.compile of the NAC blocks)",
+                        time.time() - t_start)
         vals = torch.stack([total.detach(), losses["cls"], losses["model"], losses["noise"]]).double().cpu()
         if bool(torch.isfinite(vals).all()):
             sums += vals
@@ -520,7 +525,7 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
         "steps_this_run": step - start_step, "wall_time_s": round(wall, 2),
         "pairs_per_s": round((step - start_step) * tc["batch_size"] / max(wall, 1e-9), 3),
         "batch_size": tc["batch_size"], "world_size": info.world_size, "device": str(device),
-        "precision": tc["precision"],
+        "precision": tc["precision"], "compiled": model.compiled,
         "num_skipped": num_skipped, "skipped_steps": skipped_steps[:1000],
         "best": best, "final_val": last_val, "peak_rss_mb": round(_peak_rss_mb(), 1),
         "num_parameters": model.num_parameters(), "torch": torch.__version__,
