@@ -79,9 +79,9 @@ def test_layout_is_the_official_one(layout, size):
 
 @pytest.mark.parametrize("stage", sorted(STAGES))
 @pytest.mark.parametrize("prec", ["f64", "f32"])
-def test_converted_checkpoint_reproduces_the_official_outputs(ref, stage, prec):
+def test_converted_checkpoint_reproduces_the_official_outputs(ref, stage, prec, device):
     inp, exp = np.load(ref / "inputs.npz"), np.load(ref / f"expected_{stage}.npz")
-    model = load_pretrained(ref / f"{stage}.ckpt", device="cpu")  # the public one-line path
+    model = load_pretrained(ref / f"{stage}.ckpt", device=device)  # the public one-line path
     assert model.conf["mute_noise"] == (stage == "stage1")  # inferred from the Adam state
     assert "Adam state" in model.meta["stage_source"]
     assert (model.conf["dim"], model.conf["num_res_blocks"], model.conf["num_nac_blocks"]) == (32, 2, 3)
@@ -90,7 +90,8 @@ def test_converted_checkpoint_reproduces_the_official_outputs(ref, stage, prec):
     off = inp["offsets"]
     xb, mask = _batch(inp[f"x_{prec}"], off, dtype)
     with torch.no_grad():
-        out = model({"x": xb, "mask": mask})
+        out = model({"x": xb.to(device), "mask": mask.to(device)})
+    out["blocks"] = [{k: v.cpu() for k, v in o.items()} for o in out["blocks"]]
     tol = TOL[prec]
     assert len(out["blocks"]) == 3
     for k, o in enumerate(out["blocks"]):
@@ -112,8 +113,8 @@ def test_converted_checkpoint_reproduces_the_official_outputs(ref, stage, prec):
     if prec == "f64":  # the same pair alone, no padding or mask: the same numbers
         n0, n1 = off[2], off[3]
         with torch.no_grad():
-            alone = model({"x": torch.as_tensor(inp["x_f64"][n0:n1])[None]})
-        assert np.abs(alone["prob_outlier"][0].numpy() - exp["p_outlier_f64"][2, n0:n1]).max() <= tol
+            alone = model({"x": torch.as_tensor(inp["x_f64"][n0:n1], device=device)[None]})
+        assert np.abs(alone["prob_outlier"][0].cpu().numpy() - exp["p_outlier_f64"][2, n0:n1]).max() <= tol
 
 
 def _official_block0_numpy(sd: dict, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
