@@ -51,7 +51,7 @@ def table(records: list[dict]) -> str:
     lines = ["| rule | true GT kept | wrong kept (R 1-3, t 2-5 deg) | wrong kept (R 3-10, t 5-20 deg) |",
              "|---|---|---|---|"]
     for ratio in (0.5, 0.7, 0.8, 0.9, 0.95):
-        for max_R in (1.0, 2.0, 3.0, 5.0, 180.0):
+        for max_R in (1.0, 2.0, 3.0, 5.0, None):
             for max_t in (None, 10.0, 20.0):
                 rule = CheckRule(min_support_ratio=ratio, max_err_R=max_R, max_err_t=max_t)
                 gt = np.mean([passes(r["gt"], rule)[0] for r in records])
@@ -78,6 +78,16 @@ def per_set(records: list[dict], rule: CheckRule) -> str:
     return "\n".join(lines)
 
 
+def support_quantiles(records: list[dict]) -> str:
+    gt = np.array([r["gt"]["support_ratio"] for r in records if r["gt"]["support_ratio"] is not None])
+    out = [f"true GT support ratio: 1 / 5 / 10 / 50 % quantiles {np.round(np.percentile(gt, [1, 5, 10, 50]), 3).tolist()}"]
+    for band in BANDS:
+        w = np.array([c["support_ratio"] for r in records for c in r[band] if c["support_ratio"] is not None])
+        out.append(f"wrong poses ({band}, {len(w)}): support ratio median {np.median(w):.3f}, 99 % {np.percentile(w, 99):.3f}, "
+                   f"max {w.max():.3f}")
+    return "\n".join(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("root", help="folder of set folders with pairs.txt (e.g. ../shared/data)")
@@ -97,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     print(table(records))
     print()
     print(per_set(records, CheckRule()))
+    print()
+    print(support_quantiles(records))
     return 0
 
 

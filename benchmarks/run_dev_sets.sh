@@ -297,7 +297,8 @@ mean = {lab: np.mean([next(r for r in rows(s) if r["method"] == lab)["summary"][
 hist_rows = [ln for ln in hist_rows if not ln.startswith(f"| {meta['date']} |")]  # a re-composition replaces its row
 hist_rows.append(f"| {meta['date']} | {os.environ['GIT_COMMIT']} | "
                  + ", ".join(f"{lab} {100 * mean[lab]:.1f}" for lab in labels) + " |")
-# the speed section (written by benchmarks/speed.py, plus its notes) is kept as it is
+# the sections from Speed up to History are kept as they are: Speed (benchmarks/speed.py, plus
+# its notes), Pseudo-GT check (benchmarks/pose_check_calibration.py) and Photo sets
 if record.exists():
     sp = re.search(r"^## Speed\n.*?(?=^## History|\Z)", record.read_text(), flags=re.S | re.M)
     if sp:

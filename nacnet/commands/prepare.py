@@ -67,7 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--check-min-support", type=float, default=None, metavar="RATIO",
                    help="pseudo-GT check: smallest support ratio (default: the measured rule, see docs/data.md)")
     g.add_argument("--check-max-rot-err", type=float, default=None, metavar="DEG",
-                   help="pseudo-GT check: largest rotation difference to PoseLib's pose (default: the measured rule)")
+                   help="pseudo-GT check: also require the rotation to agree with PoseLib's within DEG "
+                        "(default: not checked; the measured rule uses the support ratio alone)")
     g.add_argument("--seed", type=int, default=0, help="random seed of the mapper and the check (default 0)")
 
 

@@ -17,9 +17,13 @@ The check of a pair with candidate pose ``T_0to1 = (R, t)`` and intrinsics ``K0,
    *support ratio*: matches within :data:`SUPPORT_PX` px (Sampson distance in pixels) of the
    candidate's epipolar geometry over those of the estimate's.
 
-A pair passes (:func:`passes`) when the support ratio is at least ``min_support_ratio`` and
-``err_R <= max_err_R`` (defaults in :class:`CheckRule`; the translation direction is reported
-but not thresholded by default, see the calibration). Coordinates: pixels, OpenCV convention.
+A pair passes (:func:`passes`) when PoseLib found at least ``min_inliers`` inliers and the
+support ratio is at least ``min_support_ratio`` (0.8); angle thresholds on ``err_R`` / ``err_t``
+are optional and off by default. Measured on 367 pairs of the 9 shared sets with true GT
+(``benchmarks/RESULTS.md``, *Pseudo-GT check*): the rule keeps 92.1% of the true GT poses and
+none of 7340 wrong poses near them (R off 1-10 deg, t off 2-20 deg; the largest wrong support
+ratio was 0.714); rotation thresholds of 1-5 deg only removed true-GT pairs (3-9 points more)
+and no wrong pose. Coordinates: pixels, OpenCV convention.
 """
 
 from __future__ import annotations
@@ -43,21 +47,21 @@ class CheckRule:
     """When a candidate pose agrees with the images (thresholds measured, see module docstring).
 
     ``min_support_ratio``: candidate's supporting matches / the RANSAC estimate's; ``max_err_R``:
-    degrees between the candidate's and the estimate's rotation; ``max_err_t``: degrees between
-    the translation directions (``None``: not checked); ``min_inliers``: RANSAC inliers needed
-    for the estimate to count as an independent measurement.
+    degrees between the candidate's and the estimate's rotation, ``max_err_t``: degrees between
+    the translation directions (``None``: not checked, the default); ``min_inliers``: RANSAC
+    inliers needed for the estimate to count as an independent measurement.
     """
 
-    min_support_ratio: float = 0.9
-    max_err_R: float = 2.0
+    min_support_ratio: float = 0.8
+    max_err_R: float | None = None
     max_err_t: float | None = None
     min_inliers: int = 30
 
     def __post_init__(self) -> None:
         if not 0.0 < self.min_support_ratio <= 2.0:
             raise ValueError(f"min_support_ratio: expected a number in (0, 2], got {self.min_support_ratio!r}")
-        if not self.max_err_R > 0:
-            raise ValueError(f"max_err_R: expected a positive angle in degrees, got {self.max_err_R!r}")
+        if self.max_err_R is not None and not self.max_err_R > 0:
+            raise ValueError(f"max_err_R: expected a positive angle in degrees or None, got {self.max_err_R!r}")
         if self.max_err_t is not None and not self.max_err_t > 0:
             raise ValueError(f"max_err_t: expected a positive angle in degrees or None, got {self.max_err_t!r}")
         if self.min_inliers < 5:
@@ -65,10 +69,10 @@ class CheckRule:
 
     def describe(self) -> str:
         """One line stating the rule."""
+        r = f", err_R <= {self.max_err_R:g} deg" if self.max_err_R is not None else ""
         t = f", err_t <= {self.max_err_t:g} deg" if self.max_err_t is not None else ""
         return (f"support ratio >= {self.min_support_ratio:g} (matches within {SUPPORT_PX:g} px of the pseudo-GT's "
-                f"epipolar lines / of PoseLib's), err_R <= {self.max_err_R:g} deg{t}, PoseLib inliers >= "
-                f"{self.min_inliers}")
+                f"epipolar lines / of PoseLib's){r}{t}, PoseLib inliers >= {self.min_inliers}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -161,7 +165,7 @@ def passes(c: dict[str, Any], rule: CheckRule) -> tuple[bool, str]:
         return False, f"PoseLib found {c['num_inliers']} inliers (< {rule.min_inliers})"
     if c["support_ratio"] < rule.min_support_ratio:
         return False, f"support ratio {c['support_ratio']:.2f} < {rule.min_support_ratio:g}"
-    if c["err_R"] > rule.max_err_R:
+    if rule.max_err_R is not None and c["err_R"] > rule.max_err_R:
         return False, f"rotation differs from PoseLib's by {c['err_R']:.2f} deg (> {rule.max_err_R:g})"
     if rule.max_err_t is not None and c["err_t"] > rule.max_err_t:
         return False, f"translation direction differs from PoseLib's by {c['err_t']:.2f} deg (> {rule.max_err_t:g})"
