@@ -49,6 +49,17 @@ Input policies (bad input raises ``ValueError`` naming the argument and what was
   in the same pixels).
 - fewer than 8 matches (including 0): no error, ``success=False`` with a reason (the weighted
   eight-point solver needs 8); the network is not run.
+- side information (``ratios``, ``mutual``; optional, read only by a model built with
+  ``NACNet(side_info=[...])``, beyond the paper, see ``docs/usage.md``): ``ratios (N,)`` the Lowe
+  ratio ``d1 / d2`` of each match (its nearest and second-nearest descriptor distances), real,
+  finite, in ``[0, 1]``: 0 is accepted (a descriptor identical to its nearest neighbour, which
+  :func:`nacnet.match_images` reports for duplicated descriptors), values up to
+  ``1 + RATIO_TOL`` are rounding and taken as 1; negative values and larger ones are an error
+  (``d1 <= d2``, so such input is something else: ``d2 / d1``, raw distances, a score).
+  ``mutual (N,)`` mutual-nearest-neighbour flags, bool or 0 / 1. One entry per match, like
+  ``kpts0``; :func:`nacnet.match_images` returns both (``m["ratios"]``, ``m["mutual"]``). A model
+  that reads a channel and is called without it raises ``ValueError`` naming the argument; a
+  4-channel model ignores them (given ones are still validated).
 
 Degeneracy checks (``checks=True``; cheap, on the predicted inliers, normalized units; each gives
 ``success=False`` with the reason quoted, in this order):
@@ -124,6 +135,8 @@ __all__ = [
     "CPU_CHUNK_MATCHES",
     "MAX_NORMALIZED",
     "MAX_INTRINSIC",
+    "RATIO_TOL",
+    "check_side_info",
 ]
 
 MIN_MATCHES = 8  # the weighted eight-point solver
@@ -137,6 +150,7 @@ RANK_RTOL = 1e-12  # second-smallest / largest eigenvalue of the inliers' DLT mo
 INCONSISTENT_MIN = 1e-2  # normalized: median Sampson distance of the inliers to E
 WEAK_CHEIRALITY = 0.5  # warn when fewer than this share of the inliers is in front
 FEW_INLIERS = 30  # warn below this many inliers: an eight-point fit to so few can fit pure noise
+RATIO_TOL = 1e-6  # Lowe ratios in (1, 1 + RATIO_TOL] are float rounding of d1 / d2 <= 1: taken as 1
 
 RESULT_KEYS = (
     "E", "R", "t", "E_raw", "inliers", "scores", "confidence", "kpts0_denoised", "kpts1_denoised",
@@ -287,6 +301,88 @@ def check_intrinsics(K: Any, name: str, device: torch.device | None = None) -> t
     return t
 
 
+def _as_flags(a: Any, name: str, device: torch.device | None = None) -> torch.Tensor:
+    """bool tensor from bool / 0-1 numeric numpy, torch or nested lists (other values: ValueError)."""
+    if torch.is_tensor(a):
+        t = a.detach()
+        if t.is_complex():
+            raise ValueError(f"{name}: expected bool flags (True / False or 0 / 1), got a {t.dtype} tensor")
+    else:
+        try:
+            arr = np.asarray(a)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{name}: expected an array of bool flags, got {type(a).__name__} that numpy cannot "
+                             f"convert to one ({str(exc).splitlines()[0][:120]})") from None
+        if arr.dtype.kind not in "biuf":
+            raise ValueError(f"{name}: expected bool flags (True / False or 0 / 1), got dtype {arr.dtype}")
+        t = torch.from_numpy(np.ascontiguousarray(arr))
+    if t.dtype != torch.bool:
+        bad = ~((t == 0) | (t == 1))
+        if bool(bad.any()):
+            i = int(torch.nonzero(bad.flatten())[0])
+            raise ValueError(f"{name}: expected bool flags (True / False or 0 / 1), got {t.flatten()[i].item()!r} "
+                             f"at index {i}")
+        t = t != 0
+    return t.to(device if device is not None else t.device)
+
+
+def _check_ratio_values(r: torch.Tensor, real: torch.Tensor | None, name: str) -> torch.Tensor:
+    """``r`` (float64) with the values of the module docstring's policy at the ``real`` entries
+    (None: all), clamped to ``[0, 1]``; ValueError naming the first bad entry otherwise."""
+    v = r if real is None else torch.where(real, r, torch.ones_like(r))
+    for bad, what in ((~torch.isfinite(v), "NaN or inf"), (v < 0, "a negative value"),
+                      (v > 1.0 + RATIO_TOL, "a value above 1")):
+        if bool(bad.any()):
+            idx = torch.nonzero(bad)[0].tolist()
+            at = f"index {idx[0]}" if len(idx) == 1 else f"pair {idx[0]}, match {idx[1]}"
+            raise ValueError(f"{name}: {int(bad.sum())} Lowe ratio(s) with {what} (first at {at}: "
+                             f"{v[tuple(idx)].item()!r}); expected d1 / d2 of the nearest and second-nearest "
+                             "descriptor distances, finite, in [0, 1]"
+                             + (" (is it d2 / d1, or raw distances?)" if what == "a value above 1" else ""))
+    return v.clamp(0.0, 1.0)
+
+
+def check_side_info(ratios: Any, mutual: Any, n: int, device: torch.device | None = None
+                    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """Validate one pair's side information (module docstring): ``ratios (N,)`` Lowe ratios ->
+    float64 in ``[0, 1]``, ``mutual (N,)`` flags -> bool; ``None`` stays ``None``. ``n`` is the
+    pair's number of matches (``len(kpts0)``).
+
+    Raises:
+        ValueError: wrong shape or length, NaN / inf, ratios outside ``[0, 1]``, flags other
+            than bool / 0 / 1.
+    """
+    r = m = None
+    if ratios is not None:
+        r = _as_tensor(ratios, "ratios", device)
+        if r.dim() != 1 or r.shape[0] != n:
+            raise ValueError(f"ratios: expected ({n},) Lowe ratios, one per match like kpts0, got shape {tuple(r.shape)}")
+        r = _check_ratio_values(r, None, "ratios")
+    if mutual is not None:
+        m = _as_flags(mutual, "mutual", device)
+        if m.dim() != 1 or m.shape[0] != n:
+            raise ValueError(f"mutual: expected ({n},) bool mutual-nearest-neighbour flags, one per match like "
+                             f"kpts0, got shape {tuple(m.shape)}")
+    return r, m
+
+
+def _side_info_needed(model: NACNet, ratios: Any, mutual: Any, shape: str = "(N,)") -> None:
+    """ValueError when ``model`` reads side information that the call does not pass (``shape``:
+    how the message writes the expected shape)."""
+    from nacnet.models.nacnet import SIDE_INFO_KEYS
+
+    names = list(model.conf.get("side_info", []))
+    given = {"ratios": ratios, "mutual": mutual}
+    missing = [SIDE_INFO_KEYS[k] for k in names if given.get(SIDE_INFO_KEYS[k]) is None]
+    if missing:
+        what = {"ratios": f"ratios= {shape} Lowe ratios d1 / d2 (nearest / second-nearest descriptor distance) "
+                          "of the matches",
+                "mutual": f"mutual= {shape} bool mutual-nearest-neighbour flags of the matches"}
+        raise ValueError(f"this model reads side information {names} (it was built with side_info={names}) and "
+                         f"needs {' and '.join(what[k] for k in missing)}; nacnet.match_images returns them: "
+                         "m['ratios'], m['mutual'] (pass ratios=m['ratios'], mutual=m['mutual'])")
+
+
 def _check_options(max_matches: Any, seed: Any, min_inliers: Any) -> None:
     if max_matches is not None and (isinstance(max_matches, bool) or not isinstance(max_matches, (int, np.integer))
                                     or max_matches < MIN_MATCHES):
@@ -336,8 +432,10 @@ CPU_CHUNK_MATCHES = 4096  # CPU: pairs per network call so that B x N stays abou
 _PRED_KEYS = ("E", "prob_outlier", "confidence", "x_denoised")
 
 
-def _forward_chunked(model: NACNet, x: torch.Tensor, mask: torch.Tensor) -> dict[str, torch.Tensor]:
-    """The model on ``x (B, N, 4)`` with ``mask (B, N)``, in chunks of pairs on the CPU.
+def _forward_chunked(model: NACNet, x: torch.Tensor, mask: torch.Tensor,
+                     side: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+    """The model on ``x (B, N, 4)`` with ``mask (B, N)`` (and the side-information tensors
+    ``side``: batch-dict key -> ``(B, N)``, for a model that reads them), in chunks of pairs on the CPU.
 
     The network is per pair (its means never mix pairs), so chunking over pairs changes nothing
     but speed: on a CPU a whole batch of large pairs does not fit the caches and its
@@ -361,7 +459,10 @@ def _forward_chunked(model: NACNet, x: torch.Tensor, mask: torch.Tensor) -> dict
         cols = m.any(0)
         last = int(torch.nonzero(cols).max()) + 1 if bool(cols.any()) else 1
         mc = m[:, :last]
-        pred = model({"x": x[a:b, :last], "mask": None if bool(mc.all()) else mc})
+        data = {"x": x[a:b, :last], "mask": None if bool(mc.all()) else mc}
+        for k, v in (side or {}).items():
+            data[k] = v[a:b, :last]
+        pred = model(data)
         for k in _PRED_KEYS:
             v = pred[k]
             if k != "E" and last < N:  # back to N columns (padding: zeros)
@@ -369,6 +470,33 @@ def _forward_chunked(model: NACNet, x: torch.Tensor, mask: torch.Tensor) -> dict
                 v = torch.cat([v, pad], 1)
             outs[k].append(v)
     return {k: torch.cat(v, 0) if len(v) > 1 else v[0] for k, v in outs.items()}
+
+
+def _side_batch(model: NACNet, ratios: Any, mutual: Any, mask: torch.Tensor, dtype: torch.dtype
+                ) -> dict[str, torch.Tensor]:
+    """The side-information tensors the model reads, as its batch-dict entries ``(B, N)`` on the
+    mask's device (``ratios`` in ``dtype``, padding 1; ``mutual`` bool, padding False); given
+    channels are validated (shape ``(B, N)``, values at real matches) even when not read."""
+    from nacnet.models.nacnet import SIDE_INFO_KEYS
+
+    _side_info_needed(model, ratios, mutual, "(B, N)")
+    B, N = mask.shape
+    dev = mask.device
+    out: dict[str, torch.Tensor] = {}
+    if ratios is not None:
+        r = _as_tensor(ratios, "ratios", dev)
+        if tuple(r.shape) != (B, N):
+            raise ValueError(f"ratios: expected (B, N) = {(B, N)} Lowe ratios like x's first two axes, got "
+                             f"shape {tuple(r.shape)}")
+        out["ratios"] = torch.where(mask, _check_ratio_values(r, mask, "ratios"), torch.ones_like(r)).to(dtype)
+    if mutual is not None:
+        m = _as_flags(mutual, "mutual", dev)
+        if tuple(m.shape) != (B, N):
+            raise ValueError(f"mutual: expected (B, N) = {(B, N)} bool flags like x's first two axes, got "
+                             f"shape {tuple(m.shape)}")
+        out["mutual"] = m & mask
+    read = {SIDE_INFO_KEYS[k] for k in model.conf.get("side_info", [])}
+    return {k: v for k, v in out.items() if k in read}
 
 
 def _check_magnitude(x: torch.Tensor, mask: torch.Tensor, what: str) -> None:
@@ -458,6 +586,8 @@ def estimate_from_normalized(
     min_inliers: int = MIN_INLIERS,
     checks: bool = True,
     focal: torch.Tensor | None = None,
+    ratios: Any = None,
+    mutual: Any = None,
 ) -> dict[str, Any]:
     """The core shared by every entry point: NACNet on normalized matches, then pose and checks.
 
@@ -477,6 +607,9 @@ def estimate_from_normalized(
         checks: run the degeneracy checks of the module docstring (False: the lineage's protocol
             only, as the benchmark needs).
         focal: ``(B,)`` mean focal length in pixels, only to quote pixel equivalents in reasons.
+        ratios, mutual: ``(B, N)`` side information (Lowe ratios in ``[0, 1]``, bool flags; values
+            at padding are ignored), needed by a model with ``side_info`` (else ValueError),
+            ignored by a 4-channel model (but validated when given).
     Returns:
         dict of batched tensors on the model's device (``B`` pairs, ``N`` columns as the input):
         ``E, R (B, 3, 3)``, ``t (B, 3)`` (float64; NaN where ``success`` is False; ``E = [t]x R``),
@@ -506,6 +639,7 @@ def estimate_from_normalized(
     if not bool(torch.isfinite(torch.where(mask[..., None], x, torch.zeros_like(x))).all()):
         raise ValueError("x: normalized matches contain NaN or inf")
     _check_magnitude(x, mask, "x: normalized matches")
+    side = _side_batch(model, ratios, mutual, mask, pdtype)
     count = mask.sum(1)
 
     order, M = _subsample_order(mask, max_matches, seed)
@@ -514,7 +648,8 @@ def estimate_from_normalized(
     else:
         xs = torch.gather(x, 1, order[..., None].expand(B, M, 4))
         ms = torch.arange(M, device=dev)[None] < count.clamp(max=max_matches)[:, None]
-    pred = _forward_chunked(model, xs.to(pdtype), ms)
+        side = {k: torch.gather(v, 1, order) for k, v in side.items()}
+    pred = _forward_chunked(model, xs.to(pdtype), ms, side)
     E_raw = pred["E"].double()
     p_out = pred["prob_outlier"]
     inl_s = (p_out < OUTLIER_PROB_THRESHOLD) & ms
@@ -673,14 +808,16 @@ def _to_result(core: dict[str, Any], b: int, n: int | None, host: dict[str, np.n
 
 
 def _run(k0: torch.Tensor, k1: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor, mask: torch.Tensor,
-         model: NACNet, max_matches: int | None, seed: int, min_inliers: int, checks: bool
+         model: NACNet, max_matches: int | None, seed: int, min_inliers: int, checks: bool,
+         ratios: torch.Tensor | None = None, mutual: torch.Tensor | None = None,
          ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Normalize once, run the core, map the denoised matches back to pixels, copy to the host."""
     x = torch.cat([to_normalized(k0, K0), to_normalized(k1, K1)], -1)  # (B, N, 4) float64
     _check_magnitude(x, mask, "kpts / K: the normalized keypoints K^-1 [u, v, 1]")
     focal = 0.25 * (K0[:, 0, 0] + K0[:, 1, 1] + K1[:, 0, 0] + K1[:, 1, 1])
     core = estimate_from_normalized(x, model, mask, max_matches=max_matches, seed=seed,
-                                    min_inliers=min_inliers, checks=checks, focal=focal)
+                                    min_inliers=min_inliers, checks=checks, focal=focal,
+                                    ratios=ratios, mutual=mutual)
     xd = core["x_denoised"].double()
     d0 = to_pixels(xd[..., :2], K0)
     d1 = to_pixels(xd[..., 2:], K1)
@@ -709,6 +846,8 @@ def estimate_relative_pose(
     model: NACNet | None = None,
     device: str | torch.device | None = None,
     *,
+    ratios: Any = None,
+    mutual: Any = None,
     max_matches: int | None = MAX_MATCHES,
     seed: int = 0,
     min_inliers: int = MIN_INLIERS,
@@ -727,6 +866,11 @@ def estimate_relative_pose(
             the shipped weights once per device.
         device: where to run (default: the model's device; with ``model=None``, CUDA if
             available). Must match the model's device when both are given.
+        ratios: ``(N,)`` Lowe ratios ``d1 / d2`` of the matches (nearest / second-nearest
+            descriptor distance, in ``[0, 1]``); mutual: ``(N,)`` bool mutual-nearest-neighbour
+            flags. Needed by a side-information model (``model.conf["side_info"]``, e.g.
+            ``["ratio", "mutual"]``), ignored by a 4-channel one; :func:`nacnet.match_images`
+            returns both (``ratios=m["ratios"], mutual=m["mutual"]``).
         max_matches: the network sees at most this many matches (None: no cap); see "Large N".
         seed: seed of that subsampling.
         min_inliers: fewer predicted inliers (or inliers in front of both cameras) fail.
@@ -741,12 +885,15 @@ def estimate_relative_pose(
         ``kpts0_denoised, kpts1_denoised (N, 2)`` pixels, ``num_inliers``, ``success``,
         ``reason``, ...
     Raises:
-        ValueError: malformed keypoints or intrinsics, bad options.
+        ValueError: malformed keypoints, intrinsics, ratios or mutual flags, bad options, or a
+            side-information model called without the ``ratios`` / ``mutual`` it reads.
         FileNotFoundError: ``model=None`` and no shipped weights in this build.
     """
     _check_options(max_matches, seed, min_inliers)
     model, dev = _resolve_model(model, device, precision)
+    _side_info_needed(model, ratios, mutual)
     k0, k1 = check_keypoints(kpts0, kpts1, dev)
+    r, mu = check_side_info(ratios, mutual, k0.shape[0], dev)
     K0t = check_intrinsics(K0, "K0", dev)
     K1t = check_intrinsics(K1, "K1", dev)
     if K0t.dim() != 2 or K1t.dim() != 2:
@@ -761,7 +908,8 @@ def estimate_relative_pose(
         return _too_few(k0, k1)
     _warn_subsampled([n], max_matches, seed)
     mask = torch.ones(1, n, dtype=torch.bool, device=dev)
-    core, host = _run(k0[None], k1[None], K0t[None], K1t[None], mask, model, max_matches, seed, min_inliers, checks)
+    core, host = _run(k0[None], k1[None], K0t[None], K1t[None], mask, model, max_matches, seed, min_inliers, checks,
+                      None if r is None else r[None], None if mu is None else mu[None])
     return _to_result(core, 0, None, host)
 
 
@@ -799,6 +947,8 @@ def estimate_relative_pose_batch(
     device: str | torch.device | None = None,
     *,
     mask: Any = None,
+    ratios: Any = None,
+    mutual: Any = None,
     max_matches: int | None = MAX_MATCHES,
     seed: int = 0,
     min_inliers: int = MIN_INLIERS,
@@ -814,6 +964,10 @@ def estimate_relative_pose_batch(
             have different N_i), or padded ``(B, N, 2)`` arrays / tensors with ``mask``.
         K0, K1: ``(3, 3)`` shared by all pairs, ``(B, 3, 3)``, or a list of B ``(3, 3)``.
         mask: for padded input, ``(B, N)`` bool (True = real match); None: all real.
+        ratios, mutual: side information as :func:`estimate_relative_pose` (needed by a
+            side-information model, ignored by a 4-channel one): for list input lists of B
+            ``(N_i,)`` arrays (``m["ratios"]``, ``m["mutual"]`` of each pair's
+            :func:`nacnet.match_images`), for padded input ``(B, N)`` arrays (padding ignored).
         model, device, max_matches, seed, min_inliers, checks, precision: as
             :func:`estimate_relative_pose`.
     Returns:
@@ -824,6 +978,8 @@ def estimate_relative_pose_batch(
     """
     _check_options(max_matches, seed, min_inliers)
     model, dev = _resolve_model(model, device, precision)
+    _side_info_needed(model, ratios, mutual, "(a list of (N_i,) arrays, one per pair, or padded (B, N))")
+    r_pad = mu_pad = None
     if isinstance(kpts0, (list, tuple)):  # one array per pair (a nested list is read the same way)
         if not isinstance(kpts1, (list, tuple)) or len(kpts1) != len(kpts0):
             raise ValueError(f"kpts1: expected a list of {len(kpts0)} arrays like kpts0, got "
@@ -833,9 +989,16 @@ def estimate_relative_pose_batch(
         if mask is not None:
             raise ValueError("mask: only for padded (B, N, 2) input, not for lists of arrays")
         pairs = []
+        for name, v in (("ratios", ratios), ("mutual", mutual)):
+            if v is not None and (not isinstance(v, (list, tuple)) or len(v) != len(kpts0)):
+                raise ValueError(f"{name}: expected a list of {len(kpts0)} (N_i,) arrays like kpts0, got "
+                                 f"{f'{len(v)} items' if isinstance(v, (list, tuple)) else type(v).__name__}")
+        sides = []
         for i, (a, b) in enumerate(zip(kpts0, kpts1)):
             try:
                 pairs.append(check_keypoints(a, b, dev))
+                sides.append(check_side_info(None if ratios is None else ratios[i],
+                                             None if mutual is None else mutual[i], pairs[-1][0].shape[0], dev))
             except ValueError as exc:
                 raise ValueError(f"pair {i}: {exc}") from None
         ns = [p[0].shape[0] for p in pairs]
@@ -847,6 +1010,14 @@ def estimate_relative_pose_batch(
             k0[i, : ns[i]] = a
             k1[i, : ns[i]] = b
             m[i, : ns[i]] = True
+        if ratios is not None:
+            r_pad = torch.ones(B, N, dtype=torch.float64, device=dev)
+            for i, (r, _) in enumerate(sides):
+                r_pad[i, : ns[i]] = r
+        if mutual is not None:
+            mu_pad = torch.zeros(B, N, dtype=torch.bool, device=dev)
+            for i, (_, mu) in enumerate(sides):
+                mu_pad[i, : ns[i]] = mu
         trim: list[int | None] = list(ns)
     else:
         k0 = _as_tensor(kpts0, "kpts0", dev)
@@ -875,8 +1046,9 @@ def estimate_relative_pose_batch(
         trim = [None] * B
         if B == 0:
             return []
+        r_pad, mu_pad = ratios, mutual  # (B, N): checked (shape, values at real matches) by the core
     K0t = _stack_intrinsics(K0, "K0", B, dev)
     K1t = _stack_intrinsics(K1, "K1", B, dev)
     _warn_subsampled(m.sum(1).tolist(), max_matches, seed)
-    core, host = _run(k0, k1, K0t, K1t, m, model, max_matches, seed, min_inliers, checks)
+    core, host = _run(k0, k1, K0t, K1t, m, model, max_matches, seed, min_inliers, checks, r_pad, mu_pad)
     return [_to_result(core, b, trim[b], host) for b in range(B)]

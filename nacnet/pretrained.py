@@ -3,7 +3,9 @@
 A weights file is a ``torch.save``'d dict, loaded with ``weights_only=True`` (no code runs):
 
 - ``format``: ``"nacnet-weights"``; ``format_version``: 1;
-- ``model_conf``: the :class:`nacnet.NACNet` config it was trained with;
+- ``model_conf``: the :class:`nacnet.NACNet` config it was trained with (with ``side_info``,
+  e.g. ``["ratio", "mutual"]``, for a side-information model; 4-channel files omit the key, as
+  files written before side information existed, which load as 4-channel models);
 - ``state_dict``: the model parameters;
 - ``meta``: plain data about its training (data, steps, time, validation numbers, ...).
 
@@ -95,8 +97,9 @@ def save_weights(model: NACNet, path: str | os.PathLike, meta: dict[str, Any] | 
     obj = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
-        # mute_noise is kept: a stage-1 model's noise heads are untrained and must stay muted
-        "model_conf": dict(model.conf),
+        # mute_noise is kept: a stage-1 model's noise heads are untrained and must stay muted;
+        # side_info only when not empty (4-channel files stay as before side information existed)
+        "model_conf": {k: v for k, v in model.conf.items() if not (k == "side_info" and not v)},
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
         "meta": meta,
     }

@@ -106,3 +106,42 @@ def test_cli_export(model, tmp_path, capsys):
     assert main(["export", str(tmp_path / "bad.txt"), "--weights", str(w)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "expected a file name ending in .onnx" in err[0]
+
+
+def test_side_info_model_exports_with_extra_inputs(tmp_path, capsys):
+    """A side-information model's graph has inputs x, ratios (float), mutual (bool) and agrees
+    with torch (dynamic B and N); the ratios reach the graph; a missing one is a clear error."""
+    from nacnet.export import input_names
+
+    torch.manual_seed(3)
+    m = NACNet(dim=16, num_res_blocks=1, num_nac_blocks=2, side_info=["ratio", "mutual"]).eval()
+    assert input_names(m) == ["x", "ratios", "mutual"]
+    sess = onnx_session(export_onnx(m, tmp_path / "side.onnx"))
+    assert [(i.name, i.type) for i in sess.get_inputs()] == [
+        ("x", "tensor(float)"), ("ratios", "tensor(float)"), ("mutual", "tensor(bool)")]
+    g = torch.Generator().manual_seed(5)
+    for B, N in ((1, 57), (3, 333)):
+        x = (torch.rand(B, N, 4, generator=g) - 0.5) * 0.8
+        r, mu = torch.rand(B, N, generator=g), torch.rand(B, N, generator=g) < 0.5
+        with torch.inference_mode():
+            ref = m({"x": x, "ratios": r, "mutual": mu})
+            ref2 = m({"x": x, "ratios": r.flip(-1), "mutual": mu})
+        got = run_onnx(sess, x.numpy(), ratios=r.numpy(), mutual=mu.numpy())
+        got2 = run_onnx(sess, x.numpy(), ratios=r.flip(-1).numpy(), mutual=mu.numpy())
+        for k in OUTPUT_NAMES:
+            assert np.abs(got[k] - ref[k].numpy()).max() < 1e-4, k
+            assert np.abs(got2[k] - ref2[k].numpy()).max() < 1e-4, k
+        assert np.abs(got2["logits"] - got["logits"]).max() > 1e-3  # the ratios are read
+    single = run_onnx(sess, x[0].numpy(), ratios=r[0].numpy(), mutual=mu[0].numpy())  # (N, 4), (N,)
+    assert np.abs(single["logits"] - got["logits"][0]).max() < 1e-5
+    with pytest.raises(ValueError, match=r"needs ratios= .*match_images"):
+        run_onnx(sess, x.numpy(), mutual=mu.numpy())
+    with pytest.raises(ValueError, match="ratios: expected shape"):
+        run_onnx(sess, x.numpy(), ratios=r[:, :5].numpy(), mutual=mu.numpy())
+    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+        run_onnx(sess, x.numpy(), ratios=r.numpy() + 1.5, mutual=mu.numpy())
+    # the CLI exports and checks it the same way
+    w = save_weights(m, tmp_path / "side.pt")
+    assert main(["export", str(tmp_path / "cli.onnx"), "--weights", str(w)]) == 0
+    text = capsys.readouterr().out
+    assert "ratios (B, N) float32" in text and "mutual (B, N) bool" in text and ": ok" in text

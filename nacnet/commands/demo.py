@@ -53,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
     m = match_images(pair.path0, pair.path1, cache=not args.no_cache)
     t_match = time.perf_counter() - t0
     t0 = time.perf_counter()
-    res = estimate_relative_pose(m["kpts0"], m["kpts1"], pair.K0, pair.K1, model=model, seed=args.seed)
+    res = estimate_relative_pose(m["kpts0"], m["kpts1"], pair.K0, pair.K1, model=model, seed=args.seed,
+                                 ratios=m["ratios"], mutual=m["mutual"])  # read by side-information models
     t_nac = time.perf_counter() - t0
     keep = ratio_filter(m["ratios"])
     th = default_threshold_px("opencv-ransac")

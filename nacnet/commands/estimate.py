@@ -297,7 +297,9 @@ def run(args: argparse.Namespace) -> int:
         k_notes = [n0, n1]
 
     t0 = time.perf_counter()
-    res = estimate_relative_pose(m["kpts0"], m["kpts1"], K0, K1, model=model, seed=args.seed)
+    # the matcher's Lowe ratios and mutual-NN flags: read by a side-information model, ignored otherwise
+    res = estimate_relative_pose(m["kpts0"], m["kpts1"], K0, K1, model=model, seed=args.seed,
+                                 ratios=m["ratios"], mutual=m["mutual"])
     t_pose = time.perf_counter() - t0
 
     print(f"images: {args.img0} ({sizes[0][0]}x{sizes[0][1]}) -> {args.img1} ({sizes[1][0]}x{sizes[1][1]})")

@@ -34,13 +34,17 @@ def check_export(model, path, sizes=(100, 1000), seed: int = 0) -> float:
 
     sess = onnx_session(path)
     g = torch.Generator().manual_seed(seed)
-    model = model.float().cpu().eval()
+    import copy
+
+    # the graph is float32 (export_onnx traces an fp32 copy): compare with the model in fp32
+    model = copy.deepcopy(model).float().cpu().eval().set_precision("fp32")
     worst = 0.0
     for n in sizes:
         x = (torch.rand(2, n, 4, generator=g) - 0.5) * 0.8
+        side = {"ratios": torch.rand(2, n, generator=g), "mutual": torch.rand(2, n, generator=g) < 0.5}
         with torch.inference_mode():
-            ref = model({"x": x})
-        got = run_onnx(sess, x.numpy())
+            ref = model({"x": x, **side})  # a 4-channel model ignores the side information
+        got = run_onnx(sess, x.numpy(), ratios=side["ratios"].numpy(), mutual=side["mutual"].numpy())
         for key in ("logits", "confidence", "x_denoised"):
             worst = max(worst, float(np.abs(got[key] - ref[key].numpy()).max()))
     return worst
@@ -50,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from nacnet.commands.estimate import _check_output_path, load_model
-    from nacnet.export import export_onnx
+    from nacnet.export import export_onnx, input_names
 
     out = Path(args.out)
     if out.suffix.lower() != ".onnx":
@@ -59,8 +63,10 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(args.weights, "cpu")
     export_onnx(model, out, opset=args.opset)
     conf = {k: model.conf[k] for k in ("dim", "num_res_blocks", "num_nac_blocks")}
-    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB; model {conf}, opset {args.opset}; input x (B, N, 4) "
-          "normalized matches; outputs logits (B, N), confidence (B, N), x_denoised (B, N, 4))")
+    side = {"ratios": ", ratios (B, N) float32 Lowe ratios", "mutual": ", mutual (B, N) bool mutual-NN flags"}
+    inputs = "input x (B, N, 4) normalized matches" + "".join(side[k] for k in input_names(model)[1:])
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB; model {conf}, opset {args.opset}; {inputs}; "
+          "outputs logits (B, N), confidence (B, N), x_denoised (B, N, 4))")
     if not args.no_check:
         diff = check_export(model, out)
         verdict = "ok" if diff <= CHECK_TOL else "MISMATCH"

@@ -27,6 +27,9 @@ Methods (:data:`METHODS`):
 
 Both network methods go through :func:`nacnet.api.estimate_from_normalized` with
 ``checks=False`` and ``max_matches=None`` (the lineage's protocol, the network sees every match).
+A side-information model (``NACNet(side_info=[...])``, beyond the paper) also gets each sample's
+``ratios`` / ``mutual`` (image folders: from the matcher; OANet HDF5 files: their ``ratios`` /
+``mutuals`` groups, and a file without a group the model reads is refused before any work).
 
 Inputs: an image-pair folder (``pairs.txt`` + images, the format of the shared development sets;
 a folder whose sub-folders are such sets stands for all of them) is matched with the same SIFT-2000
@@ -516,35 +519,55 @@ class NACNetEstimator:
         self.seed = config.seed
         self.opts = {"max_iters": config.opencv_max_iters, "prob": config.opencv_prob}
         self.focal = config.assume_focal_px
+        self.side_info: list[str] = list(getattr(model, "conf", {}).get("side_info", []))
 
     def _sync(self) -> None:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
 
-    def _predict(self, x: torch.Tensor) -> dict[str, Any]:
-        """The api's core on ``x (1, N, 4)``: the lineage's protocol (no degeneracy checks, no
+    def _predict(self, x: torch.Tensor, side: Mapping[str, torch.Tensor] | None = None) -> dict[str, Any]:
+        """The api's core on ``x (1, N, 4)`` (and ``side``: ``ratios`` / ``mutual (1, N)`` for a
+        side-information model): the lineage's protocol (no degeneracy checks, no
         subsampling): inliers = outlier probability < 0.5, pose from the last block's E on the
         original coordinates, fewer than 5 predicted inliers = failure."""
         from nacnet.api import estimate_from_normalized
 
         return estimate_from_normalized(x, self.model, max_matches=None, seed=self.seed,
-                                        min_inliers=MIN_INLIERS, checks=False)
+                                        min_inliers=MIN_INLIERS, checks=False, **(side or {}))
+
+    def _side(self, sample: Mapping[str, Any], keep: np.ndarray) -> dict[str, torch.Tensor]:
+        """The sample's side information that the model reads, ``(1, n)`` tensors of the kept matches."""
+        from nacnet.models.nacnet import SIDE_INFO_KEYS
+
+        out = {}
+        for name in self.side_info:
+            key = SIDE_INFO_KEYS[name]
+            v = sample.get(key)
+            if v is None:
+                raise ValueError(f"sample {sample.get('name', '')!r} has no {key!r}, which this side-information "
+                                 f"model (side_info={self.side_info}) reads")
+            v = _np(v, bool if key == "mutual" else np.float32)[keep]
+            out[key] = torch.as_tensor(v).to(self.device)[None]
+        return out
 
     def warm_up(self, n: int = 256) -> None:
         """One untimed run on random matches (first-call allocations, kernel selection)."""
         g = torch.Generator().manual_seed(0)
-        self._predict((torch.rand(1, n, 4, generator=g) - 0.5).to(self.device))
+        x = (torch.rand(1, n, 4, generator=g) - 0.5).to(self.device)
+        side = {"ratios": torch.rand(n, generator=g), "mutual": torch.rand(n, generator=g) < 0.5}
+        self._predict(x, self._side(side, np.ones(n, dtype=bool)) if self.side_info else None)
         self._sync()
 
     def __call__(self, sample: Mapping[str, Any]) -> PairEstimate:
         keep = _input_mask(sample, self.variant.input, self.ratio)
         idx = np.flatnonzero(keep)
         x = torch.as_tensor(_np(sample["x"], np.float32)[keep]).to(self.device)[None]
+        side = self._side(sample, keep)
         kp = pixel_inputs(sample, self.focal) if self.variant.method == "nacnet+ransac" else None
         res = None
         self._sync()
         start = time.perf_counter()
-        out = self._predict(x)
+        out = self._predict(x, side)
         if self.variant.method == "nacnet+ransac":
             sel = out["inliers"][0].cpu().numpy()
             k0, k1, K0, K1 = kp
@@ -860,6 +883,8 @@ def _run_benchmark(
                                 for k, v in model.state_dict().items()))
             model_info = {"weights": "(model object)", "weights_digest": digest, "model_conf": dict(model.conf),
                           "num_parameters": int(model.num_parameters())}
+    if model is not None:
+        _check_side_info_sources(sources, list(model.conf.get("side_info", [])))
     estimators: dict[str, Callable[[Mapping[str, Any]], PairEstimate]] = {}
     for v in variants:
         if v.method in NETWORK_METHODS:
@@ -989,6 +1014,21 @@ def _run_benchmark(
     return result
 
 
+def _check_side_info_sources(sources: Sequence[DataSource], side_info: Sequence[str]) -> None:
+    """ValueError when an OANet HDF5 source lacks a group that the side-information model reads
+    (its samples would carry placeholder ratios 1 / mutual False instead)."""
+    groups = {"ratio": "ratios", "mutual": "mutuals"}
+    for src in sources:
+        keys = getattr(src.dataset, "keys", None)
+        if src.kind != "hdf5" or keys is None:
+            continue
+        missing = [groups[n] for n in side_info if groups[n] not in keys]
+        if missing:
+            raise ValueError(f"{src.path}: the nacnet model reads side information {list(side_info)}, but the file "
+                             f"has no {' or '.join(repr(g) for g in missing)} group; use a file with them (the "
+                             "OANet layout's per-pair Lowe ratios / mutual-NN flags) or a 4-channel model")
+
+
 def _sample_stats(sample: Mapping[str, Any], ratio: float) -> dict[str, float]:
     n = int(sample["x"].shape[0])
     out = {"num_matches": float(n)}
@@ -1082,8 +1122,10 @@ def render_markdown(result: Mapping[str, Any]) -> str:
         m = meta["model"]
         lines.append(f"- nacnet precision: {m.get('precision', 'fp32')} (the network's forward pass; pose and "
                      "checks in float64).")
-        lines.append(f"- nacnet weights: `{m.get('weights')}` ({m.get('num_parameters')} parameters), "
-                     f"device {cfg['device']}, torch threads {meta['threads']['torch']}.")
+        side = (m.get("model_conf") or {}).get("side_info") or []
+        lines.append(f"- nacnet weights: `{m.get('weights')}` ({m.get('num_parameters')} parameters"
+                     + (f"; side information {', '.join(side)} as extra input channels" if side else "")
+                     + f"), device {cfg['device']}, torch threads {meta['threads']['torch']}.")
         if isinstance(m.get("training_data"), dict):
             lines.append("- nacnet training data (from the weights file; sets seen in training are no test sets): "
                          + "; ".join(f"{k}: {v}" for k, v in m["training_data"].items()) + ".")

@@ -397,3 +397,84 @@ def test_hdf5_input_end_to_end(tmp_path):
     res3 = bm.run_benchmark([tmp_path / "noratio.hdf5"], _config(methods=("opencv-ransac",), classical_input="all"),
                             out_dir=None)
     assert res3["sets"][0]["variants"][0]["summary"]["num_pairs"] == 2
+
+
+# ----------------------------------------------------------------------------------------------
+# Side-information models (NACNet(side_info=[...])): the benchmark passes each sample's ratios /
+# mutual flags; the reference is the model's own forward on the sample with them
+
+
+def _side_model():
+    from nacnet.models.nacnet import NACNet
+
+    torch.manual_seed(3)
+    return NACNet(dim=16, num_res_blocks=1, num_nac_blocks=2, side_info=["ratio", "mutual"]).eval()
+
+
+def _direct(model, sample):
+    with torch.inference_mode():
+        return model({"x": sample["x"][None].float(), "ratios": sample["ratios"][None].float(),
+                      "mutual": sample["mutual"][None].bool()})
+
+
+def _direct_inliers(model, sample):
+    return (_direct(model, sample)["prob_outlier"][0] < 0.5).numpy()
+
+
+def _balance(model, sample):
+    """Shift the last block's outlier-logit bias so that about half of ``sample``'s matches are
+    predicted inliers (a random model calls all or none inliers; this makes counts informative)."""
+    with torch.no_grad():
+        model.blocks[-1].cls_head[-1].bias[0] -= _direct(model, sample)["logits"][0].median()
+    return model
+
+
+def test_side_info_model_on_an_image_pair_set(tmp_path):
+    from nacnet.commands.demo import DEMO_DIR
+    from nacnet.data.image_pairs import ImagePairDataset
+    from nacnet.pretrained import load_pretrained, save_weights
+
+    sample = ImagePairDataset(DEMO_DIR)[0]
+    weights = save_weights(_balance(_side_model(), sample), tmp_path / "side.pt")
+    cfg = _config(methods=("nacnet", "nacnet+ransac"), weights=str(weights), resume=False)
+    res = bm.run_benchmark([DEMO_DIR], cfg, out_dir=tmp_path / "out")
+    (s,) = res["sets"]
+    rows = {r["label"]: r for r in s["variants"]}
+    assert s["num_pairs"] == 1 and set(rows) == {"nacnet", "nacnet+ransac"}
+    assert res["meta"]["model"]["model_conf"]["side_info"] == ["ratio", "mutual"]
+    assert "side information ratio, mutual" in res["markdown"]
+    ref = _direct_inliers(load_pretrained(weights, "cpu"), sample)  # loaded as the benchmark loads it
+    rec = rows["nacnet"]["pairs"][0]
+    assert rec["num_matches"] == len(ref) and rec["num_inliers"] == int(ref.sum()) > 100
+    assert rows["nacnet+ransac"]["pairs"][0]["num_inliers"] <= int(ref.sum())
+
+
+def test_side_info_model_on_hdf5(tmp_path):
+    pytest.importorskip("nacnet.data.oanet_hdf5")
+    from nacnet.data.oanet_hdf5 import OANetHDF5Dataset
+
+    rng = np.random.default_rng(0)
+    samples = [scene_sample(n_in=120, n_out=40, seed=s, name=f"s{s}")[0] for s in range(2)]
+    for smp in samples:  # varied ratios, so that the network's output depends on them
+        smp["ratios"] = torch.tensor(rng.uniform(0.05, 1.0, smp["x"].shape[0]), dtype=torch.float32)
+    _write_oanet_hdf5(tmp_path / "side.hdf5", samples)
+    ds = OANetHDF5Dataset(tmp_path / "side.hdf5", cache=False)
+    model = _balance(_side_model(), ds[0])
+    res = bm.run_benchmark([tmp_path / "side.hdf5"], _config(methods=("nacnet",), resume=False), out_dir=None,
+                           model=model)
+    recs = res["sets"][0]["variants"][0]["pairs"]
+    for i, rec in enumerate(recs):
+        smp = ds[i]
+        assert smp["mutual"].all()  # the file's 'mutuals' (all 1) were read
+        assert rec["num_inliers"] == int(_direct_inliers(model, smp).sum())
+    # the ratios reach the network: other ratios give another inlier count
+    flat = {**ds[0], "ratios": torch.ones(ds[0]["x"].shape[0])}
+    assert int(_direct_inliers(model, flat).sum()) != recs[0]["num_inliers"]
+    # a file without the 'ratios' group: refused before any work, with what is missing
+    _write_oanet_hdf5(tmp_path / "noratio.hdf5", samples, ratios=False)
+    with pytest.raises(ValueError, match=r"reads side information \['ratio', 'mutual'\].*no 'ratios' group"):
+        bm.run_benchmark([tmp_path / "noratio.hdf5"], _config(methods=("nacnet",)), out_dir=None, model=model)
+    # a 4-channel model runs on it as before
+    res4 = bm.run_benchmark([tmp_path / "noratio.hdf5"], _config(methods=("nacnet",)), out_dir=None,
+                            model=_clean_model())
+    assert res4["sets"][0]["variants"][0]["summary"]["num_pairs"] == 2
