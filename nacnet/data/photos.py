@@ -130,10 +130,11 @@ class PhotoSetSummary:
 # inputs
 
 
-def find_images(folder: str | os.PathLike) -> tuple[Path, list[str]]:
+def find_images(folder: str | os.PathLike, exclude: str | os.PathLike | None = None) -> tuple[Path, list[str]]:
     """``(image_root, names)``: the image files of a photo folder, names relative to the root,
     sorted. The root is ``folder/images`` when that folder exists, else ``folder``; hidden
-    files and folders are skipped.
+    files and folders, ``colmap`` work folders and anything under ``exclude`` (the output set,
+    when it lies inside the photo folder) are skipped.
 
     Raises:
         FileNotFoundError / NotADirectoryError: ``folder`` missing or a file.
@@ -145,10 +146,12 @@ def find_images(folder: str | os.PathLike) -> tuple[Path, list[str]]:
     if not folder.is_dir():
         raise NotADirectoryError(f"photo folder expected, got a file: {folder}")
     root = folder / "images" if (folder / "images").is_dir() else folder
+    skip = Path(exclude).resolve() if exclude is not None else None
     names = sorted(p.relative_to(root).as_posix() for p in root.rglob("*")
                    if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
                    and not any(part.startswith(".") for part in p.relative_to(root).parts)
-                   and WORK_DIR not in p.relative_to(root).parts[:-1])
+                   and WORK_DIR not in p.relative_to(root).parts[:-1]
+                   and (skip is None or not p.resolve().is_relative_to(skip)))
     if not names:
         raise ValueError(f"no images found in {root} (expected files ending in {', '.join(IMAGE_SUFFIXES)})")
     if len(names) < 2:
@@ -508,7 +511,7 @@ def build_photo_set(
     if isinstance(max_keypoints, bool) or not isinstance(max_keypoints, (int, np.integer)) or max_keypoints < 1:
         raise ValueError(f"max_keypoints: expected a positive integer, got {max_keypoints!r}")
     folder, out = Path(folder), Path(out)
-    root, names = find_images(folder)
+    root, names = find_images(folder, exclude=out)
     _check_out(out, folder)
     work = out / WORK_DIR
     settings = {"version": _SETTINGS_VERSION, "images": names, "matcher": matcher, "max_side": int(max_side),

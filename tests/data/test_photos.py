@@ -231,3 +231,12 @@ def test_camera_groups_by_device(tmp_path):
     assert camera_groups(tmp_path, names, "per-image") == [[n] for n in names]
     with pytest.raises(ValueError, match="camera"):
         camera_groups(tmp_path, names, "single")
+
+
+def test_find_images_skips_the_output_set_inside_the_folder(tmp_path):
+    (tmp_path / "set" / "images").mkdir(parents=True)
+    (tmp_path / "sub").mkdir()
+    for name in ("a.jpg", "sub/b.PNG", "set/images/a.jpg", ".hidden.jpg", "notes.txt"):
+        (tmp_path / name).write_bytes(b"x")
+    root, names = find_images(tmp_path, exclude=tmp_path / "set")
+    assert root == tmp_path and names == ["a.jpg", "sub/b.PNG"]
