@@ -59,7 +59,7 @@ if str(REPO) not in sys.path:
 import nacnet.api as api  # noqa: E402
 from nacnet.api import estimate_relative_pose, estimate_relative_pose_batch  # noqa: E402
 from nacnet.export import NACNetExport  # noqa: E402
-from nacnet.models.nacnet import NACNet, default_conf  # noqa: E402
+from nacnet.models.nacnet import NACNet, default_conf, resolve_precision  # noqa: E402
 
 SIZES = (500, 1000, 2000, 4000)
 SHIPPED_FALLBACK = {"dim": 128, "num_res_blocks": 4, "num_nac_blocks": 3}
@@ -70,14 +70,16 @@ K = np.array([[900.0, 0.0, 511.5], [0.0, 900.0, 383.5], [0.0, 0.0, 1.0]])
 # setup
 
 
-def shipped_model(device: torch.device) -> tuple[NACNet, str]:
+def shipped_model(device: torch.device, precision: str = "auto", compile: bool = False) -> tuple[NACNet, str]:
     """The shipped model (trained weights if shipped, else its config at random init) and its source."""
     from nacnet.pretrained import DEFAULT_WEIGHTS, WEIGHTS_DIR, load_pretrained
 
     if (WEIGHTS_DIR / f"{DEFAULT_WEIGHTS}.pt").exists():
-        return load_pretrained(device=device).eval(), f"shipped weights {DEFAULT_WEIGHTS} (trained)"
+        return (load_pretrained(device=device, precision=precision, compile=compile).eval(),
+                f"shipped weights {DEFAULT_WEIGHTS} (trained)")
     conf, src = shipped_config()
-    return NACNet(**conf).eval().to(device), src + ", random init"
+    m = NACNet(**conf).eval().to(device).set_compile(compile)
+    return m.set_precision(resolve_precision(precision, device, m.conf["dim"], m.compiled)), src + ", random init"
 
 
 def shipped_config() -> tuple[dict[str, int], str]:
@@ -238,12 +240,13 @@ def run(args: argparse.Namespace) -> str:
     load_before = load_avg()
     default_threads = torch.get_num_threads()
     torch.manual_seed(0)
-    smodel, ssrc = shipped_model(device)
+    smodel, ssrc = shipped_model(device, args.precision, args.compile)
     sconf = smodel.conf
     models = {
         f"shipped model (dim {sconf['dim']}, {sconf['num_res_blocks']} res, {sconf['num_nac_blocks']} NAC)":
             smodel,
-        "paper size (dim 512, 6 res, 3 NAC)": NACNet().eval().to(device),
+        "paper size (dim 512, 6 res, 3 NAC)": NACNet().eval().to(device).set_compile(args.compile).set_precision(
+            resolve_precision(args.precision, device, 512, args.compile)),
     }
     confs = {name: {k: m.conf[k] for k in ("dim", "num_res_blocks", "num_nac_blocks")} for name, m in models.items()}
     data = {n: make_pairs(n, args.batch, seed=n) for n in args.sizes}
@@ -331,6 +334,11 @@ def run(args: argparse.Namespace) -> str:
     return report(args, device, started, load_before, load_after, ssrc, confs, tables, flop_check, default_threads)
 
 
+def confs_dim(confs: dict) -> int:
+    """The shipped model's width (the first model of ``confs``)."""
+    return int(next(iter(confs.values()))["dim"])
+
+
 def _ms(v: float) -> str:
     return "skipped" if math.isnan(v) else f"{v:.1f}"
 
@@ -346,6 +354,10 @@ def report(args, device, started, load_before, load_after, ssrc, confs, tables, 
         f"Threads: torch default {default_threads}; tables below per torch thread count; OpenCV 1 thread "
         f"(baselines protocol). OpenMP environment: {info['env']}. {info['versions']}.",
         f"Load average (shared machine): before {load_before}, after {load_after}.",
+        f"Network precision ({args.precision}): shipped {resolve_precision(args.precision, device, confs_dim(confs), args.compile)}, "
+        f"paper size {resolve_precision(args.precision, device, 512, args.compile)}"
+        f"{', NAC blocks compiled (torch.compile)' if args.compile else ''} (the `net` columns: "
+        "`NACNetExport`, the ONNX graph, always float32 eager). "
         f"Shipped model: {ssrc}. Paper size: random init (no paper-size weights are shipped): the "
         "network's time does not depend on the weights, but a random model marks (nearly) every match an "
         "inlier, so its pose step (cheirality: 4 candidates x a 4x4 eigen-solve per inlier) runs on all N "
@@ -414,6 +426,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--flop-n", type=int, default=1000, help="N of the FlopCounterMode cross-check (default 1000)")
     p.add_argument("--cv-iters", type=int, nargs="+", default=[1000, 100_000],
                    help="OpenCV max iterations to time (default 1000 100000)")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                   help="network precision of both models (default auto: bf16 where supported)")
+    p.add_argument("--compile", action="store_true", help="torch.compile the NAC blocks (compile in the warm-up)")
     p.add_argument("--threads", type=int, nargs="+", default=None,
                    help="torch thread counts to run, one table each (default: torch's default)")
     args = p.parse_args(argv)

@@ -159,6 +159,65 @@ RESULT_KEYS = (
 
 _MODEL_CACHE: dict[str, NACNet] = {}
 
+# ----------------------------------------------------------------------------------------------
+# threads (docs/usage.md, "Threads on a shared machine")
+
+_STARTUP_THREADS = torch.get_num_threads()  # torch's setting when nacnet.api was imported
+_THREADS_ACTIVE = False  # inside a nacnet estimation call (nested calls keep the outer setting)
+
+
+def inference_threads() -> int:
+    """Torch intra-op threads that nacnet's estimation calls run with (0: torch's own setting).
+
+    - ``NACNET_THREADS`` in the environment: that number (0 = leave torch's setting alone);
+    - else, if the caller chose a thread count (``torch.set_num_threads`` after importing nacnet,
+      or ``OMP_NUM_THREADS`` / ``MKL_NUM_THREADS`` set): that choice (0);
+    - else 1. One pair is too little work for OpenMP threads to pay off on a CPU, and on a
+      machine where another process is busy, OpenMP's spin-waiting threads made a call up to
+      10x slower (benchmarks/RESULTS.md, "Threads").
+    The setting is applied for the duration of the call only and restored afterwards, so a
+    caller's ``torch.set_num_threads`` is never changed."""
+    import os
+
+    env = os.environ.get("NACNET_THREADS", "").strip()
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            raise ValueError(f"NACNET_THREADS: expected a number of threads (0 = torch's setting), got {env!r}") from None
+        if n < 0:
+            raise ValueError(f"NACNET_THREADS: expected >= 0, got {n}")
+        return n
+    if torch.get_num_threads() != _STARTUP_THREADS or os.environ.get("OMP_NUM_THREADS") or \
+            os.environ.get("MKL_NUM_THREADS"):
+        return 0
+    return 1
+
+
+def _bounded_threads(fn):
+    """Run ``fn`` with :func:`inference_threads` torch threads, restoring the caller's count."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any):
+        global _THREADS_ACTIVE
+        if _THREADS_ACTIVE:
+            return fn(*args, **kwargs)
+        n = inference_threads()
+        before = torch.get_num_threads()
+        change = n > 0 and n != before
+        _THREADS_ACTIVE = True
+        try:
+            if change:
+                torch.set_num_threads(n)
+            return fn(*args, **kwargs)
+        finally:
+            _THREADS_ACTIVE = False
+            if change:
+                torch.set_num_threads(before)
+
+    return wrapper
+
 
 # ----------------------------------------------------------------------------------------------
 # models and devices
@@ -576,6 +635,7 @@ def _fmt(v: float, focal: float | None) -> str:
 
 
 @torch.inference_mode()
+@_bounded_threads
 def estimate_from_normalized(
     x: torch.Tensor,
     model: NACNet,
@@ -838,6 +898,7 @@ def _run(k0: torch.Tensor, k1: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor,
     return core, host
 
 
+@_bounded_threads
 def estimate_relative_pose(
     kpts0: Any,
     kpts1: Any,
@@ -938,6 +999,7 @@ def _stack_intrinsics(K: Any, name: str, B: int, dev: torch.device) -> torch.Ten
     return Kt
 
 
+@_bounded_threads
 def estimate_relative_pose_batch(
     kpts0: Any,
     kpts1: Any,

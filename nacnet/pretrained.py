@@ -169,8 +169,9 @@ def load_pretrained(
             inferred or the published models' values; see :mod:`nacnet.official`).
         device: where to put the model (default: CUDA if available, else CPU).
         precision: ``"fp32"``, ``"bf16"`` or ``"auto"`` / None (default: bf16 where the device
-            has bf16 matrix instructions, see :func:`nacnet.models.nacnet.resolve_precision`);
-            the model's :meth:`~nacnet.NACNet.set_precision`.
+            has bf16 matrix instructions and the model gains from it: compiled, or at least 256
+            wide; see :func:`nacnet.models.nacnet.resolve_precision`); the model's
+            :meth:`~nacnet.NACNet.set_precision`.
         compile: run the NAC blocks through ``torch.compile`` (:meth:`~nacnet.NACNet.set_compile`):
             faster per pair after a one-time compile (tens of seconds on a CPU) at the first
             call; for many pairs in one process. Eager with one warning where unavailable.
@@ -196,7 +197,7 @@ def load_pretrained(
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     model.meta = obj.get("meta", {})
-    model.set_precision(resolve_precision(precision, device))
     if compile:
         model.set_compile(True)
+    model.set_precision(resolve_precision(precision, device, model.conf["dim"], model.compiled))
     return model.to(device).eval()

@@ -41,6 +41,12 @@ def test_resolve_precision():
     assert resolve_precision("BF16", "cpu") == "bf16"
     assert resolve_precision(None, "cpu") == resolve_precision("auto", "cpu") == \
         ("bf16" if bf16_supported("cpu") else "fp32")
+    amx = bf16_supported("cpu")
+    # auto: bf16 only where it was measured faster: compiled, or an eager model >= 256 wide
+    assert resolve_precision("auto", "cpu", dim=128) == "fp32"
+    assert resolve_precision("auto", "cpu", dim=128, compiled=True) == ("bf16" if amx else "fp32")
+    assert resolve_precision("auto", "cpu", dim=512) == ("bf16" if amx else "fp32")
+    assert resolve_precision("fp32", "cpu", dim=512, compiled=True) == "fp32"
     with pytest.raises(ValueError, match="fp32, bf16 or auto"):
         resolve_precision("fp16", "cpu")
 
@@ -50,7 +56,7 @@ def test_load_pretrained_precision(tmp_path):
     path = save_weights(NACNet(dim=16, num_res_blocks=1, num_nac_blocks=2), tmp_path / "w.pt")
     assert load_pretrained(path, "cpu", precision="fp32").precision == "fp32"
     assert load_pretrained(path, "cpu", precision="bf16").precision == "bf16"
-    assert load_pretrained(path, "cpu").precision == resolve_precision("auto", "cpu")
+    assert load_pretrained(path, "cpu").precision == "fp32"  # auto: a narrow eager model stays fp32
     with pytest.raises(ValueError, match="precision"):
         load_pretrained(path, "cpu", precision="half")
 

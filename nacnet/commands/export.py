@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     if out.suffix.lower() != ".onnx":
         raise ValueError(f"OUT: expected a file name ending in .onnx, got {out}")
     _check_output_path(out, "OUT")
-    model = load_model(args.weights, "cpu")
+    model = load_model(args.weights, "cpu", "fp32")  # the ONNX graph is float32: check against fp32
     export_onnx(model, out, opset=args.opset)
     conf = {k: model.conf[k] for k in ("dim", "num_res_blocks", "num_nac_blocks")}
     side = {"ratios": ", ratios (B, N) float32 Lowe ratios", "mutual": ", mutual (B, N) bool mutual-NN flags"}

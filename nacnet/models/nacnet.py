@@ -101,13 +101,22 @@ def bf16_supported(device: torch.device | str) -> bool:
     return _cpu_has_bf16()
 
 
-def resolve_precision(precision: str | None, device: torch.device | str) -> str:
-    """``"fp32"`` or ``"bf16"`` for ``device``: ``None`` or ``"auto"`` give ``"bf16"`` where
-    :func:`bf16_supported` (the measured default, see ``benchmarks/RESULTS.md``), else
-    ``"fp32"``; an explicit ``"fp32"`` / ``"bf16"`` is returned as is (bf16 on a CPU without bf16
-    instructions is emulated: correct, slower). Other values: ``ValueError``."""
+AUTO_BF16_MIN_DIM = 256  # "auto" picks bf16 for eager models at least this wide (measured)
+
+
+def resolve_precision(precision: str | None, device: torch.device | str, dim: int | None = None,
+                      compiled: bool = False) -> str:
+    """``"fp32"`` or ``"bf16"`` for ``device``. ``None`` or ``"auto"``: ``"bf16"`` where
+    :func:`bf16_supported` and the model gains from it, else ``"fp32"``. Measured on an AMX CPU
+    (``benchmarks/RESULTS.md``, "bf16, torch.compile and threads"): bf16 gains for compiled
+    models (dim 128: 1.2-1.7x end to end) and for eager models of width ``dim >=``
+    :data:`AUTO_BF16_MIN_DIM` (dim 512: 1.7x), while an eager dim-128 model (the shipped one)
+    ran 0.83-1.05x, so it stays fp32; ``dim=None`` (model unknown) counts as wide. An explicit
+    ``"fp32"`` / ``"bf16"`` is returned as is (bf16 on a CPU without bf16 instructions is
+    emulated: correct, slower). Other values: ``ValueError``."""
     if precision is None or (isinstance(precision, str) and precision.lower() == "auto"):
-        return "bf16" if bf16_supported(device) else "fp32"
+        wide = dim is None or int(dim) >= AUTO_BF16_MIN_DIM
+        return "bf16" if bf16_supported(device) and (compiled or wide) else "fp32"
     return check_precision(precision, "precision (fp32, bf16 or auto)")
 
 
@@ -118,7 +127,7 @@ def with_precision(model: "NACNet", precision: str | None) -> "NACNet":
     if precision is None:
         return model
     dev = next(model.parameters()).device
-    p = resolve_precision(precision, dev)
+    p = resolve_precision(precision, dev, model.conf["dim"], model.compiled)
     if p == model.precision:
         return model
     import copy
@@ -188,8 +197,11 @@ def _compiled_forward(block: "NACBlock", x: torch.Tensor, mask: torch.Tensor | N
     if torch.is_inference_mode_enabled():  # one graph whether the inputs were made inside or not
         x, mask, count, latent = (t if t.is_inference() else t.clone() for t in (x, mask, count, latent))
     key = (torch.is_grad_enabled(), x.device.type, B == 1, *(r for r in rest if isinstance(r, bool)))
-    if _COMPILED_FN is None:
-        _COMPILED_FN = torch.compile(_block_call, dynamic=True)
+    if _COMPILED_FN is None:  # NACNET_COMPILE_BACKEND: a torch.compile backend other than inductor
+        import os  # (the tests use aot_eager: the same graph capture and autograd, no C++ build)
+
+        _COMPILED_FN = torch.compile(_block_call, dynamic=True,
+                                     backend=os.environ.get("NACNET_COMPILE_BACKEND") or "inductor")
     t0 = time.perf_counter()
     try:
         out = _COMPILED_FN(block, x, mask, count, latent, *rest)

@@ -118,3 +118,26 @@ def test_bf16_training_is_finite_learns_and_resumes_across_precisions(tmp_path, 
     s, losses = run("bf16", 40, "switch", resume=True)
     assert s["start_step"] == 20 and s["num_skipped"] == 0 and all(np.isfinite(losses))
     assert abs(np.mean(losses[-2:]) - np.mean(l32[-2:])) < 0.1 * np.mean(l32[-2:])
+
+
+def test_compiled_bf16_training_matches_eager(tmp_path, tiny_config, monkeypatch):
+    """train.compile: the trainer runs the compiled blocks (graph capture and autograd through
+    torch.compile; the aot_eager backend keeps it fast: inductor's C++ build is exercised by
+    tests/models/test_compile.py) and the losses equal the eager run's."""
+    import nacnet.models.nacnet as nm
+    from nacnet.training import train
+
+    def run(compile_: bool, out: str):
+        raw = tiny_config(steps=10, batch_size=4, lr=1e-3, log_every=5, checkpoint_every=10,
+                          precision="bf16", compile=compile_)
+        s = train(resolve_config(raw), out_dir=tmp_path / out)
+        rows = [json.loads(r) for r in (tmp_path / out / "metrics.jsonl").read_text().splitlines()]
+        return s, [r["loss"] for r in rows if r["type"] == "train"]
+
+    s_e, l_e = run(False, "eager")
+    monkeypatch.setenv("NACNET_COMPILE_BACKEND", "aot_eager")
+    monkeypatch.setattr(nm, "_COMPILED_FN", None)
+    s_c, l_c = run(True, "compiled")
+    assert s_c["compiled"] and not s_e["compiled"] and s_c["num_skipped"] == 0
+    assert np.allclose(l_c, l_e, rtol=2e-2), (l_c, l_e)
+    assert "includes the one-time torch.compile" in (tmp_path / "compiled" / "train.log").read_text()
