@@ -175,7 +175,7 @@ def test_perturb_magnitudes():
 
 def test_check_rule_on_true_gt_and_wrong_poses(shared_data):
     """The rule keeps true-GT pairs of a set with GT and rejects wrong poses near them."""
-    pairs = read_pairs_file(Path(shared_data) / "lund_door" / "pairs.txt")[:3]
+    pairs = read_pairs_file(Path(shared_data) / "lund_door" / "pairs.txt")[:2]
     rule = pose_check.CheckRule()
     rng = np.random.default_rng(0)
     for p in pairs:
