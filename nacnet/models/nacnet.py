@@ -109,9 +109,9 @@ def resolve_precision(precision: str | None, device: torch.device | str, dim: in
     """``"fp32"`` or ``"bf16"`` for ``device``. ``None`` or ``"auto"``: ``"bf16"`` where
     :func:`bf16_supported` and the model gains from it, else ``"fp32"``. Measured on an AMX CPU
     (``benchmarks/RESULTS.md``, "bf16, torch.compile and threads"): bf16 gains for compiled
-    models (dim 128: 1.2-1.7x end to end) and for eager models of width ``dim >=``
-    :data:`AUTO_BF16_MIN_DIM` (dim 512: 1.7x), while an eager dim-128 model (the shipped one)
-    ran 0.83-1.05x, so it stays fp32; ``dim=None`` (model unknown) counts as wide. An explicit
+    models (dim 128: 1.16-1.65x end to end) and for eager models of width ``dim >=``
+    :data:`AUTO_BF16_MIN_DIM` (dim 512: 1.22-1.43x; dim 256 training: 1.58x), while an eager
+    dim-128 model (the shipped one) ran 0.83-1.05x, so it stays fp32; ``dim=None`` (model unknown) counts as wide. An explicit
     ``"fp32"`` / ``"bf16"`` is returned as is (bf16 on a CPU without bf16 instructions is
     emulated: correct, slower). Other values: ``ValueError``."""
     if precision is None or (isinstance(precision, str) and precision.lower() == "auto"):
