@@ -16,6 +16,14 @@ last block and only when enabled (stage 2).
   exact on noise-free inliers only when the outliers carry (almost) no weight; this term asks for
   that directly, with a gradient that does not vanish while E is still far off (where the
   clamped model loss saturates) and that concentrates on the outliers that carry weight.
+  Measured (nacnet-cpu-v2 continued, 750 steps): it lowers the outlier mass but also concentrates
+  the weight on few inliers (effective number of matches 260 -> 32), which costs more accuracy
+  than it gains; see ``weight_prob_mass``.
+- The same on the inlier probabilities (``weight_prob_mass``, beyond the paper, 0 = off):
+  ``-log(sum_inliers Yhat / sum_all Yhat)``, the outlier share of the *inlier-probability* mass.
+  ``Yhat <= 1`` per match, so it cannot be lowered by concentrating weight on a few inliers; it
+  asks the classifier to leave the outliers with essentially no probability (the weighted DLT's
+  need), where the BCE's gradient fades once an outlier's probability is merely small.
 """
 
 from __future__ import annotations
@@ -34,7 +42,8 @@ default_loss_conf: dict[str, Any] = {
     "weight_cls": 1.0,  # weight of the whole classification term
     "weight_model": 1.0,  # a_mod
     "weight_noise": 100.0,  # a_ns
-    "weight_mass": 0.0,  # weight of outlier_mass_loss (beyond the paper; 0 = the paper's loss)
+    "weight_mass": 0.0,  # weight of outlier_mass_loss on the confidences (beyond the paper; 0 = off)
+    "weight_prob_mass": 0.0,  # weight of outlier_mass_loss on the inlier probabilities (0 = off)
     "model_clamp": 0.1,  # clamp of each virtual point's symmetric epipolar distance
     "blocks": "all",  # "all" (stage 1) or "last" (stage 2)
     "noise": False,  # add the noise loss on the last block (stage 2)
@@ -156,15 +165,22 @@ class NACNetLoss(nn.Module):
             l_mod = model_loss(b["E"], virtual, c["model_clamp"]).mean()
             if c["weight_mass"]:
                 l_mass = outlier_mass_loss(b["confidence"], labels, mask).mean()
-                mass_sum = mass_sum + l_mass
+                mass_sum = mass_sum + c["weight_mass"] * l_mass
                 out[f"mass/{k}"] = l_mass.detach()
+            if c["weight_prob_mass"]:
+                y = torch.sigmoid(-b["logits"])
+                if mask is not None:
+                    y = y * mask.to(y.dtype)
+                l_pm = outlier_mass_loss(y / y.sum(-1, keepdim=True).clamp_min(1e-12), labels, mask).mean()
+                mass_sum = mass_sum + c["weight_prob_mass"] * l_pm
+                out[f"prob_mass/{k}"] = l_pm.detach()
             out[f"cls/{k}"] = l_cls.detach()
             out[f"model/{k}"] = l_mod.detach()
             cls_sum = cls_sum + l_cls
             mod_sum = mod_sum + l_mod
         total = c["weight_cls"] * cls_sum + c["weight_model"] * mod_sum
-        if c["weight_mass"]:
-            total = total + c["weight_mass"] * mass_sum
+        if c["weight_mass"] or c["weight_prob_mass"]:
+            total = total + mass_sum
         if c["noise"]:
             l_ns = noise_loss(pred["blocks"][-1]["x_denoised"], batch["x_clean"], labels, mask).mean()
             total = total + c["weight_noise"] * l_ns

@@ -99,3 +99,21 @@ def test_weight_mass_adds_the_term_and_zero_is_the_papers_loss():
     plain = NACNetLoss(blocks="last")(pred, batch)["total"]
     with_mass = NACNetLoss(blocks="last", weight_mass=2.0)(pred, batch)["total"]
     torch.testing.assert_close(with_mass - plain, 2.0 * outlier_mass_loss(conf, labels).mean())
+
+
+def test_weight_prob_mass_is_the_mass_of_the_inlier_probabilities():
+    from nacnet.losses import NACNetLoss
+
+    logits = torch.tensor([[-2.0, 0.0, 3.0, 1.0]])  # outlier logits; Yhat = sigmoid(-logits)
+    labels = torch.tensor([[True, True, False, False]])
+    y = torch.sigmoid(-logits[0])
+    expected = -torch.log((y[0] + y[1]) / y.sum())  # hand formula
+    conf = torch.full((1, 4), 0.25)
+    E = torch.eye(3)[None]
+    pred = {"blocks": [{"logits": logits, "E": E, "confidence": conf, "x_denoised": torch.zeros(1, 4, 4)}]}
+    batch = {"labels": labels, "mask": torch.ones(1, 4, dtype=torch.bool), "E": E.double(),
+             "x_clean": torch.zeros(1, 4, 4)}
+    plain = NACNetLoss(blocks="last")(pred, batch)["total"]
+    out = NACNetLoss(blocks="last", weight_prob_mass=0.5)(pred, batch)
+    torch.testing.assert_close(out["prob_mass/0"], expected)
+    torch.testing.assert_close(out["total"] - plain, 0.5 * expected)
