@@ -11,6 +11,9 @@ against the SPEC labels. Metrics (fractions in [0, 1]):
 - ``outlier_confidence``: the share of the weighted eight-point's confidence that lies on GT
   outliers (the sum of the last block's ``confidence`` over them; per pair, averaged). The
   solver needs it near 0: it is what a wrong match contributes to the DLT;
+- ``effective_matches``: ``1 / sum_i C_i^2``, the number of matches the confidence effectively
+  spreads over (per pair, averaged). The weighted DLT averages noise over them: few (tens) means
+  an E from a handful of noisy, often clustered matches even when they are all inliers;
 - ``median_error`` (degrees), ``num_pairs``;
 
 over all validation pairs (plain keys) and per source (``<source>/mAP@5``, ...).
@@ -32,7 +35,7 @@ def _metrics(errors: np.ndarray, cls: list[dict[str, float]]) -> dict[str, float
     out: dict[str, float] = {}
     out.update(pose_map(errors))
     out.update(pose_auc(errors))
-    for k in ("precision", "recall", "f1", "outlier_confidence"):
+    for k in ("precision", "recall", "f1", "outlier_confidence", "effective_matches"):
         out[k] = float(np.mean([c[k] for c in cls])) if cls else 0.0
     out["median_error"] = float(np.median(errors)) if len(errors) else 180.0
     out["num_pairs"] = float(len(errors))
@@ -43,7 +46,7 @@ def _metrics(errors: np.ndarray, cls: list[dict[str, float]]) -> dict[str, float
 def predict_batches(model: torch.nn.Module, batches: Sequence[dict[str, Any]],
                     device: torch.device) -> list[dict[str, Any]]:
     """Per pair: ``name``, ``source``, ``error`` (deg), ``err_R``, ``err_t``, ``precision``,
-    ``recall``, ``f1``, ``num_inliers``, ``outlier_confidence``."""
+    ``recall``, ``f1``, ``num_inliers``, ``outlier_confidence``, ``effective_matches``."""
     was_training = model.training
     model.eval()
     rows: list[dict[str, Any]] = []
@@ -61,7 +64,8 @@ def predict_batches(model: torch.nn.Module, batches: Sequence[dict[str, Any]],
                 rows.append({"name": batch["name"][i], "source": batch["source"][i], "error": float(err[i]),
                              "err_R": float(ev["err_R"][i]), "err_t": float(ev["err_t"][i]),
                              "num_inliers": int(inl[i, :n].sum()),
-                             "outlier_confidence": float(conf[i, :n][~labels[i, :n].astype(bool)].sum()), **c})
+                             "outlier_confidence": float(conf[i, :n][~labels[i, :n].astype(bool)].sum()),
+                             "effective_matches": float(1.0 / max(float((conf[i, :n] ** 2).sum()), 1e-300)), **c})
     finally:
         model.train(was_training)
     return rows

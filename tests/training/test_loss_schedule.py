@@ -69,3 +69,5 @@ def test_outlier_confidence_is_the_confidence_share_of_gt_outliers():
     assert m["outlier_confidence"] == pytest.approx(sum(expected) / 3)
     assert m["syn/outlier_confidence"] == pytest.approx(sum(expected) / 3)
     assert m["mAP@5"] == 1.0  # the ground-truth E gives exact poses
+    # uniform confidence over n matches: 1 / sum (1/n)^2 = n
+    assert [r["effective_matches"] for r in rows] == pytest.approx([float(len(s["labels"])) for s in samples])
