@@ -120,6 +120,30 @@ def loss_conf_at(conf: Mapping[str, Any], step: int) -> dict[str, Any]:
     return out
 
 
+def _lookup(conf: Mapping[str, Any], dotted: str) -> Any:
+    node: Any = conf
+    for part in dotted.split("."):
+        if not isinstance(node, Mapping) or part not in node:
+            return _MISSING
+        node = node[part]
+    return node
+
+
+_MISSING = object()
+
+
+def _new_key_at_default(old: Mapping[str, Any], new: Mapping[str, Any], key: str) -> bool:
+    """True when ``key`` did not exist in the config of the run being resumed (a key added to the
+    schema by a later nacnet version) and has its default value now: it cannot change the result,
+    so a long run survives upgrades of the code between its pieces."""
+    from nacnet.config import DEFAULT_CONFIG
+
+    if _lookup(old, key) is not _MISSING:
+        return False
+    default = _lookup(DEFAULT_CONFIG, key)
+    return default is not _MISSING and _lookup(new, key) == default
+
+
 def _unwrap(model: torch.nn.Module) -> NACNet:
     return getattr(model, "module", model)  # type: ignore[return-value]
 
@@ -266,7 +290,8 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
     if resume:
         if last_path.is_file():
             state = ckpt.load_checkpoint(last_path)
-            diff = [k for k in diff_configs(state["config"], conf) if k not in RESUME_MUTABLE]
+            diff = [k for k in diff_configs(state["config"], conf)
+                    if k not in RESUME_MUTABLE and not _new_key_at_default(state["config"], conf, k)]
             if diff:
                 raise ValueError(f"--resume: the config differs from the one of {last_path} in {diff}; "
                                  "resume with the same config (or start a new run folder)")

@@ -182,3 +182,20 @@ def test_checkpoints_and_weights_load_with_load_pretrained(tmp_path, tiny_config
     assert m.conf["mute_noise"] is False
     assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
     assert (tmp_path / "run" / "config.yaml").is_file() and (tmp_path / "run" / "summary.json").is_file()
+
+
+def test_resume_a_run_from_before_a_config_key_existed(tmp_path, tiny_config):
+    """A run started by an older nacnet (its saved config lacks a key added since) resumes while
+    the new key has its default; a non-default value is a config change and refused."""
+    out = tmp_path / "run"
+    train(resolve_config(tiny_config(steps=4, checkpoint_every=4)), out_dir=out)
+    state = ckpt.load_checkpoint(out / "last.pt")
+    del state["config"]["loss"]["weight_prob_mass"]  # as written before the key existed
+    del state["config"]["model"]["side_info"]
+    ckpt.atomic_save(state, out / "last.pt")
+    raw = tiny_config(steps=6, checkpoint_every=4)
+    raw["loss"]["weight_prob_mass"] = 1.0
+    with pytest.raises(ValueError, match="weight_prob_mass"):
+        train(resolve_config(raw), out_dir=out, resume=True)
+    summary = train(resolve_config(tiny_config(steps=6, checkpoint_every=4)), out_dir=out, resume=True)
+    assert summary["start_step"] == 4 and summary["steps"] == 6
