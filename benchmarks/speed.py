@@ -161,11 +161,33 @@ def timeit(fn: Callable[[], Any], device: torch.device, repeats: int, budget_s: 
 def analytic_flops(conf: dict[str, int], n: int) -> dict[str, float]:
     """Matmul FLOPs of one pair of ``n`` matches (multiply-add = 2 FLOPs)."""
     d, r, b, i = conf["dim"], conf["num_res_blocks"], conf["num_nac_blocks"], 4
-    per_match = 2 * i * d + r * 2 * (2 * d * d) + (2 * d * d + 2 * d * 2) + (2 * d * d + 2 * d * i)
-    per_pair = 2 * i * d + r * 2 * (2 * d * d)  # the B linears on the per-pair means
+    s = i + len(conf.get("side_info", []))  # input set layer width: coordinates + side information
+    per_match = 2 * s * d + r * 2 * (2 * d * d) + (2 * d * d + 2 * d * 2) + (2 * d * d + 2 * d * i)
+    per_pair = 2 * s * d + r * 2 * (2 * d * d)  # the B linears on the per-pair means
     net = b * (n * per_match + per_pair)
     dlt = b * (2 * 81 * n)  # moment matrix rows^T @ rows per block
     return {"network": float(net), "dlt": float(dlt)}
+
+
+def side_inputs(model: NACNet, b: int, n: int, device: torch.device) -> dict[str, torch.Tensor]:
+    """Side-information tensors ``(b, n)`` for a model that reads them (ratios uniform in
+    [0.5, 1], a third mutual; seeded), else {}: their values do not change the timing."""
+    names = model.conf.get("side_info", [])
+    if not names:
+        return {}
+    g = torch.Generator().manual_seed(11)
+    side = {"ratios": (0.5 + 0.5 * torch.rand(b, n, generator=g)).to(device),
+            "mutual": (torch.rand(b, n, generator=g) < 0.33).to(device)}
+    from nacnet.models.nacnet import SIDE_INFO_KEYS
+
+    return {SIDE_INFO_KEYS[k]: side[SIDE_INFO_KEYS[k]] for k in names}
+
+
+def side_np(side: dict[str, torch.Tensor], i: int | None = None) -> dict[str, Any]:
+    """The API's keyword arguments (numpy) of :func:`side_inputs`: pair ``i``, or lists of all."""
+    if i is not None:
+        return {k: v[i].cpu().numpy() for k, v in side.items()}
+    return {k: [r.cpu().numpy() for r in v] for k, v in side.items()}
 
 
 def counted_flops(model: NACNet, n: int) -> dict[str, float]:
@@ -173,14 +195,15 @@ def counted_flops(model: NACNet, n: int) -> dict[str, float]:
 
     x = normalized(make_pairs(n, 1, seed=5), torch.device("cpu"))
     cpu = model.cpu()
+    side = side_inputs(cpu, x.shape[0], x.shape[1], torch.device("cpu"))
     with torch.inference_mode():
         fc = FlopCounterMode(display=False)
         with fc:
-            NACNetExport(cpu)(x)
+            NACNetExport(cpu)(x, *side.values())
         net = fc.get_total_flops()
         fc2 = FlopCounterMode(display=False)
         with fc2:
-            cpu({"x": x})
+            cpu({"x": x, **side})
         full = fc2.get_total_flops()
     return {"network": float(net), "forward": float(full)}
 
@@ -248,7 +271,7 @@ def run(args: argparse.Namespace) -> str:
         "paper size (dim 512, 6 res, 3 NAC)": NACNet().eval().to(device).set_compile(args.compile).set_precision(
             resolve_precision(args.precision, device, 512, args.compile)),
     }
-    confs = {name: {k: m.conf[k] for k in ("dim", "num_res_blocks", "num_nac_blocks")} for name, m in models.items()}
+    confs = {name: {k: m.conf[k] for k in ("dim", "num_res_blocks", "num_nac_blocks", "side_info")} for name, m in models.items()}
     data = {n: make_pairs(n, args.batch, seed=n) for n in args.sizes}
 
     tables = []
@@ -266,6 +289,8 @@ def run(args: argparse.Namespace) -> str:
             xb = normalized(pairs, device)
             for name, model in models.items():
                 wrap = NACNetExport(model)
+                s1 = side_inputs(model, 1, n, device)
+                sB = side_inputs(model, xb.shape[0], n, device)
                 fl = analytic_flops(confs[name], n)
                 row: dict[str, Any] = {"model": name, "N": n, "flops": fl["network"] + fl["dlt"],
                                        "net_flops": fl["network"], "skipped": []}
@@ -274,23 +299,25 @@ def run(args: argparse.Namespace) -> str:
                 prev = last_single.get(name)
                 pred1 = prev[1] * n / prev[0] if prev else 0.0
 
-                def net(x):
+                def net(x, side):
                     # as the API's batched path: on the CPU, chunks of pairs of about
                     # nacnet.api.CPU_CHUNK_MATCHES matches (cache-sized), one call elsewhere
                     step = x.shape[0] if device.type != "cpu" else max(1, api.CPU_CHUNK_MATCHES // x.shape[1])
                     with torch.inference_mode():
-                        return [wrap(x[i:i + step]) for i in range(0, x.shape[0], step)]
+                        return [wrap(x[i:i + step], *[v[i:i + step] for v in side.values()])
+                                for i in range(0, x.shape[0], step)]
 
-                def fwd(x):
+                def fwd(x, side):
                     with torch.inference_mode():
-                        return model({"x": x})
+                        return model({"x": x, **side})
 
                 cells = {
-                    "net1": (lambda: net(x1), pred1),
-                    "fwd1": (lambda: fwd(x1), pred1),
-                    "e2e1": (lambda: estimate_relative_pose(pairs[0][0], pairs[0][1], K, K, model=model), pred1),
-                    "netB": (lambda: net(xb), None),
-                    "e2eB": (lambda: estimate_relative_pose_batch(k0b, k1b, K, K, model=model), None),
+                    "net1": (lambda: net(x1, s1), pred1),
+                    "fwd1": (lambda: fwd(x1, s1), pred1),
+                    "e2e1": (lambda: estimate_relative_pose(pairs[0][0], pairs[0][1], K, K, model=model,
+                                                            **side_np(s1, 0)), pred1),
+                    "netB": (lambda: net(xb, sB), None),
+                    "e2eB": (lambda: estimate_relative_pose_batch(k0b, k1b, K, K, model=model, **side_np(sB)), None),
                 }
                 reps = []
                 for key, (fn, pred) in cells.items():

@@ -224,12 +224,13 @@ API_CASES = {
 def test_api_input(case, request):
     (k0, k1, K0, K1, which), expected = API_CASES[case]
     m = request.getfixturevalue(which)
+    side = _noise_side(m, 14, len(k0)) if which == "shipped" else {}
     if expected[0] == "raise":
         with pytest.raises(expected[1]) as info:
-            estimate_relative_pose(k0, k1, K0, K1, model=m)
+            estimate_relative_pose(k0, k1, K0, K1, model=m, **side)
         assert expected[2] in str(info.value)
         return
-    res = estimate_relative_pose(k0, k1, K0, K1, model=m)
+    res = estimate_relative_pose(k0, k1, K0, K1, model=m, **side)
     assert_no_nan_pose(res)
     if expected[0] == "fail":
         assert res["success"] is False and expected[1] in res["reason"], res["reason"]
@@ -244,11 +245,20 @@ def test_api_duplicates_count_twice(oracle):
     assert res["num_matches"] == 200 and res["num_inliers"] == 200
 
 
+def _noise_side(model, seed: int, n: int) -> dict:
+    """Side information of random matches for a side-information model (none otherwise): Lowe
+    ratios of unrelated descriptors are high (uniform in [0.8, 1]), few are mutual."""
+    if not model.conf.get("side_info"):
+        return {}
+    rng = np.random.default_rng(10_000 + seed)
+    return {"ratios": rng.uniform(0.8, 1.0, n), "mutual": rng.random(n) < 0.2}
+
+
 def test_api_pure_noise_shipped_model_seeds(shipped):
     """With the trained model pure noise is flagged (reason: E does not fit its inliers, or too
     few inliers), whatever the size."""
     for seed, n in ((1, 100), (2, 300), (3, 1000)):
-        res = estimate_relative_pose(*_noise(seed, n), K_A, K_B, model=shipped)
+        res = estimate_relative_pose(*_noise(seed, n), K_A, K_B, model=shipped, **_noise_side(shipped, seed, n))
         assert_no_nan_pose(res)
         assert not res["success"]
         assert "look like noise" in res["reason"] or "inlier" in res["reason"], res["reason"]
@@ -262,7 +272,7 @@ def test_api_small_pure_noise_never_a_silent_pose(shipped):
         rng = np.random.default_rng(7000 + seed)
         n = (30, 50, 100, 150, 200, 300)[seed % 6]
         res = estimate_relative_pose(rng.uniform(0, 640, (n, 2)), rng.uniform(0, 480, (n, 2)), K_A, K_B,
-                                     model=shipped)
+                                     model=shipped, **_noise_side(shipped, seed, n))
         assert_no_nan_pose(res)
         if res["success"]:
             assert res["num_inliers"] < nacnet.api.FEW_INLIERS and "too few to tell a geometry from noise" in res["warning"]
