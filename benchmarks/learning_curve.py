@@ -141,9 +141,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         classical.update(_pooled(res))
 
     samples = _val_samples(args.data, args.max_pairs)
-    curve: dict[str, Any] = {"data": [str(d) for d in args.data], "classical": classical, "runs": {}}
     old = out / "curve.json"
     cached: dict[str, Any] = json.loads(old.read_text())["runs"] if old.is_file() else {}
+    # runs evaluated by earlier calls on the same data stay in the record
+    prev_data = json.loads(old.read_text()).get("data") if old.is_file() else None
+    keep = {k: v for k, v in cached.items() if prev_data == [str(d) for d in args.data]}
+    curve: dict[str, Any] = {"data": [str(d) for d in args.data], "classical": classical, "runs": keep}
     for run_s in args.run:
         run = Path(run_s).expanduser()
         bs = _batch_size(run)
