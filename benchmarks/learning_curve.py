@@ -80,9 +80,7 @@ def _outlier_mass(weights: Path, samples: list[dict[str, Any]], precision: str) 
     from nacnet.pretrained import load_pretrained
     from nacnet.training.validation import predict_batches
 
-    model = load_pretrained(weights, device="cpu")
-    if hasattr(model, "set_precision"):
-        model.set_precision(precision)
+    model = load_pretrained(weights, device="cpu", precision=precision)
     rows = []
     for j in range(0, len(samples), 8):
         rows += predict_batches(model, [collate(samples[j:j + 8])], torch.device("cpu"))
@@ -162,7 +160,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             pooled = _pooled(res)
             row = {"step": step, "pairs_seen": step * bs + offsets.get(run.name, 0),
                    "outlier_mass": _outlier_mass(snap, samples, args.precision),
-                   **{label: {k: v for k, v in s.items()} for label, s in pooled.items()}}
+                   **pooled}
             rows.append(row)
             nac = [k for k in pooled if k.startswith("nacnet") and "ransac" not in k][0]
             print(f"{run.name} step {step}: mAP@5 {100 * pooled[nac]['all']['mAP@5']:.1f}, outlier mass "
