@@ -84,7 +84,11 @@ def pose_from_essential(
     R1, R2, t = decompose_essential(E64)
     Rs = torch.stack([R1, R2, R1, R2], -3)  # (..., 4, 3, 3)
     ts = torch.stack([t, t, -t, -t], -2)  # (..., 4, 3)
-    z0, z1 = triangulate_dlt_depths(x64.unsqueeze(-3), Rs, ts)  # (..., 4, N)
+    # Only (R1, t) and (R2, t) are triangulated: the DLT rows of [R | -t] applied to (X, -w) equal
+    # those of [R | t] applied to (X, w), so the -t candidates' solution is (X, -w) and both of
+    # their depths are exactly the negated ones (half the batched 4x4 eigen-solves).
+    z0, z1 = triangulate_dlt_depths(x64.unsqueeze(-3), Rs[..., :2, :, :], ts[..., :2, :])  # (..., 2, N)
+    z0, z1 = torch.cat([z0, -z0], -2), torch.cat([z1, -z1], -2)  # (..., 4, N)
     good = (z0 > 0) & (z0 < max_depth) & (z1 > 0) & (z1 < max_depth) & mask.unsqueeze(-2)
     counts = good.sum(-1)  # (..., 4)
     best = counts.argmax(-1)  # first maximum, as OpenCV

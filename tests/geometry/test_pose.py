@@ -3,7 +3,8 @@ import numpy as np
 import torch
 from helpers import essential_np, rotation_np, scene_np
 
-from nacnet.geometry import pose_errors, pose_from_essential, rotation_angle, weighted_eight_point
+from nacnet.geometry import (decompose_essential, pose_errors, pose_from_essential, rotation_angle,
+                             triangulate_dlt_depths, weighted_eight_point)
 
 
 def test_agrees_with_cv2_recoverPose():
@@ -34,6 +35,30 @@ def test_agrees_with_cv2_recoverPose():
     R, t, _, _ = pose_from_essential(weighted_eight_point(x, w), x, mask)
     eR, et = pose_errors(R, t, torch.tensor(np.stack(Rs)), torch.tensor(np.stack(ts)))
     assert eR.max() < 2 and et.max() < 5
+
+
+def test_cheirality_counts_of_all_four_candidates_agree_with_cv2_triangulatePoints():
+    # pose_from_essential triangulates only (R1, t) and (R2, t) and negates the depths for -t:
+    # check the four candidates' counts against OpenCV's DLT triangulation of each candidate
+    rng = np.random.default_rng(3)
+    x, _, _, _ = scene_np(rng, 200, noise=2e-3)
+    x[:80, 2:] = rng.uniform(-0.5, 0.5, (80, 2))  # outliers: depths of both signs
+    xt = torch.tensor(x)[None]
+    E = weighted_eight_point(xt, torch.ones(1, 200, dtype=torch.float64))
+    R1, R2, t = decompose_essential(E[0])
+    counts = []
+    for R, tt in ((R1, t), (R2, t), (R1, -t), (R2, -t)):
+        P1 = np.hstack([R.numpy(), tt.numpy()[:, None]])
+        X = cv2.triangulatePoints(np.eye(3, 4), P1, x[:, :2].T.copy(), x[:, 2:].T.copy())
+        z0 = X[2] / X[3]
+        z1 = (P1[2] @ X) / X[3]
+        counts.append(int(((z0 > 0) & (z0 < 50) & (z1 > 0) & (z1 < 50)).sum()))
+        d0, d1 = triangulate_dlt_depths(xt[0], R, tt)  # the helper itself on the -t candidates
+        np.testing.assert_allclose(d0.numpy(), z0, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(d1.numpy(), z1, rtol=1e-6, atol=1e-9)
+    _, _, good, num_good = pose_from_essential(E, xt)
+    assert 0 < min(counts) < max(counts)  # the candidates are told apart
+    assert int(num_good[0]) == max(counts)
 
 
 def test_pose_errors_hand_computed():
