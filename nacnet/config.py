@@ -116,6 +116,9 @@ SOURCE_SCHEMAS: dict[str, dict[str, Any]] = {
         "seed": 0,  # the set's seed (use different seeds for training and validation)
         "config": {},  # SyntheticConfig fields (nacnet.data.synthetic), defaults elsewhere
         "cache": True,  # keep generated samples in memory (per process)
+        "generator": "numpy",  # "numpy": pairs made one by one on the CPU (the DataLoader); "torch":
+        # batches made on the training device inside the training loop
+        # (nacnet.data.synthetic_torch: an unbounded stream, num_pairs and cache unused)
     },
     "image_pairs": {
         "type": "image_pairs",
@@ -138,6 +141,8 @@ SOURCE_SCHEMAS: dict[str, dict[str, Any]] = {
         "label_cache": True,  # cache the SPEC labels on disk (OTM is slow on 2000-match pairs)
     },
 }
+
+SYNTHETIC_GENERATORS = ("numpy", "torch")  # values of a synthetic source's ``generator``
 
 _OPEN_MAPPINGS = (
     "data.train.augment",  # checked against nacnet.data.augment.Augment's fields
@@ -258,6 +263,9 @@ def _check_sources(conf: dict[str, Any]) -> None:
                 for k in merged["config"]:
                     if k not in known:
                         raise ValueError(f"unknown config key '{path}.config.{k}'{close_matches_hint(k, known)}")
+                if merged["generator"] not in SYNTHETIC_GENERATORS:
+                    raise ValueError(f"config key {path}.generator: expected one of {list(SYNTHETIC_GENERATORS)}, "
+                                     f"got {merged['generator']!r}")
             if isinstance(merged.get("weight"), float) and merged["weight"] < 0:
                 raise ValueError(f"config key {path}.weight: must be >= 0, got {merged['weight']}")
             sources[name] = merged

@@ -1,6 +1,8 @@
 """Data sources for NACNet, all yielding the same sample dict (:mod:`nacnet.data.sample`):
 
 - :class:`SyntheticPairs` (:mod:`nacnet.data.synthetic`): seeded synthetic two-view pairs;
+  :func:`generate_batch` / :class:`TorchSyntheticPairs` (:mod:`nacnet.data.synthetic_torch`):
+  the same distribution, batched in torch on any device;
 - :class:`ImagePairDataset` (:mod:`nacnet.data.image_pairs`): folders of images with a
   SuperGlue-format ``pairs.txt``, SIFT-2000 nearest-neighbour matches (:mod:`nacnet.data.matching`);
 - :class:`OANetHDF5Dataset` (:mod:`nacnet.data.oanet_hdf5`): the lineage's dumped HDF5 files;
@@ -13,6 +15,7 @@ from nacnet.data.matching import extract_features, match_images
 from nacnet.data.oanet_hdf5 import OANetHDF5Dataset
 from nacnet.data.sample import collate, make_sample, to_device
 from nacnet.data.synthetic import SyntheticConfig, SyntheticPairs, generate_pair
+from nacnet.data.synthetic_torch import TorchSyntheticPairs, generate_batch
 
 __all__ = [
     "Augment",
@@ -21,8 +24,10 @@ __all__ = [
     "PairInfo",
     "SyntheticConfig",
     "SyntheticPairs",
+    "TorchSyntheticPairs",
     "collate",
     "extract_features",
+    "generate_batch",
     "generate_pair",
     "list_sets",
     "make_sample",

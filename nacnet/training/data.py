@@ -10,6 +10,11 @@
 - :func:`build_train_loader`: the weighted mix (:class:`nacnet.data.mix.MixedDataset`) and a
   DataLoader over this rank's shard of global batches ``start_step ...``.
 - :func:`build_val_batches`: the validation pairs, collated once and kept in memory.
+- ``generator: torch`` synthetic sources (:mod:`nacnet.data.synthetic_torch`) are *deferred*:
+  the loader yields a placeholder for each of their samples (:data:`DEFERRED`), and the trainer
+  makes those pairs on the training device with :func:`complete_batch`, batch ``step *
+  world_size + rank`` of the source's stream (a pure function of the source's seed and that
+  index: resume-exact), merged into the loaded pairs at their places in the batch.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from nacnet.data.augment import Augment, subset_matches
 from nacnet.data.mix import MixBatchSampler, MixedDataset
-from nacnet.data.sample import collate
+from nacnet.data.sample import _PER_MATCH, collate
 
 # keys a training / validation batch needs (others are dropped before collate)
 TRAIN_KEYS = ("name", "source", "x", "x_clean", "labels", "ratios", "mutual", "E", "R", "t", "virtual")
@@ -37,6 +42,24 @@ PER_MATCH_PREPARED = ("x", "x_clean", "labels", "ratios", "mutual")
 PREPARED_FORMAT = "nacnet-prepared-samples"
 PREPARED_VERSION = 2  # 2: ratios and mutual kept (side-information models)
 PREPARED_NAMESPACE = "train-samples"
+
+
+DEFERRED = "deferred"  # key of a placeholder sample / of a batch's deferred-pair positions
+
+
+class DeferredSynthetic(Dataset):
+    """Stand-in of a ``generator: torch`` synthetic source in the mix: one placeholder item
+    ``{DEFERRED: True}``; the pairs come from ``stream`` (:class:`TorchSyntheticPairs`) in the
+    training loop (:func:`complete_batch`)."""
+
+    def __init__(self, stream: Any) -> None:
+        self.stream = stream
+
+    def __len__(self) -> int:
+        return 1
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return {DEFERRED: True}
 
 
 class MemoryCache(Dataset):
@@ -168,7 +191,8 @@ def _source_key(src: Mapping[str, Any], data_root: str) -> str:
     :func:`code_digest`."""
     from nacnet.data.cache import file_digest, hash_key
 
-    keep = {k: v for k, v in src.items() if k not in ("weight", "cache", "cache_dir", "root", "sets", "exclude")}
+    keep = {k: v for k, v in src.items()
+            if k not in ("weight", "cache", "cache_dir", "root", "sets", "exclude", "generator")}
     parts: list[Any] = [PREPARED_VERSION, code_digest(), sorted(keep.items(), key=lambda kv: kv[0])]
     if src["type"] == "image_pairs":
         from nacnet.data.image_pairs import read_pairs_file
@@ -230,6 +254,10 @@ def build_source(src: Mapping[str, Any], data_root: str, prepare: bool = False,
         except (ValueError, TypeError) as e:  # name the config key the user has to fix
             where = f"{key}.config" if key else "synthetic source config"
             raise ValueError(f"{where}: {e}") from None
+        if src.get("generator", "numpy") == "torch":  # made in the training loop, never cached
+            from nacnet.data.synthetic_torch import TorchSyntheticPairs
+
+            return DeferredSynthetic(TorchSyntheticPairs(syn_conf, seed=src["seed"]))
         ds: Dataset = SyntheticPairs(syn_conf, num_pairs=src["num_pairs"], seed=src["seed"])
         cache = src["cache"]
     elif kind == "image_pairs":
@@ -283,6 +311,8 @@ class TrainTransform:
         self.max_matches, self.clean_inliers, self.augment = int(max_matches), bool(clean_inliers), augment
 
     def __call__(self, sample: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+        if sample.get(DEFERRED):  # a generator: torch pair, made (and capped) in the training loop
+            return sample
         if self.augment is not None:
             sample = self.augment(sample, rng)
         out = _only(_random_cap(sample, self.max_matches, rng), TRAIN_KEYS)
@@ -336,9 +366,83 @@ def build_train_loader(dataset: MixedDataset, batch_size: int, num_steps: int, s
     sampler = MixBatchSampler(batch_size, num_steps, start_step, rank, world_size)
     g = torch.Generator()
     g.manual_seed(int(seed) * 1000 + rank)
-    return DataLoader(dataset, batch_sampler=sampler, collate_fn=collate, num_workers=num_workers,
+    return DataLoader(dataset, batch_sampler=sampler, collate_fn=mix_collate, num_workers=num_workers,
                       worker_init_fn=_seed_worker if num_workers > 0 else None, generator=g,
                       persistent_workers=False)
+
+
+def mix_collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """:func:`nacnet.data.sample.collate` of the loaded samples; placeholders of deferred
+    sources are left out and their places recorded as ``batch[DEFERRED] = {"positions": {source:
+    [positions]}, "real": [positions of the collated samples]}`` (only when there are some)."""
+    positions: dict[str, list[int]] = {}
+    real = []
+    for i, s in enumerate(samples):
+        if s.get(DEFERRED):
+            positions.setdefault(s["source"], []).append(i)
+        else:
+            real.append(i)
+    if not positions:
+        return collate(samples)
+    batch = collate([samples[i] for i in real]) if real else {}
+    batch[DEFERRED] = {"positions": positions, "real": real}
+    return batch
+
+
+def deferred_streams(dataset: MixedDataset) -> dict[str, Any]:
+    """Source name -> :class:`TorchSyntheticPairs` of the mix's deferred sources."""
+    return {n: s.stream for n, s in zip(dataset.names, dataset.sources) if isinstance(s, DeferredSynthetic)}
+
+
+def _train_part(b: dict[str, Any], name: str, clean_inliers: bool) -> dict[str, Any]:
+    out = {k: b[k] for k in TRAIN_KEYS + ("mask", "num_matches") if k in b}
+    out["source"] = [name] * int(b["x"].shape[0])
+    if clean_inliers:
+        out["x"] = torch.where(out["labels"].unsqueeze(-1), out["x_clean"], out["x"])
+    return out
+
+
+def merge_batches(parts: Sequence[tuple[Sequence[int], dict[str, Any]]]) -> dict[str, Any]:
+    """One batch from collated parts ``(positions, batch)``: pair ``j`` of a part goes to place
+    ``positions[j]``; per-match tensors are padded to the longest (``mask`` False on padding,
+    the collate's padding values); keys missing from some part are dropped."""
+    keys = set(parts[0][1])
+    for _, b in parts[1:]:
+        keys &= set(b)
+    n = max(int(b["mask"].shape[1]) for _, b in parts)
+    order = torch.tensor([p for pos, _ in parts for p in pos]).argsort()
+    pad = dict(_PER_MATCH, mask=False)
+    out: dict[str, Any] = {}
+    for k in sorted(keys):
+        vals = [b[k] for _, b in parts]
+        if torch.is_tensor(vals[0]):
+            if k in pad:
+                vals = [v if v.shape[1] == n else torch.cat(
+                    [v, torch.full((v.shape[0], n - v.shape[1]) + tuple(v.shape[2:]), pad[k], dtype=v.dtype,
+                                   device=v.device)], 1) for v in vals]
+            cat = torch.cat([v.to(vals[0].device) for v in vals])
+            out[k] = cat.index_select(0, order.to(cat.device))
+        else:
+            flat = [u for v in vals for u in v]
+            out[k] = [flat[i] for i in order.tolist()]
+    return out
+
+
+def complete_batch(batch: dict[str, Any], streams: Mapping[str, Any], step: int, rank: int, world_size: int,
+                   device: torch.device | str, max_matches: int = 0, clean_inliers: bool = False) -> dict[str, Any]:
+    """The full training batch: the deferred pairs of ``batch`` (see :func:`mix_collate`) made
+    on ``device`` (batch ``step * world_size + rank`` of each source's stream, capped at
+    ``max_matches``, stage-1 clean inliers if ``clean_inliers``) and merged with the loaded ones."""
+    batch = dict(batch)
+    info = batch.pop(DEFERRED)
+    parts: list[tuple[Sequence[int], dict[str, Any]]] = []
+    if info["real"]:
+        parts.append((info["real"], batch))
+    for name in sorted(info["positions"]):
+        pos = info["positions"][name]
+        b = streams[name].batch(len(pos), index=step * world_size + rank, device=device, max_matches=max_matches)
+        parts.append((pos, _train_part(b, name, clean_inliers)))
+    return parts[0][1] if len(parts) == 1 else merge_batches(parts)
 
 
 def build_val_batches(conf: Mapping[str, Any]) -> list[dict[str, Any]]:
@@ -350,6 +454,14 @@ def build_val_batches(conf: Mapping[str, Any]) -> list[dict[str, Any]]:
     for name in sorted(v["sources"]):
         src = v["sources"][name]
         key = f"data.val.sources.{name}"
+        if src["type"] == "synthetic" and src.get("generator", "numpy") == "torch":
+            stream = build_source(src, d["root"], key=key).stream  # type: ignore[attr-defined]
+            n = src["num_pairs"] if not v["max_pairs"] else min(src["num_pairs"], v["max_pairs"])
+            for j in range(0, n, v["batch_size"]):  # on the CPU, kept in memory
+                b = stream.batch(min(v["batch_size"], n - j), index=j // v["batch_size"], device="cpu",
+                                 max_matches=v["max_matches"])
+                batches.append(_train_part(b, name, False))
+            continue
         if src["type"] == "hdf5":
             ds = build_source(src, d["root"], key=key)
         elif d["prepare"]:  # the same disk cache as training sources (all pairs, computed once)

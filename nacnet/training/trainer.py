@@ -48,7 +48,14 @@ from nacnet.losses import NACNetLoss
 from nacnet.models.nacnet import NACNet, bf16_supported
 from nacnet.training import checkpoint as ckpt
 from nacnet.training import distributed as ddp
-from nacnet.training.data import build_train_dataset, build_train_loader, build_val_batches
+from nacnet.training.data import (
+    DEFERRED,
+    build_train_dataset,
+    build_train_loader,
+    build_val_batches,
+    complete_batch,
+    deferred_streams,
+)
 from nacnet.training.validation import validate
 
 LOGGER = logging.getLogger("nacnet.training")
@@ -136,11 +143,20 @@ def _new_key_at_default(old: Mapping[str, Any], new: Mapping[str, Any], key: str
     """True when ``key`` did not exist in the config of the run being resumed (a key added to the
     schema by a later nacnet version) and has its default value now: it cannot change the result,
     so a long run survives upgrades of the code between its pieces."""
-    from nacnet.config import DEFAULT_CONFIG
+    from nacnet.config import DEFAULT_CONFIG, SOURCE_SCHEMAS
 
     if _lookup(old, key) is not _MISSING:
         return False
     default = _lookup(DEFAULT_CONFIG, key)
+    parts = key.split(".")
+    if default is _MISSING and len(parts) == 5 and parts[:3] in (["data", "train", "sources"],
+                                                                  ["data", "val", "sources"]):
+        # a key added to a data source's schema (e.g. a synthetic source's generator): the
+        # source existed, with the same type, in the old run
+        src_key = ".".join(parts[:4])
+        kind = _lookup(new, src_key + ".type")
+        if _lookup(old, src_key + ".type") == kind and kind in SOURCE_SCHEMAS:
+            default = SOURCE_SCHEMAS[kind].get(parts[4], _MISSING)
     return default is not _MISSING and _lookup(new, key) == default
 
 
@@ -362,6 +378,7 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
 
     # --- data
     dataset = build_train_dataset(conf)
+    streams = deferred_streams(dataset)
     loader = build_train_loader(dataset, tc["batch_size"], tc["steps"], start_step, info.rank, info.world_size,
                                 tc["num_workers"], conf["seed"])
     val_batches = build_val_batches(conf) if info.is_main and conf["data"]["val"]["sources"] else []
@@ -465,6 +482,9 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
     net.train()
     for batch in loader:
         batch = to_device(batch, device)
+        if DEFERRED in batch:  # pairs of generator: torch sources, made here on the device
+            batch = complete_batch(batch, streams, step, info.rank, info.world_size, device,
+                                   conf["data"]["train"]["max_matches"], conf["data"]["train"]["clean_inliers"])
         pred = net(batch)
         losses = loss_at(step)(pred, batch)
         total = losses["total"]
