@@ -10,8 +10,9 @@ the median of ``--repeats`` calls of :func:`nacnet.estimate_relative_pose` (pixe
 out) after two warm-up calls (the compile happens there, and its time is printed), for each
 variant; the ratio is to fp32 eager of the same model and N in the same run. OpenCV MAGSAC++
 (1000 iterations, 1 thread) and PoseLib (its defaults) run on the same pixel matches. Matches:
-``benchmarks/speed.py``'s synthetic pairs (70 % outliers, 0.5 px noise). nacnet's threads: its
-default policy (:func:`nacnet.api.inference_threads`).
+``benchmarks/speed.py``'s synthetic pairs (70 % outliers, 0.5 px noise), with its seeded side
+information (Lowe ratios, mutual flags) for a model that reads them (the shipped one). nacnet's
+threads: its default policy (:func:`nacnet.api.inference_threads`).
 
 ``--busy`` starts a child process that keeps one core busy (a Python spin loop) for the whole
 run; ``--threads-compare`` adds rows with torch's default threads (``NACNET_THREADS=0``) and
@@ -60,7 +61,7 @@ def run_nacnet(model_name: str, variants: list[str], sizes: list[int], repeats: 
 
     from nacnet import NACNet, estimate_relative_pose, load_pretrained
     from nacnet.api import inference_threads
-    from speed import K, make_pairs
+    from speed import K, make_pairs, side_inputs, side_np
 
     models = {}
     for v in variants:
@@ -73,16 +74,18 @@ def run_nacnet(model_name: str, variants: list[str], sizes: list[int], repeats: 
     out: dict = {v: {} for v in variants}
     for n in sizes:
         k0, k1 = make_pairs(n, 1, seed=n)[0]
+        # side information (ratios, mutual flags) for a model that reads it, as speed.py
+        side = side_np(side_inputs(next(iter(models.values())), 1, n, torch.device("cpu")), 0)
         times: dict = {v: [] for v in variants}
         for v, m in models.items():  # warm-up (the compile, at the first N)
             t0 = time.perf_counter()
-            estimate_relative_pose(k0, k1, K, K, model=m)
+            estimate_relative_pose(k0, k1, K, K, model=m, **side)
             out[v][n] = {"first_s": time.perf_counter() - t0, "threads": inference_threads()}
-            estimate_relative_pose(k0, k1, K, K, model=m)
+            estimate_relative_pose(k0, k1, K, K, model=m, **side)
         for _ in range(repeats):
             for v, m in models.items():
                 t0 = time.perf_counter()
-                estimate_relative_pose(k0, k1, K, K, model=m)
+                estimate_relative_pose(k0, k1, K, K, model=m, **side)
                 times[v].append(time.perf_counter() - t0)
         for v in variants:
             out[v][n]["ms"] = statistics.median(times[v]) * 1e3
