@@ -15,6 +15,7 @@ overrides with dotted keys, e.g.
   nacnet train --config cpu-stage1 train.steps=200 model.dim=64 train.lr=3e-4
   nacnet train --config cpu-stage2 train.init_from=runs/cpu-stage1/best.pt
   nacnet train --config my.yaml --out runs/exp1 --resume
+  nacnet train --config cpu-campaign --nproc 2      # 2 DDP processes (both cores of a CPU)
   torchrun --nproc_per_node=2 -m nacnet train --config cpu-stage1 train.device=cpu
 
 Values are YAML scalars (3e-4, true, null, [1, 2]); unknown keys are errors. Strings may use
@@ -43,6 +44,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="continue the run in the output folder from its last.pt")
     parser.add_argument("--print-config", action="store_true",
                         help="print the resolved config as YAML and exit")
+    parser.add_argument("--nproc", type=int, default=1, metavar="N",
+                        help="train with N DistributedDataParallel processes on this machine (starts "
+                             "torchrun --standalone --nproc_per_node=N; sets OMP_WAIT_POLICY=PASSIVE "
+                             "unless set). On a dedicated 2-core CPU, --nproc 2 with the CPU configs' "
+                             "one thread per process is the fastest layout measured (docs/training.md); "
+                             "default 1")
+
+
+def _launch_ddp(args: argparse.Namespace) -> int:
+    """Re-run this command under ``torch.distributed.run`` with ``args.nproc`` processes."""
+    import os
+    import subprocess
+    import sys
+
+    if "RANK" in os.environ or "LOCAL_RANK" in os.environ:
+        raise ValueError(f"--nproc {args.nproc}: this process already runs under torchrun "
+                         f"(RANK={os.environ.get('RANK')}); use either torchrun or --nproc, not both")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={args.nproc}",
+           "-m", "nacnet", "train"]
+    if args.config is not None:
+        cmd += ["--config", str(args.config)]
+    if args.out is not None:
+        cmd += ["--out", str(args.out)]
+    if args.resume:
+        cmd.append("--resume")
+    cmd += list(args.overrides)
+    env = dict(os.environ)
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    return subprocess.call(cmd, env=env)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,6 +80,13 @@ def run(args: argparse.Namespace) -> int:
 
     from nacnet.config import load_config
 
+    if args.nproc < 1:
+        raise ValueError(f"--nproc must be at least 1, got {args.nproc}")
+    if args.nproc > 1 and not args.print_config:
+        if args.config is None and not args.resume:
+            raise ValueError("--config is required (a YAML file or a shipped config name, e.g. cpu-stage1)")
+        load_config(args.config, args.overrides) if args.config is not None else None  # errors before spawning
+        return _launch_ddp(args)
     if args.config is None and not args.resume:
         raise ValueError("--config is required (a YAML file or a shipped config name, e.g. cpu-stage1)")
     if args.config is None:  # --resume alone: the run folder's saved config

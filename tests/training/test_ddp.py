@@ -37,3 +37,25 @@ def test_two_process_ddp_matches_single_process(tmp_path, tiny_config, write_yam
     # rank 0 alone wrote the outputs and ran the validations
     rows = [json.loads(r) for r in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows if r["type"] == "val"] == [3, 6]
+
+
+def test_nproc_flag_starts_ddp(tmp_path, tiny_config, write_yaml, child_env, python):
+    # `nacnet train --nproc 2` is torchrun with 2 processes, one command
+    cfg = write_yaml(tmp_path / "tiny.yaml", tiny_config(steps=2, batch_size=4, checkpoint_every=2, val_every=0))
+    out = tmp_path / "nproc"
+    res = subprocess.run([python, "-m", "nacnet", "train", "--config", str(cfg), "--nproc", "2", "--out", str(out)],
+                         env=child_env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["steps"] == 2
+
+
+def test_nproc_flag_rejects_bad_values(tmp_path, child_env, python):
+    for bad, msg in (("0", "--nproc must be at least 1"), ):
+        res = subprocess.run([python, "-m", "nacnet", "train", "--config", "cpu-stage1", "--nproc", bad,
+                              "--out", str(tmp_path / "x")], env=child_env, capture_output=True, text=True, timeout=120)
+        assert res.returncode == 2 and msg in res.stderr, res.stderr[-2000:]
+    env = dict(child_env, RANK="0")
+    res = subprocess.run([python, "-m", "nacnet", "train", "--config", "cpu-stage1", "--nproc", "2",
+                          "--out", str(tmp_path / "y")], env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "already runs under torchrun" in res.stderr, res.stderr[-2000:]
