@@ -42,8 +42,19 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-DEV_SETS = "[instantngp_fox, lund_door, strecha_herzjesusp25, astrovision_vesta, ethiopianhead]"
-HELDOUT_SETS = "[strecha_castlep30, middlebury_dino, sceaux_castle, bundler_kermit]"
+
+
+def _campaign_sets() -> tuple[str, str]:
+    """The campaign's training and held-out scene lists, read from ``cpu-campaign`` (one place)."""
+    from nacnet.config import config_path, read_yaml
+
+    c = read_yaml(config_path("cpu-campaign"))
+    dev = c["data"]["train"]["sources"]["dev"]["sets"]
+    held = c["data"]["val"]["sources"]["heldout"]["sets"]
+    return "[" + ", ".join(dev) + "]", "[" + ", ".join(held) + "]"
+
+
+DEV_SETS, HELDOUT_SETS = _campaign_sets()
 PHOTO_VAL_SETS = ("hloc_sacre_coeur", "vggsfm_british_museum", "vggsfm_kitchen")
 VARIANTS = ("two-stage", "one-stage", "no-noise-head", "nac1", "nac2")
 REAL_SOURCES = ("heldout", "photos")

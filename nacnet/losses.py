@@ -24,6 +24,23 @@ last block and only when enabled (stage 2).
   ``Yhat <= 1`` per match, so it cannot be lowered by concentrating weight on a few inliers; it
   asks the classifier to leave the outliers with essentially no probability (the weighted DLT's
   need), where the BCE's gradient fades once an outlier's probability is merely small.
+- :func:`inlier_spread_loss` (beyond the paper, weight ``weight_spread``, 0 = off):
+  ``KL(u || C)``, with ``u`` uniform over the pair's GT inliers and ``C`` the confidence. Its
+  minimum is the plain eight-point on exactly the GT inliers, which is far more accurate than
+  the confidences the model and mass losses converge to: measured on the 127 held-out GT pairs
+  (castle, dino, sceaux, kermit), ``nacnet-cpu-v4``'s own confidences give mAP@5 37.0 %, the
+  same confidences with the outliers' share removed 49.6 %, uniform weights on the GT inliers
+  87.4 %. The weight had concentrated on 26-36 matches of ~600 inliers. The gradient with
+  respect to each match's score ``log Yhat + W`` is ``C - u`` (bounded), so the term pulls weight
+  off the outliers *and* spreads it over the inliers.
+- :func:`inlier_concentration_loss` (beyond the paper, weight ``weight_inlier_ess``, 0 = off):
+  ``log(n_in / ESS)``, with ``ESS = 1 / sum_i p_i^2`` the effective number of GT inliers that
+  carry the confidence *within the inliers* (``p = C`` restricted to the GT inliers,
+  renormalized). 0 iff the inliers' share is uniform, ``log n_in`` when one inlier has it all.
+  It does not depend on the outliers' confidences at all, so it spreads the weight over the
+  inliers without the mode-covering pull of the KL term (which, to avoid a tiny ``C`` on any
+  GT inlier, also raises the outliers that look like them); the outliers are left to
+  ``weight_mass``. Use the two together.
 """
 
 from __future__ import annotations
@@ -44,6 +61,8 @@ default_loss_conf: dict[str, Any] = {
     "weight_noise": 100.0,  # a_ns
     "weight_mass": 0.0,  # weight of outlier_mass_loss on the confidences (beyond the paper; 0 = off)
     "weight_prob_mass": 0.0,  # weight of outlier_mass_loss on the inlier probabilities (0 = off)
+    "weight_spread": 0.0,  # weight of inlier_spread_loss, KL(uniform on GT inliers || C) (0 = off)
+    "weight_inlier_ess": 0.0,  # weight of inlier_concentration_loss, log(n_in / ESS of C on the inliers)
     "model_clamp": 0.1,  # clamp of each virtual point's symmetric epipolar distance
     "blocks": "all",  # "all" (stage 1) or "last" (stage 2)
     "noise": False,  # add the noise loss on the last block (stage 2)
@@ -130,6 +149,59 @@ def outlier_mass_loss(confidence: torch.Tensor, labels: torch.Tensor, mask: torc
     return torch.where(m.any(-1), loss, torch.zeros_like(loss))
 
 
+def inlier_spread_loss(logits: torch.Tensor, weight_logits: torch.Tensor, labels: torch.Tensor,
+                       mask: torch.Tensor | None = None) -> torch.Tensor:
+    """``KL(u || C)`` per pair: ``u`` uniform over the GT inliers, ``C`` the confidence.
+
+    ``C = softmax(log Yhat + W)`` over the pair's real matches (SPEC eq. 2), computed here in log
+    space so that the term stays finite and its gradient alive where ``C`` underflows:
+    ``KL = -mean_{GT inliers} log C_i - log n_in`` (0 iff ``C = u``).
+
+    Args:
+        logits: ``(B, N)`` outlier logits (``Yhat = sigmoid(-logits)``); weight_logits: ``(B, N)``
+        ``W``; labels: ``(B, N)`` bool GT inliers; mask: ``(B, N)`` bool real matches.
+    Returns:
+        ``(B,)`` in nats; 0 for a pair without GT inliers.
+    """
+    score = F.logsigmoid(-logits.float()) + weight_logits.float()
+    m = labels.bool()
+    if mask is not None:
+        score = score.masked_fill(~mask.bool(), float("-inf"))
+        m = m & mask.bool()
+    log_c = torch.log_softmax(score, dim=-1)
+    n = m.sum(-1)
+    mean_log_c = log_c.masked_fill(~m, 0.0).sum(-1) / n.clamp_min(1)
+    loss = -mean_log_c - torch.log(n.clamp_min(1).to(log_c.dtype))
+    return torch.where(n > 0, loss, torch.zeros_like(loss))
+
+
+def inlier_concentration_loss(logits: torch.Tensor, weight_logits: torch.Tensor, labels: torch.Tensor,
+                              mask: torch.Tensor | None = None) -> torch.Tensor:
+    """``log(n_in * sum_i p_i^2)`` per pair, ``p`` the confidence restricted to the GT inliers.
+
+    ``p_i = softmax_{GT inliers}(log Yhat + W)`` (the confidence ``C_i / sum_{inliers} C``), in
+    log space: ``log n_in + logsumexp_i(2 log p_i)``. ``>= 0``; 0 iff ``p`` is uniform; independent
+    of the outliers' scores.
+
+    Args:
+        logits: ``(B, N)`` outlier logits; weight_logits: ``(B, N)`` ``W``; labels: ``(B, N)`` bool
+        GT inliers; mask: ``(B, N)`` bool real matches.
+    Returns:
+        ``(B,)`` in nats; 0 for a pair with fewer than 2 GT inliers.
+    """
+    m = labels.bool()
+    if mask is not None:
+        m = m & mask.bool()
+    score = (F.logsigmoid(-logits.float()) + weight_logits.float()).masked_fill(~m, float("-inf"))
+    n = m.sum(-1)
+    ok = n > 1
+    score = torch.where(ok[:, None], score, torch.zeros_like(score))  # no all -inf rows (NaN)
+    log_p = torch.log_softmax(score, dim=-1)
+    log_sum_p2 = torch.logsumexp((2 * log_p).masked_fill(~m, float("-inf")), dim=-1)
+    loss = torch.log(n.clamp_min(1).to(log_p.dtype)) + log_sum_p2
+    return torch.where(ok, loss, torch.zeros_like(loss))
+
+
 class NACNetLoss(nn.Module):
     """The training loss. ``NACNetLoss(**conf)`` (keys: :data:`default_loss_conf`).
 
@@ -174,12 +246,20 @@ class NACNetLoss(nn.Module):
                 l_pm = outlier_mass_loss(y / y.sum(-1, keepdim=True).clamp_min(1e-12), labels, mask).mean()
                 mass_sum = mass_sum + c["weight_prob_mass"] * l_pm
                 out[f"prob_mass/{k}"] = l_pm.detach()
+            if c["weight_spread"]:
+                l_sp = inlier_spread_loss(b["logits"], b["weight_logits"], labels, mask).mean()
+                mass_sum = mass_sum + c["weight_spread"] * l_sp
+                out[f"spread/{k}"] = l_sp.detach()
+            if c["weight_inlier_ess"]:
+                l_ess = inlier_concentration_loss(b["logits"], b["weight_logits"], labels, mask).mean()
+                mass_sum = mass_sum + c["weight_inlier_ess"] * l_ess
+                out[f"inlier_ess/{k}"] = l_ess.detach()
             out[f"cls/{k}"] = l_cls.detach()
             out[f"model/{k}"] = l_mod.detach()
             cls_sum = cls_sum + l_cls
             mod_sum = mod_sum + l_mod
         total = c["weight_cls"] * cls_sum + c["weight_model"] * mod_sum
-        if c["weight_mass"] or c["weight_prob_mass"]:
+        if c["weight_mass"] or c["weight_prob_mass"] or c["weight_spread"] or c["weight_inlier_ess"]:
             total = total + mass_sum
         if c["noise"]:
             l_ns = noise_loss(pred["blocks"][-1]["x_denoised"], batch["x_clean"], labels, mask).mean()

@@ -18,7 +18,7 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import torch
 
@@ -135,6 +135,46 @@ def read_weights(path: str | os.PathLike) -> dict[str, Any]:
     if not isinstance(obj.get("state_dict"), dict):
         raise ValueError(f"{p}: weights file has no state_dict")
     return obj
+
+
+def average_weights(paths: Sequence[str | os.PathLike], out: str | os.PathLike,
+                    meta: dict[str, Any] | None = None) -> Path:
+    """Uniform average of the parameters of several weights files (snapshots of one run), written
+    to ``out`` in the weights-file format (atomically).
+
+    Every file must hold the same architecture (``model_conf``) and the same state-dict keys and
+    shapes; floating-point tensors are averaged in float64 and stored in their dtype, integer
+    buffers (if any) must be equal and are kept. ``meta`` gets ``averaged_from`` (the paths)
+    added. Any file :func:`read_weights` accepts (weights files, training checkpoints) works.
+    """
+    paths = [Path(p) for p in paths]
+    if len(paths) < 2:
+        raise ValueError(f"average_weights: expected at least 2 weights files, got {len(paths)}")
+    objs = [read_weights(p) for p in paths]
+    conf0, sd0 = objs[0]["model_conf"], objs[0]["state_dict"]
+    for p, o in zip(paths[1:], objs[1:]):
+        if o["model_conf"] != conf0:
+            raise ValueError(f"average_weights: {p} has model_conf {o['model_conf']}, expected "
+                             f"{conf0} like {paths[0]} (only snapshots of one architecture average)")
+        if set(o["state_dict"]) != set(sd0):
+            diff = sorted(set(o["state_dict"]) ^ set(sd0))
+            raise ValueError(f"average_weights: {p} has other parameters than {paths[0]}: {diff[:5]}")
+    avg: dict[str, torch.Tensor] = {}
+    for k, v0 in sd0.items():
+        vs = [o["state_dict"][k] for o in objs]
+        if any(tuple(v.shape) != tuple(v0.shape) for v in vs):
+            raise ValueError(f"average_weights: parameter {k!r} differs in shape across the files")
+        if v0.is_floating_point():
+            avg[k] = torch.stack([v.double() for v in vs]).mean(0).to(v0.dtype)
+        else:
+            if any(not torch.equal(v, v0) for v in vs):
+                raise ValueError(f"average_weights: integer buffer {k!r} differs across the files")
+            avg[k] = v0.clone()
+    model = NACNet(**conf0)
+    model.load_state_dict(avg, strict=True)
+    m = dict(meta or {})
+    m["averaged_from"] = [str(p) for p in paths]
+    return save_weights(model, out, m)
 
 
 def _load_error(p: Path, exc: Exception) -> str:

@@ -117,3 +117,136 @@ def test_weight_prob_mass_is_the_mass_of_the_inlier_probabilities():
     out = NACNetLoss(blocks="last", weight_prob_mass=0.5)(pred, batch)
     torch.testing.assert_close(out["prob_mass/0"], expected)
     torch.testing.assert_close(out["total"] - plain, 0.5 * expected)
+
+
+def _kl_uniform_inliers_float64(logits, weight_logits, labels, mask):
+    """Reference: C from SPEC eq. 2 in float64 numpy, then KL(u || C) by its definition."""
+    out = []
+    for lg, w, lab, m in zip(logits.double().numpy(), weight_logits.double().numpy(), labels.numpy(), mask.numpy()):
+        y = 1.0 / (1.0 + np.exp(lg[m]))  # inlier probability sigmoid(-logit)
+        c = y * np.exp(w[m])
+        c = c / c.sum()
+        inl = lab[m]
+        if not inl.any():
+            out.append(0.0)
+            continue
+        u = np.where(inl, 1.0 / inl.sum(), 0.0)
+        out.append(float(np.sum(u[inl] * np.log(u[inl] / c[inl]))))
+    return np.array(out)
+
+
+def test_inlier_spread_loss_is_kl_from_uniform_on_the_inliers():
+    from nacnet.losses import inlier_spread_loss
+
+    torch.manual_seed(3)
+    B, N = 4, 25
+    logits, w = 3 * torch.randn(B, N), 3 * torch.randn(B, N)
+    labels = torch.rand(B, N) < 0.4
+    labels[2] = False  # a pair without inliers: 0
+    mask = torch.ones(B, N, dtype=torch.bool)
+    mask[1, 18:] = False  # padding: ignored, whatever its labels
+    labels[1, 20] = True
+    got = inlier_spread_loss(logits, w, labels, mask)
+    np.testing.assert_allclose(got.numpy(), _kl_uniform_inliers_float64(logits, w, labels, mask), rtol=1e-5, atol=1e-5)
+    assert got[2].item() == 0.0
+    # zero exactly when C is uniform on the inliers: equal scores there, the outliers' far below
+    lab = torch.tensor([[True, True, True, False, False]])
+    lg = torch.tensor([[-30.0, -30.0, -30.0, 30.0, 30.0]])  # Yhat ~ 1 / ~ 1e-13
+    z = inlier_spread_loss(lg, torch.zeros(1, 5), lab)
+    assert abs(z.item()) < 1e-6
+
+
+def test_inlier_spread_loss_stays_finite_where_the_confidence_underflows_and_its_gradient_is_c_minus_u():
+    from nacnet.losses import inlier_spread_loss
+
+    # scores 200 nats apart: exp underflows in float32, the log-space term does not
+    lg = torch.zeros(1, 4)
+    w = torch.tensor([[200.0, 0.0, 0.0, 0.0]], requires_grad=True)
+    labels = torch.tensor([[True, True, False, False]])
+    loss = inlier_spread_loss(lg, w, labels)
+    assert torch.isfinite(loss).all()
+    # KL = -(log C_0 + log C_1) / 2 - log 2 with log C_1 ~ -200 and log C_0 ~ 0: ~ 100 - log 2
+    np.testing.assert_allclose(loss.item(), 100.0 - np.log(2.0), rtol=1e-5)
+    loss.sum().backward()
+    # d KL / d score_j = C_j - u_j (scores = log Yhat + W; W enters with slope 1)
+    c = torch.softmax(torch.tensor([200.0, 0.0, 0.0, 0.0], dtype=torch.float64), -1)
+    u = torch.tensor([0.5, 0.5, 0.0, 0.0], dtype=torch.float64)
+    np.testing.assert_allclose(w.grad[0].double().numpy(), (c - u).numpy(), atol=1e-6)
+
+
+def test_weight_spread_adds_the_term_per_block():
+    from nacnet.losses import NACNetLoss, inlier_spread_loss
+
+    torch.manual_seed(1)
+    B, N = 2, 20
+    labels = torch.rand(B, N) < 0.5
+    E = torch.eye(3).expand(B, 3, 3).clone()
+    blocks = []
+    for _ in range(3):
+        lg, w = torch.randn(B, N), torch.randn(B, N)
+        conf = torch.softmax(torch.nn.functional.logsigmoid(-lg) + w, -1)
+        blocks.append({"logits": lg, "weight_logits": w, "E": E, "confidence": conf,
+                       "x_denoised": torch.zeros(B, N, 4)})
+    pred = {"blocks": blocks}
+    batch = {"labels": labels, "mask": torch.ones(B, N, dtype=torch.bool), "E": E.double(),
+             "x_clean": torch.zeros(B, N, 4)}
+    for which, used in (("last", blocks[-1:]), ("all", blocks)):
+        plain = NACNetLoss(blocks=which)(pred, batch)
+        spread = NACNetLoss(blocks=which, weight_spread=0.5)(pred, batch)
+        expected = sum(0.5 * inlier_spread_loss(b["logits"], b["weight_logits"], labels).mean() for b in used)
+        torch.testing.assert_close(spread["total"] - plain["total"], expected)
+        assert f"spread/{len(blocks) - 1}" in spread and "spread/0" not in plain
+
+
+def test_inlier_concentration_loss_is_log_of_inliers_over_their_effective_number():
+    from nacnet.losses import inlier_concentration_loss
+
+    torch.manual_seed(4)
+    B, N = 4, 30
+    logits, w = 2 * torch.randn(B, N), 2 * torch.randn(B, N)
+    labels = torch.rand(B, N) < 0.5
+    labels[2] = False
+    labels[2, 3] = True  # one inlier: nothing to spread, 0
+    mask = torch.ones(B, N, dtype=torch.bool)
+    mask[1, 20:] = False
+    labels[1, 25] = True  # padding ignored
+    got = inlier_concentration_loss(logits, w, labels, mask)
+    for b in range(B):  # float64 reference from C (SPEC eq. 2), restricted to the inliers
+        m = mask[b].numpy()
+        y = 1.0 / (1.0 + np.exp(logits[b].double().numpy()))
+        c = y * np.exp(w[b].double().numpy())
+        inl = labels[b].numpy() & m
+        if inl.sum() < 2:
+            assert got[b].item() == 0.0
+            continue
+        p = c[inl] / c[inl].sum()
+        np.testing.assert_allclose(got[b].item(), np.log(inl.sum() * np.sum(p ** 2)), rtol=1e-5, atol=1e-6)
+    # uniform on the inliers: 0, whatever the outliers carry; all on one of n inliers: log n
+    lab = torch.tensor([[True, True, True, True, False]])
+    assert abs(inlier_concentration_loss(torch.zeros(1, 5), torch.tensor([[0.0, 0, 0, 0, 50]]), lab).item()) < 1e-6
+    one = inlier_concentration_loss(torch.zeros(1, 5), torch.tensor([[80.0, 0, 0, 0, 0]]), lab)
+    np.testing.assert_allclose(one.item(), np.log(4.0), rtol=1e-5)
+
+
+def test_inlier_concentration_loss_ignores_the_outliers_scores_and_adds_per_block():
+    from nacnet.losses import NACNetLoss, inlier_concentration_loss
+
+    torch.manual_seed(5)
+    lg = torch.randn(1, 12, requires_grad=True)
+    w = torch.randn(1, 12, requires_grad=True)
+    labels = torch.tensor([[True] * 6 + [False] * 6])
+    inlier_concentration_loss(lg, w, labels).sum().backward()
+    assert torch.all(w.grad[0, 6:] == 0) and torch.all(lg.grad[0, 6:] == 0)
+    assert torch.any(w.grad[0, :6] != 0)
+    B, N = 2, 16
+    labels = torch.rand(B, N) < 0.5
+    E = torch.eye(3).expand(B, 3, 3).clone()
+    lg, w = torch.randn(B, N), torch.randn(B, N)
+    blk = {"logits": lg, "weight_logits": w, "E": E, "confidence": torch.softmax(w, -1),
+           "x_denoised": torch.zeros(B, N, 4)}
+    batch = {"labels": labels, "mask": torch.ones(B, N, dtype=torch.bool), "E": E.double(),
+             "x_clean": torch.zeros(B, N, 4)}
+    plain = NACNetLoss(blocks="last")({"blocks": [blk]}, batch)
+    ess = NACNetLoss(blocks="last", weight_inlier_ess=2.0)({"blocks": [blk]}, batch)
+    torch.testing.assert_close(ess["total"] - plain["total"], 2.0 * inlier_concentration_loss(lg, w, labels).mean())
+    assert "inlier_ess/0" in ess

@@ -32,3 +32,35 @@ def test_shipped_weights_are_listed_and_load():
     model = load_pretrained(names[0], device="cpu")
     out = model({"x": torch.rand(1, 50, 4) - 0.5})
     assert torch.isfinite(out["E"]).all()
+
+
+def test_average_weights_is_the_float64_mean_of_the_snapshots(tmp_path):
+    from nacnet.pretrained import average_weights
+
+    conf = dict(dim=16, num_res_blocks=1, num_nac_blocks=2, side_info=["ratio", "mutual"])
+    models, paths = [], []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        m = NACNet(**conf)
+        models.append(m)
+        paths.append(save_weights(m, tmp_path / f"s{seed}.pt", {"step": seed}))
+    out = average_weights(paths, tmp_path / "avg.pt", {"note": "test"})
+    obj = read_weights(out)
+    assert obj["meta"]["averaged_from"] == [str(p) for p in paths] and obj["meta"]["note"] == "test"
+    for k, v in obj["state_dict"].items():
+        ref = np.mean([m.state_dict()[k].double().numpy() for m in models], axis=0)
+        np.testing.assert_allclose(v.double().numpy(), ref, rtol=1e-6, atol=1e-7)
+    avg = load_pretrained(out, device="cpu")  # loads as a model
+    assert avg.conf["dim"] == 16
+
+
+def test_average_weights_refuses_mixed_architectures_and_single_files(tmp_path):
+    from nacnet.pretrained import average_weights
+
+    a = save_weights(NACNet(dim=16, num_res_blocks=1, num_nac_blocks=1), tmp_path / "a.pt")
+    b = save_weights(NACNet(dim=8, num_res_blocks=1, num_nac_blocks=1), tmp_path / "b.pt")
+    with pytest.raises(ValueError, match="model_conf"):
+        average_weights([a, b], tmp_path / "o.pt")
+    with pytest.raises(ValueError, match="at least 2"):
+        average_weights([a], tmp_path / "o.pt")
+    assert not (tmp_path / "o.pt").exists()
