@@ -11,8 +11,9 @@ Every run trains the same config from the same seed in a fresh temporary folder 
 off: ``data.val.sources={}``), with the data pipeline included (prepared matches must already
 be cached, as in a campaign). Reported per setup: steady-state pairs/s (global batch over the
 wall time between the trainer's log lines, after the first ``--skip`` steps), the wall time of
-the whole command (start-up, data loading, compile if any), the peak RSS summed over the
-processes, the ratio to ``1x1`` with the same wait policy. The machine load before and after
+the whole command (start-up, data loading, compile if any), the peak RSS summed over the whole
+process tree (launcher and ranks, sampled every 0.2 s), the ratio to ``1x1`` with the same wait
+policy. The machine load before and after
 is printed: run it on a quiet machine.
 """
 
@@ -48,7 +49,7 @@ def _run(setup: str, wait: str, args: argparse.Namespace) -> dict | None:
         env["OMP_WAIT_POLICY"] = "PASSIVE"
     env["OMP_NUM_THREADS"] = str(threads)
     t0 = time.perf_counter()
-    r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=REPO)
+    r, peak_tree_mb = _run_sampling_rss(cmd, env)
     wall = time.perf_counter() - t0
     try:
         if r.returncode:
@@ -64,11 +65,49 @@ def _run(setup: str, wait: str, args: argparse.Namespace) -> dict | None:
         return None
     # harmonic mean of the per-interval rates = pairs over time, as the intervals have equal steps
     rate = len(times) / sum(1.0 / max(v, 1e-9) for _, v in times)
-    # every process's peak: the summary holds rank 0's; DDP ranks are the same program on half the batch
-    rss = summary["peak_rss_mb"] * procs
+    # summed RSS of the whole process tree (launcher and every rank), sampled every 0.2 s: a
+    # lower bound of the true peak by at most one sampling interval's growth
+    rss = peak_tree_mb
     return {"setup": setup, "processes": procs, "threads": threads, "wait": wait, "pairs_per_s": rate,
             "wall_s": wall, "peak_rss_mb_total": rss, "steps": args.steps, "world_size": summary["world_size"],
             "batch_size": summary["batch_size"], "precision": summary["precision"], "compiled": summary["compiled"]}
+
+
+def _tree_rss_mb(root: int) -> float:
+    """Summed resident memory (MB) of ``root`` and all its descendants, from ``/proc``."""
+    children: dict[int, list[int]] = {}
+    rss: dict[int, float] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            ppid = int(fields[1])
+            rss_pages = int(fields[21])
+        except (OSError, IndexError, ValueError):
+            continue  # the process ended while being read
+        children.setdefault(ppid, []).append(int(d.name))
+        rss[int(d.name)] = rss_pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+    total, todo = 0.0, [root]
+    while todo:
+        pid = todo.pop()
+        total += rss.get(pid, 0.0)
+        todo.extend(children.get(pid, []))
+    return total
+
+
+def _run_sampling_rss(cmd: list[str], env: dict[str, str]) -> tuple[subprocess.CompletedProcess, float]:
+    """Run ``cmd`` to completion (output captured) while sampling its process tree's summed RSS."""
+
+    with tempfile.TemporaryFile("w+") as fo, tempfile.TemporaryFile("w+") as fe:
+        proc = subprocess.Popen(cmd, stdout=fo, stderr=fe, text=True, env=env, cwd=REPO)
+        peak = 0.0
+        while proc.poll() is None:
+            peak = max(peak, _tree_rss_mb(proc.pid))
+            time.sleep(0.2)
+        fo.seek(0)
+        fe.seek(0)
+        return subprocess.CompletedProcess(cmd, proc.returncode, fo.read(), fe.read()), peak
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,4 +1,5 @@
-"""Augmentations of sample dicts that keep the ground-truth geometry exact.
+"""Augmentations of sample dicts that keep the ground-truth geometry exact (``rotate_cameras``: see
+its entry, exact only with ``relabel=True``).
 
 Every function takes a sample dict (see :mod:`nacnet.data.sample`, one pair, not a batch) and
 returns a **new** dict (the input is not modified). Tensors keep their dtype (a float64 sample
@@ -27,8 +28,29 @@ stays float64); the transforms are computed in float64.
   ``to_normalized(kpts', K) == x'`` still holds. Rotated keypoints may fall outside the original
   image rectangle; ``image_size0/1`` are kept. ``points3d`` rotate with camera 0.
 
+- :func:`rotate_cameras`: turn camera 0 by the rotation ``R0`` and camera 1 by ``R1`` (any
+  ``(3, 3)`` rotations, e.g. a tilt about an axis in the image plane, :func:`rotation_tilt`)
+  about their centres: the same scene seen by cameras that look elsewhere. A turn about the
+  centre is the homography ``x_v' ~ R_v x_v`` of the normalized coordinates (no depth needed),
+  the pose becomes ``R' = R1 R R0^T``, ``t' = R1 t``. Unlike a roll, a tilt is not an isometry
+  of the image plane and moves rays towards or behind the new image plane, so matches whose
+  ray ends up near or behind the new image plane in either view (``z <= min_z`` after the
+  turn) are dropped. A kept point's depths keep their signs (new depth = old depth x the turned
+  ray's ``z``), so cheirality labels stay valid. By default (``relabel=False``, fast) the
+  ``labels`` are kept and ``x_clean`` is mapped by the same homographies: it lies exactly on the
+  new epipolar geometry, but the SPEC threshold (3e-3) now holds in the *original* cameras'
+  normalized units (the turn scales small displacements by its local Jacobian, 1 +- ~20 % for
+  tilts up to ~20 deg near the image centre), so a few borderline labels differ from the SPEC
+  labels of the turned matches (measured in ``tests/data/test_augment.py``). ``relabel=True``
+  recomputes ``labels`` and ``x_clean`` per SPEC (:func:`nacnet.geometry.inlier_labels`, OTM in
+  float64; ~0.2-0.4 s per 1000 matches on one core, too slow for every training sample).
+  ``virtual``: with ``relabel=True`` the SPEC grid corrected onto the new ``E``; by default the
+  sample's virtual matches turned with the cameras (exact matches of the new ``E``, 400 of them,
+  no longer on the grid; the grid's OTM costs ~80 ms per sample). Pixel keypoints become ``K R_v K^-1 kpts`` (``K`` kept; they may
+  leave the image rectangle), ``points3d`` turn with camera 0.
+
 :class:`Augment` composes them with random parameters drawn from a ``numpy.random.Generator``:
-``Augment(...)(sample, rng) -> sample`` (subset, then swap, then rotation).
+``Augment(...)(sample, rng) -> sample`` (subset, then swap, then roll, then tilt).
 """
 
 from __future__ import annotations
@@ -40,7 +62,8 @@ from typing import Any, Literal, Sequence
 import numpy as np
 import torch
 
-from nacnet.geometry import essential_from_pose, virtual_points
+from nacnet.geometry import essential_from_pose, inlier_labels, virtual_points
+from nacnet.data.sample import INLIER_THRESHOLD
 
 # per-match keys indexed by subsets (first dimension = number of matches N). The last three
 # are extras of the synthetic source (nacnet.data.synthetic).
@@ -200,6 +223,92 @@ def rotate_views(sample: dict[str, Any], angle0: float, angle1: float) -> dict[s
     return out
 
 
+def rotation_tilt(axis_angle_deg: float, angle_deg: float) -> np.ndarray:
+    """``(3, 3)`` float64 rotation by ``angle_deg`` about the unit axis ``(cos a, sin a, 0)`` in
+    the image plane, ``a = axis_angle_deg`` (0: about x, a pitch; 90: about y, a yaw)
+    (Rodrigues' formula)."""
+    a = math.radians(float(axis_angle_deg))
+    k = np.array([math.cos(a), math.sin(a), 0.0])
+    th = math.radians(float(angle_deg))
+    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(th) * Kx + (1.0 - math.cos(th)) * (Kx @ Kx)
+
+
+def _check_rotation(Rv: Any, name: str) -> torch.Tensor:
+    R = torch.as_tensor(np.asarray(Rv, dtype=np.float64) if not torch.is_tensor(Rv) else Rv).double()
+    if R.shape != (3, 3) or not torch.isfinite(R).all():
+        raise ValueError(f"rotate_cameras: {name} must be a finite (3, 3) rotation matrix, got shape {tuple(R.shape)}")
+    if (R.T @ R - torch.eye(3, dtype=R.dtype)).abs().max() > 1e-6 or float(torch.linalg.det(R)) < 0:
+        raise ValueError(f"rotate_cameras: {name} is not a rotation (R^T R != I or det < 0)")
+    return R
+
+
+def rotate_cameras(sample: dict[str, Any], R0: Any, R1: Any, min_z: float = 0.2, relabel: bool = False,
+                   threshold: float = INLIER_THRESHOLD) -> dict[str, Any]:
+    """Turn camera 0 by ``R0`` and camera 1 by ``R1`` about their centres (module docstring):
+    ``x_v' ~ R_v (x_v, 1)``, ``R' = R1 R R0^T``, ``t' = R1 t``; matches whose turned unit ray
+    has ``z <= min_z`` in either view are dropped (``min_z = 0.2``: at most ~78 deg off the new
+    optical axis). ``relabel=False``: labels kept, ``x_clean`` and ``virtual`` mapped by the
+    homographies; ``relabel=True``: recomputed per SPEC with ``threshold`` (slow)."""
+    n = _check_sample(sample, ("x", "R", "t"), "rotate_cameras")
+    A0, A1 = _check_rotation(R0, "R0"), _check_rotation(R1, "R1")
+    if isinstance(min_z, bool) or not isinstance(min_z, (int, float)) or not 0.0 < min_z <= 1.0:
+        raise ValueError(f"rotate_cameras: min_z must be in (0, 1], got {min_z!r}")
+    x = sample["x"].double()
+    ones = torch.ones(n, 1, dtype=torch.float64)
+    h0 = torch.cat([x[:, :2], ones], -1) @ A0.T
+    h1 = torch.cat([x[:, 2:], ones], -1) @ A1.T
+    # a ray must keep a positive z after the turn (a visible point stays in front); min_z also
+    # keeps the new coordinates bounded (|x'| <= sqrt(1 - min_z^2) / min_z per unit ray)
+    keep = (h0[:, 2] / h0.norm(dim=-1) > min_z) & (h1[:, 2] / h1.norm(dim=-1) > min_z)
+    out = subset_matches(sample, keep) if not bool(keep.all()) else dict(sample)
+    h0, h1 = h0[keep], h1[keep]
+    x_new = torch.cat([h0[:, :2] / h0[:, 2:], h1[:, :2] / h1[:, 2:]], -1)
+    R = sample["R"].double()
+    t = sample["t"].double().reshape(3)
+    R_new = A1 @ R @ A0.T
+    t_new = A1 @ t
+    E_new = essential_from_pose(R_new, t_new)
+    out["R"] = R_new.to(sample["R"].dtype)
+    out["t"] = t_new.to(sample["t"].dtype).reshape(sample["t"].shape)
+    if "E" in sample:
+        out["E"] = E_new.to(sample["E"].dtype)
+    out["x"] = x_new.to(sample["x"].dtype)
+    if relabel:
+        if len(x_new):
+            labels, x_clean = inlier_labels(E_new[None], x_new[None], R_new[None], t_new[None], threshold=threshold)
+            labels, x_clean = labels[0], x_clean[0]
+        else:
+            labels, x_clean = torch.zeros(0, dtype=torch.bool), x_new.clone()
+        out["labels"] = labels.to(sample["labels"].dtype) if "labels" in sample else labels
+        out["x_clean"] = x_clean.to(sample["x_clean"].dtype) if "x_clean" in sample else x_clean.float()
+    elif "x_clean" in out:
+        xc = out["x_clean"].double()
+        c0 = torch.cat([xc[:, :2], torch.ones_like(xc[:, :1])], -1) @ A0.T
+        c1 = torch.cat([xc[:, 2:], torch.ones_like(xc[:, :1])], -1) @ A1.T
+        out["x_clean"] = torch.cat([c0[:, :2] / c0[:, 2:], c1[:, :2] / c1[:, 2:]], -1).to(sample["x_clean"].dtype)
+    if "virtual" in sample and torch.is_tensor(sample["virtual"]):
+        if relabel:  # the SPEC grid corrected onto the new E (an OTM of 400 points: slow)
+            out["virtual"] = virtual_points(E_new).to(sample["virtual"].dtype)
+        else:  # the old virtual matches turned with the cameras: exact matches of the new E
+            v = sample["virtual"].double()
+            v0 = torch.cat([v[:, :2], torch.ones_like(v[:, :1])], -1) @ A0.T
+            v1 = torch.cat([v[:, 2:], torch.ones_like(v[:, :1])], -1) @ A1.T
+            out["virtual"] = torch.cat([v0[:, :2] / v0[:, 2:], v1[:, :2] / v1[:, 2:]], -1).to(sample["virtual"].dtype)
+    for kk, KK, A in (("kpts0", "K0", A0), ("kpts1", "K1", A1)):
+        if kk in out and torch.is_tensor(out[kk]):
+            if KK not in sample:
+                raise ValueError(f"rotate_cameras: sample has '{kk}' but no '{KK}'; cannot map pixel keypoints")
+            K = sample[KK].double()
+            H = K @ A @ torch.linalg.inv(K)
+            k = out[kk].double()
+            kh = torch.cat([k, torch.ones_like(k[:, :1])], dim=-1) @ H.T
+            out[kk] = (kh[:, :2] / kh[:, 2:]).to(sample[kk].dtype)
+    if "points3d" in out and torch.is_tensor(out["points3d"]):
+        out["points3d"] = (out["points3d"].double() @ A0.T).to(sample["points3d"].dtype)
+    return out
+
+
 @dataclass
 class Augment:
     """Random geometry-exact augmentation: ``Augment(...)(sample, rng) -> sample``.
@@ -212,7 +321,10 @@ class Augment:
     3. with probability ``rotate_prob``: :func:`rotate_views` with angles uniform in
        ``[-max_rotation_deg, max_rotation_deg]``; ``rotation_mode`` ``"independent"`` (an angle
        per view), ``"shared"`` (the same angle for both views) or ``"one"`` (one random view
-       rotated, the other not).
+       rotated, the other not);
+    4. with probability ``tilt_prob``: :func:`rotate_cameras`, each camera turned independently
+       by an angle uniform in ``[0, max_tilt_deg]`` about a uniformly random axis in its image
+       plane (matches that leave the view dropped; labels kept, ``relabel=False``).
 
     The defaults do nothing. Reproducible: the same ``rng`` state gives the same result.
     """
@@ -222,6 +334,8 @@ class Augment:
     rotate_prob: float = 0.0
     max_rotation_deg: float = 0.0
     rotation_mode: RotationMode = "independent"
+    tilt_prob: float = 0.0
+    max_tilt_deg: float = 0.0
 
     def __post_init__(self) -> None:
         s = self.subset
@@ -234,13 +348,16 @@ class Augment:
             else:
                 _check_range(s, s, "Augment.subset")
                 self.subset = (int(s), int(s))
-        for name in ("swap_prob", "rotate_prob"):
+        for name in ("swap_prob", "rotate_prob", "tilt_prob"):
             p = getattr(self, name)
             if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 <= p <= 1.0:
                 raise ValueError(f"Augment.{name}: expected a probability in [0, 1], got {p!r}")
         m = self.max_rotation_deg
         if isinstance(m, bool) or not isinstance(m, (int, float)) or not math.isfinite(m) or not 0.0 <= m <= 180.0:
             raise ValueError(f"Augment.max_rotation_deg: expected degrees in [0, 180], got {m!r}")
+        m = self.max_tilt_deg
+        if isinstance(m, bool) or not isinstance(m, (int, float)) or not math.isfinite(m) or not 0.0 <= m <= 60.0:
+            raise ValueError(f"Augment.max_tilt_deg: expected degrees in [0, 60], got {m!r}")
         if self.rotation_mode not in ("independent", "shared", "one"):
             raise ValueError(f"Augment.rotation_mode: expected 'independent', 'shared' or 'one', "
                              f"got {self.rotation_mode!r}")
@@ -265,4 +382,8 @@ class Augment:
                 else:
                     a1 = 0.0
             out = rotate_views(out, float(a0), float(a1))
+        if self.tilt_prob > 0 and rng.random() < self.tilt_prob:
+            axes = rng.uniform(0.0, 360.0, size=2)
+            angles = rng.uniform(0.0, float(self.max_tilt_deg), size=2)
+            out = rotate_cameras(out, rotation_tilt(axes[0], angles[0]), rotation_tilt(axes[1], angles[1]))
         return out

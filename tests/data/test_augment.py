@@ -262,3 +262,112 @@ def test_bad_inputs():
     no_k = {k: v for k, v in s.items() if k != "K1"}
     with pytest.raises(ValueError, match="K1"):
         rotate_views(no_k, 1.0, 2.0)
+
+
+def test_rotation_tilt_hand_cases():
+    from nacnet.data.augment import rotation_tilt
+
+    c, s_ = np.cos(np.radians(30)), np.sin(np.radians(30))
+    np.testing.assert_allclose(rotation_tilt(0.0, 30.0), [[1, 0, 0], [0, c, -s_], [0, s_, c]], atol=1e-15)  # about x
+    np.testing.assert_allclose(rotation_tilt(90.0, 30.0), [[c, 0, s_], [0, 1, 0], [-s_, 0, c]], atol=1e-15)  # about y
+    R = rotation_tilt(33.0, 17.0)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-15)
+    axis = np.array([np.cos(np.radians(33.0)), np.sin(np.radians(33.0)), 0.0])
+    np.testing.assert_allclose(R @ axis, axis, atol=1e-15)  # the axis lies in the image plane, fixed
+
+
+def _project(X):
+    return X[:, :2] / X[:, 2:]
+
+
+@pytest.mark.parametrize("tilts", [((0.0, 20.0), (90.0, -15.0)), ((45.0, 35.0), (200.0, 25.0)), ((10.0, 0.0), (0.0, 0.0))])
+def test_rotate_cameras_is_the_same_scene_seen_by_turned_cameras(tilts):
+    """Independent reference: project the exact inliers' 3D points into the turned cameras."""
+    from nacnet.data.augment import rotate_cameras, rotation_tilt
+
+    s, n_exact = _sample(float64=True)
+    before = _copy(s)
+    A0, A1 = rotation_tilt(*tilts[0]), rotation_tilt(*tilts[1])
+    w = rotate_cameras(s, A0, A1, relabel=True)
+    _assert_same(s, before)  # input untouched
+    R, t = s["R"].numpy(), s["t"].numpy()
+    R_ref, t_ref = A1 @ R @ A0.T, A1 @ t
+    np.testing.assert_allclose(w["R"].numpy(), R_ref, atol=1e-14)
+    np.testing.assert_allclose(w["t"].numpy(), t_ref, atol=1e-15)
+    np.testing.assert_allclose(w["E"].numpy(), essential_np(R_ref, t_ref), atol=1e-12)
+    # the scene's 3D points in the turned camera frames (X0' = A0 X0, X1' = R' X0' + t')
+    X0 = s["points3d"].numpy()[:n_exact] @ A0.T
+    X1 = X0 @ R_ref.T + t_ref
+    kept = len(w["x"])
+    assert kept == len(s["x"])  # small tilts of a narrow view: nothing leaves the view
+    np.testing.assert_allclose(w["x"].numpy()[:n_exact, :2], _project(X0), atol=1e-12)
+    np.testing.assert_allclose(w["x"].numpy()[:n_exact, 2:], _project(X1), atol=1e-12)
+    # labels per SPEC from an independent construction: make_sample on the projections
+    ref = make_sample(R_ref, t_ref, x=w["x"].double())
+    assert torch.equal(w["labels"], ref["labels"])
+    torch.testing.assert_close(w["x_clean"].double(), ref["x_clean"].double(), atol=1e-7, rtol=0)  # ref: float32
+    assert w["labels"][:n_exact].all()  # exact inliers stay inliers
+    assert not w["labels"][-10:].any()  # behind camera 0 stays behind (cheirality)
+    np.testing.assert_allclose(w["virtual"].numpy(), virtual_points(w["E"].double()).float().numpy(), atol=0)
+    np.testing.assert_allclose(to_normalized(w["kpts0"], w["K0"]).numpy(), w["x"].numpy()[:, :2], atol=1e-9)
+    np.testing.assert_allclose(to_normalized(w["kpts1"], w["K1"]).numpy(), w["x"].numpy()[:, 2:], atol=1e-9)
+    np.testing.assert_allclose(_project(w["points3d"].numpy()[:n_exact]), w["x"].numpy()[:n_exact, :2], atol=1e-12)
+    torch.testing.assert_close(w["ratios"], s["ratios"])
+    # the fast default: labels kept, x_clean mapped by the homographies, exactly on the new E
+    f = rotate_cameras(s, A0, A1)
+    assert torch.equal(f["labels"], s["labels"])
+    torch.testing.assert_close(f["x"], w["x"], atol=0, rtol=0)
+    lab = f["labels"].numpy()
+    assert np.abs(_residual(f["E"].numpy(), f["x_clean"].double().numpy()[lab])).max() < 1e-7  # float32 source
+    # both are corrections of the same match onto the same epipolar geometry: they differ by less
+    # than the match's own displacement (noisy inliers here: 4e-4 per coordinate)
+    d_fast = np.abs(f["x_clean"].double().numpy()[lab] - w["x_clean"].double().numpy()[lab]).max(axis=1)
+    d_self = np.abs(w["x"].double().numpy()[lab] - w["x_clean"].double().numpy()[lab]).max(axis=1)
+    assert np.all(d_fast <= 1.5 * d_self + 1e-9)
+    # virtual matches: turned with the cameras, exact matches of the new E (float32 storage)
+    assert np.abs(_residual(f["E"].numpy(), f["virtual"].double().numpy())).max() < 1e-6
+    v = s["virtual"].double().numpy()
+    h0 = np.column_stack([v[:, :2], np.ones(len(v))]) @ A0.T
+    np.testing.assert_allclose(f["virtual"].double().numpy()[:, :2], h0[:, :2] / h0[:, 2:], atol=1e-6)
+
+
+def test_rotate_cameras_drops_matches_that_leave_the_view_and_keeps_per_match_keys_aligned():
+    from nacnet.data.augment import rotate_cameras, rotation_tilt
+
+    s, _ = _sample(float64=True)
+    x = s["x"].numpy()
+    A0 = rotation_tilt(90.0, 60.0)  # a 60 deg yaw: rays far on one side pass behind the new plane
+    w = rotate_cameras(s, A0, np.eye(3), min_z=0.5)
+    h = np.column_stack([x[:, :2], np.ones(len(x))]) @ A0.T
+    keep = h[:, 2] / np.linalg.norm(h, axis=1) > 0.5
+    h1 = np.column_stack([x[:, 2:], np.ones(len(x))])
+    keep &= h1[:, 2] / np.linalg.norm(h1, axis=1) > 0.5
+    assert 0 < keep.sum() < len(x)
+    assert len(w["x"]) == keep.sum()
+    for k in ("ratios", "mutual", "kpts1"):
+        torch.testing.assert_close(w[k], s[k][torch.from_numpy(keep)])
+    np.testing.assert_allclose(w["x"].numpy()[:, 2:], x[keep, 2:], atol=1e-15)  # camera 1 untouched
+    with pytest.raises(ValueError, match="not a rotation"):
+        rotate_cameras(s, 2 * np.eye(3), np.eye(3))
+    with pytest.raises(ValueError, match="min_z"):
+        rotate_cameras(s, np.eye(3), np.eye(3), min_z=0.0)
+
+
+def test_augment_tilt_is_reproducible_and_bounded():
+    s, _ = _sample(seed=3)
+    aug = Augment(tilt_prob=1.0, max_tilt_deg=20.0)
+    a, b = aug(s, np.random.default_rng(5)), aug(s, np.random.default_rng(5))
+    _assert_same(a, b)
+    agree = []
+    for k in range(5):
+        w = aug(s, np.random.default_rng(k))
+        assert torch.equal(w["labels"], s["labels"][: len(w["labels"])]) or len(w["labels"]) < len(s["labels"])
+        ref = make_sample(w["R"], w["t"], x=w["x"].double())  # SPEC labels of the turned matches
+        agree.append((ref["labels"] == w["labels"]).double().mean().item())
+        # the relative rotation changes by at most the two tilts
+        dR = w["R"].numpy() @ s["R"].numpy().T
+        assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) <= 2 * 20.0 + 1e-6
+    assert min(agree) > 0.95, agree  # the kept labels are the SPEC labels for >95 % of the matches
+    for bad in (dict(tilt_prob=1.5), dict(max_tilt_deg=90.0), dict(max_tilt_deg=-1.0)):
+        with pytest.raises(ValueError):
+            Augment(**bad)
