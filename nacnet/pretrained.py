@@ -29,7 +29,7 @@ from nacnet.models.nacnet import NACNet, default_conf, resolve_precision
 FORMAT = "nacnet-weights"
 FORMAT_VERSION = 1
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-DEFAULT_WEIGHTS = "nacnet-cpu-v4"
+DEFAULT_WEIGHTS = "nacnet-cpu-v5"
 
 
 def list_pretrained() -> list[str]:
