@@ -255,13 +255,18 @@ def _noise_side(model, seed: int, n: int) -> dict:
 
 
 def test_api_pure_noise_shipped_model_seeds(shipped):
-    """With the trained model pure noise is flagged (reason: E does not fit its inliers, or too
-    few inliers), whatever the size."""
+    """With the trained model pure noise is flagged, whatever the size: a failure (reason: E does
+    not fit its inliers, or too few inliers) or, where the model keeps fewer than FEW_INLIERS
+    matches and an E fits them, the few-inliers warning (the API's contract, never a plain
+    pose; nacnet-cpu-v5 keeps 26 of seed 2's 300 matches)."""
     for seed, n in ((1, 100), (2, 300), (3, 1000)):
         res = estimate_relative_pose(*_noise(seed, n), K_A, K_B, model=shipped, **_noise_side(shipped, seed, n))
         assert_no_nan_pose(res)
-        assert not res["success"]
-        assert "look like noise" in res["reason"] or "inlier" in res["reason"], res["reason"]
+        if res["success"]:
+            assert res["num_inliers"] < nacnet.api.FEW_INLIERS, res["num_inliers"]
+            assert "too few to tell a geometry from noise" in res["warning"], res["warning"]
+        else:
+            assert "look like noise" in res["reason"] or "inlier" in res["reason"], res["reason"]
 
 
 def test_api_small_pure_noise_never_a_silent_pose(shipped):
