@@ -149,6 +149,11 @@ def outlier_mass_loss(confidence: torch.Tensor, labels: torch.Tensor, mask: torc
     return torch.where(m.any(-1), loss, torch.zeros_like(loss))
 
 
+def _log_score(logits: torch.Tensor, weight_logits: torch.Tensor) -> torch.Tensor:
+    """``log(Yhat exp(W))`` per match (float32): the confidence's softmax argument (SPEC eq. 2)."""
+    return F.logsigmoid(-logits.float()) + weight_logits.float()
+
+
 def inlier_spread_loss(logits: torch.Tensor, weight_logits: torch.Tensor, labels: torch.Tensor,
                        mask: torch.Tensor | None = None) -> torch.Tensor:
     """``KL(u || C)`` per pair: ``u`` uniform over the GT inliers, ``C`` the confidence.
@@ -163,7 +168,7 @@ def inlier_spread_loss(logits: torch.Tensor, weight_logits: torch.Tensor, labels
     Returns:
         ``(B,)`` in nats; 0 for a pair without GT inliers.
     """
-    score = F.logsigmoid(-logits.float()) + weight_logits.float()
+    score = _log_score(logits, weight_logits)
     m = labels.bool()
     if mask is not None:
         score = score.masked_fill(~mask.bool(), float("-inf"))
@@ -192,7 +197,7 @@ def inlier_concentration_loss(logits: torch.Tensor, weight_logits: torch.Tensor,
     m = labels.bool()
     if mask is not None:
         m = m & mask.bool()
-    score = (F.logsigmoid(-logits.float()) + weight_logits.float()).masked_fill(~m, float("-inf"))
+    score = _log_score(logits, weight_logits).masked_fill(~m, float("-inf"))
     n = m.sum(-1)
     ok = n > 1
     score = torch.where(ok[:, None], score, torch.zeros_like(score))  # no all -inf rows (NaN)

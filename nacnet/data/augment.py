@@ -182,6 +182,29 @@ def rotation_z(angle_deg: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def _apply_homography(xy: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
+    """``(N, 2)`` points mapped by the ``(3, 3)`` homography ``H`` (float64): ``~ H (x, y, 1)``."""
+    h = torch.cat([xy, torch.ones_like(xy[:, :1])], dim=-1) @ H.T
+    return h[:, :2] / h[:, 2:]
+
+
+def _turn_pairs(v: torch.Tensor, A0: torch.Tensor, A1: torch.Tensor) -> torch.Tensor:
+    """``(N, 4)`` normalized matches with view 0 mapped by ``A0`` and view 1 by ``A1``."""
+    v = v.double()
+    return torch.cat([_apply_homography(v[:, :2], A0), _apply_homography(v[:, 2:], A1)], dim=-1)
+
+
+def _map_keypoints(out: dict[str, Any], sample: dict[str, Any], A0: torch.Tensor, A1: torch.Tensor,
+                   what: str) -> None:
+    """Pixel keypoints of ``out`` (already subset) mapped by ``K A_v K^-1`` (``K`` from ``sample``)."""
+    for kk, KK, A in (("kpts0", "K0", A0), ("kpts1", "K1", A1)):
+        if kk in out and torch.is_tensor(out[kk]):
+            if KK not in sample:
+                raise ValueError(f"{what}: sample has '{kk}' but no '{KK}'; cannot map pixel keypoints")
+            K = sample[KK].double()
+            out[kk] = _apply_homography(out[kk].double(), K @ A @ torch.linalg.inv(K)).to(sample[kk].dtype)
+
+
 def rotate_views(sample: dict[str, Any], angle0: float, angle1: float) -> dict[str, Any]:
     """Roll camera 0 by ``angle0`` and camera 1 by ``angle1`` degrees about their optical axes
     (see module docstring): ``x_v' = Rz(angle_v) x_v``, ``R' = Rz1 R Rz0^T``, ``t' = Rz1 t``,
@@ -209,15 +232,7 @@ def rotate_views(sample: dict[str, Any], angle0: float, angle1: float) -> dict[s
             out[k] = torch.cat([v[:, :2] @ A0.T, v[:, 2:] @ A1.T], dim=-1).to(sample[k].dtype)
     if "virtual" in sample and torch.is_tensor(sample["virtual"]):
         out["virtual"] = virtual_points(E_new).to(sample["virtual"].dtype)
-    for kk, KK, Rz in (("kpts0", "K0", Rz0), ("kpts1", "K1", Rz1)):
-        if kk in sample and torch.is_tensor(sample[kk]):
-            if KK not in sample:
-                raise ValueError(f"rotate_views: sample has '{kk}' but no '{KK}'; cannot rotate pixel keypoints")
-            K = sample[KK].double()
-            H = K @ Rz @ torch.linalg.inv(K)  # pixel map of the roll: K Rz K^-1
-            k = sample[kk].double()
-            kh = torch.cat([k, torch.ones_like(k[:, :1])], dim=-1) @ H.T
-            out[kk] = (kh[:, :2] / kh[:, 2:]).to(sample[kk].dtype)
+    _map_keypoints(out, sample, Rz0, Rz1, "rotate_views")  # pixel map of the roll: K Rz K^-1
     if "points3d" in sample and torch.is_tensor(sample["points3d"]):
         out["points3d"] = (sample["points3d"].double() @ Rz0.T).to(sample["points3d"].dtype)
     return out
@@ -256,14 +271,14 @@ def rotate_cameras(sample: dict[str, Any], R0: Any, R1: Any, min_z: float = 0.2,
         raise ValueError(f"rotate_cameras: min_z must be in (0, 1], got {min_z!r}")
     x = sample["x"].double()
     ones = torch.ones(n, 1, dtype=torch.float64)
-    h0 = torch.cat([x[:, :2], ones], -1) @ A0.T
-    h1 = torch.cat([x[:, 2:], ones], -1) @ A1.T
+    r0, r1 = torch.cat([x[:, :2], ones], -1), torch.cat([x[:, 2:], ones], -1)  # rays, z = 1
+    z0 = (r0 @ A0.T)[:, 2] / r0.norm(dim=-1)  # z of the turned unit rays
+    z1 = (r1 @ A1.T)[:, 2] / r1.norm(dim=-1)
     # a ray must keep a positive z after the turn (a visible point stays in front); min_z also
     # keeps the new coordinates bounded (|x'| <= sqrt(1 - min_z^2) / min_z per unit ray)
-    keep = (h0[:, 2] / h0.norm(dim=-1) > min_z) & (h1[:, 2] / h1.norm(dim=-1) > min_z)
+    keep = (z0 > min_z) & (z1 > min_z)
     out = subset_matches(sample, keep) if not bool(keep.all()) else dict(sample)
-    h0, h1 = h0[keep], h1[keep]
-    x_new = torch.cat([h0[:, :2] / h0[:, 2:], h1[:, :2] / h1[:, 2:]], -1)
+    x_new = _turn_pairs(x[keep], A0, A1)
     R = sample["R"].double()
     t = sample["t"].double().reshape(3)
     R_new = A1 @ R @ A0.T
@@ -283,27 +298,13 @@ def rotate_cameras(sample: dict[str, Any], R0: Any, R1: Any, min_z: float = 0.2,
         out["labels"] = labels.to(sample["labels"].dtype) if "labels" in sample else labels
         out["x_clean"] = x_clean.to(sample["x_clean"].dtype) if "x_clean" in sample else x_clean.float()
     elif "x_clean" in out:
-        xc = out["x_clean"].double()
-        c0 = torch.cat([xc[:, :2], torch.ones_like(xc[:, :1])], -1) @ A0.T
-        c1 = torch.cat([xc[:, 2:], torch.ones_like(xc[:, :1])], -1) @ A1.T
-        out["x_clean"] = torch.cat([c0[:, :2] / c0[:, 2:], c1[:, :2] / c1[:, 2:]], -1).to(sample["x_clean"].dtype)
+        out["x_clean"] = _turn_pairs(out["x_clean"], A0, A1).to(sample["x_clean"].dtype)
     if "virtual" in sample and torch.is_tensor(sample["virtual"]):
         if relabel:  # the SPEC grid corrected onto the new E (an OTM of 400 points: slow)
             out["virtual"] = virtual_points(E_new).to(sample["virtual"].dtype)
         else:  # the old virtual matches turned with the cameras: exact matches of the new E
-            v = sample["virtual"].double()
-            v0 = torch.cat([v[:, :2], torch.ones_like(v[:, :1])], -1) @ A0.T
-            v1 = torch.cat([v[:, 2:], torch.ones_like(v[:, :1])], -1) @ A1.T
-            out["virtual"] = torch.cat([v0[:, :2] / v0[:, 2:], v1[:, :2] / v1[:, 2:]], -1).to(sample["virtual"].dtype)
-    for kk, KK, A in (("kpts0", "K0", A0), ("kpts1", "K1", A1)):
-        if kk in out and torch.is_tensor(out[kk]):
-            if KK not in sample:
-                raise ValueError(f"rotate_cameras: sample has '{kk}' but no '{KK}'; cannot map pixel keypoints")
-            K = sample[KK].double()
-            H = K @ A @ torch.linalg.inv(K)
-            k = out[kk].double()
-            kh = torch.cat([k, torch.ones_like(k[:, :1])], dim=-1) @ H.T
-            out[kk] = (kh[:, :2] / kh[:, 2:]).to(sample[kk].dtype)
+            out["virtual"] = _turn_pairs(sample["virtual"], A0, A1).to(sample["virtual"].dtype)
+    _map_keypoints(out, sample, A0, A1, "rotate_cameras")
     if "points3d" in out and torch.is_tensor(out["points3d"]):
         out["points3d"] = (out["points3d"].double() @ A0.T).to(sample["points3d"].dtype)
     return out

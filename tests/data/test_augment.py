@@ -361,7 +361,7 @@ def test_augment_tilt_is_reproducible_and_bounded():
     agree = []
     for k in range(5):
         w = aug(s, np.random.default_rng(k))
-        assert torch.equal(w["labels"], s["labels"][: len(w["labels"])]) or len(w["labels"]) < len(s["labels"])
+        assert torch.equal(w["labels"], s["labels"])  # a narrow view, tilts <= 20 deg: nothing dropped, labels kept
         ref = make_sample(w["R"], w["t"], x=w["x"].double())  # SPEC labels of the turned matches
         agree.append((ref["labels"] == w["labels"]).double().mean().item())
         # the relative rotation changes by at most the two tilts
