@@ -78,6 +78,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "adam_betas": [0.9, 0.999],  # Adam betas
         "adam_eps": 1e-8,  # Adam epsilon
         "weight_decay": 0.0,  # Adam (L2) weight decay
+        "ema_decay": 0.0,  # decay of an exponential moving average of the weights (0 = off); with it,
+        # each validation also scores the average (metrics "ema/..."), snapshots keep it under
+        # snapshots/ema/ and the run ends with ema.pt beside weights.pt (the raw model)
         "grad_clip": 0.5,  # max global gradient norm (0 = no clipping)
         "model_loss_start": 0,  # steps trained on the classification loss alone before the
         # model (and noise) losses are switched on (OANet's geometry-loss warm-up)
@@ -416,6 +419,9 @@ def _check_values(conf: dict[str, Any]) -> None:
     t["precision"] = t["precision"].lower()
     if t["lr"] <= 0:
         raise ValueError(f"config key 'train.lr': must be > 0, got {t['lr']}")
+    if isinstance(t["ema_decay"], bool) or not 0.0 <= t["ema_decay"] < 1.0:
+        raise ValueError(f"config key 'train.ema_decay': expected a number in [0, 1) (0 = no average; "
+                         f"e.g. 0.999), got {t['ema_decay']!r}")
     if t["grad_clip"] < 0:
         raise ValueError(f"config key 'train.grad_clip': must be >= 0, got {t['grad_clip']}")
     if any(isinstance(m, bool) or not isinstance(m, int) or m < 1 for m in t["lr_milestones"]):

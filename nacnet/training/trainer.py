@@ -15,9 +15,14 @@ processes); every schedule is in steps. Per step:
 Every ``checkpoint_every`` steps ``last.pt`` is written atomically (rank 0; the other ranks wait
 at a barrier); every ``val_every`` steps and at the end the model is validated (rank 0) and
 ``best.pt`` written when ``select_metric`` improves. At the end ``weights.pt`` (the final model,
-:func:`nacnet.pretrained.save_weights`) and ``summary.json``. The run folder also holds
-``config.yaml`` (the resolved config), ``metrics.jsonl`` (validations and skipped steps),
-``train.log`` and TensorBoard events under ``tb/``.
+:func:`nacnet.pretrained.save_weights`) and ``summary.json``. With ``train.ema_decay`` = d > 0
+an exponential moving average of the weights is kept beside the model (rank 0,
+:class:`torch.optim.swa_utils.AveragedModel`: after each optimizer step that was not skipped,
+``ema <- d * ema + (1 - d) * w``, starting from the weights after the first step); each
+validation also scores it (metrics ``ema/<name>``), snapshots keep it under ``snapshots/ema/``,
+``last.pt`` carries it and the run ends with ``ema.pt``. It never changes the training itself.
+The run folder also holds ``config.yaml`` (the resolved config), ``metrics.jsonl`` (validations
+and skipped steps), ``train.log`` and TensorBoard events under ``tb/``.
 
 ``resume=True`` continues from ``last.pt`` exactly: model, optimizer, scheduler, step (= data
 position, :mod:`nacnet.data.mix`), RNG states, best metric, skipped-step count. An interrupted
@@ -326,6 +331,16 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
         model.load_state_dict(state["model"], strict=True)
     model.to(device)
     model.set_precision(tc["precision"])
+    ema = None
+    if tc["ema_decay"] > 0 and info.is_main:  # before set_compile: the average is evaluated eagerly
+        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+        ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(tc["ema_decay"]))
+        if state is not None:
+            if "ema" not in state:
+                raise ValueError(f"--resume: {last_path} holds no weight average (train.ema_decay was 0 when it "
+                                 "was written); resume with train.ema_decay=0 or start a new run folder")
+            ema.load_state_dict(state["ema"])
     if tc["compile"]:
         model.set_compile(True)  # one warning and eager where torch.compile is unavailable
     if tc["precision"] == "bf16" and not bf16_supported(device):
@@ -403,6 +418,8 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
                 "skipped_steps": skipped_steps[:1000], "config": conf,
                 "world_size": info.world_size,
             }
+            if ema is not None:
+                obj["ema"] = {k: v.detach().cpu().clone() for k, v in ema.state_dict().items()}
             try:
                 ckpt.atomic_save(obj, last_path)
             except OSError as exc:
@@ -435,24 +452,37 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
             except OSError as exc:  # e.g. disk full: the previous best.pt is intact
                 LOGGER.error("step %d: writing %s failed (%s); the previous best checkpoint is intact",
                              step, out / ckpt.BEST, exc)
-        _append_jsonl(metrics_path, {"step": step, "type": "val", "time_s": round(dt, 2), **metrics})
+        ema_metrics = validate(ema.module, val_batches, device) if ema is not None and ema.n_averaged > 0 else {}
+        _append_jsonl(metrics_path, {"step": step, "type": "val", "time_s": round(time.time() - t0, 2), **metrics,
+                                     **{f"ema/{k}": v for k, v in ema_metrics.items()}})
         if tc["snapshots"]:  # weights of every validated step, for learning curves on other data later
             from nacnet.pretrained import save_weights
 
             try:
                 save_weights(export_model(model), out / "snapshots" / f"step-{step:07d}.pt",
                              meta={"step": step, "run": conf["name"], "val": metrics})
+                if ema_metrics:
+                    save_weights(export_model(ema.module), out / "snapshots" / "ema" / f"step-{step:07d}.pt",
+                                 meta={"step": step, "run": conf["name"], "ema_decay": tc["ema_decay"],
+                                       "val": ema_metrics})
             except OSError as exc:
                 LOGGER.error("step %d: writing the snapshot failed (%s); training goes on", step, exc)
         if writer is not None:
             for k, v in metrics.items():
                 if not k.endswith("num_pairs"):
                     writer.add_scalar(f"val/{k}", v, step)
+            for k, v in ema_metrics.items():
+                if not k.endswith("num_pairs"):
+                    writer.add_scalar(f"val_ema/{k}", v, step)
         LOGGER.info("step %d: validation %s=%.4f (best %.4f at step %s), mAP@5/10/20 %.3f/%.3f/%.3f, "
                     "precision %.3f, recall %.3f, F1 %.3f, outlier confidence %.3f (%d pairs, %.1fs)", step, key,
                     value, best["value"], best["step"], metrics["mAP@5"], metrics["mAP@10"], metrics["mAP@20"],
                     metrics["precision"], metrics["recall"], metrics["f1"], metrics["outlier_confidence"],
                     int(metrics["num_pairs"]), dt)
+        if ema_metrics:
+            LOGGER.info("step %d: weight average (ema_decay %g) mAP@5/10/20 %.3f/%.3f/%.3f, outlier confidence %.3f",
+                        step, tc["ema_decay"], ema_metrics["mAP@5"], ema_metrics["mAP@10"], ema_metrics["mAP@20"],
+                        ema_metrics["outlier_confidence"])
         return metrics
 
     from tqdm.auto import tqdm
@@ -499,6 +529,8 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
         finite = ddp.all_true(finite, info)
         if finite:
             optimizer.step()
+            if ema is not None:
+                ema.update_parameters(model)
         else:
             optimizer.zero_grad(set_to_none=True)
             num_skipped += 1
@@ -585,6 +617,9 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
                 "final_val": last_val, "best": best, "num_skipped": num_skipped,
                 "config": conf}
         summary["weights"] = str(save_weights(export_model(model), out / "weights.pt", meta=meta))
+        if ema is not None and ema.n_averaged > 0:
+            summary["ema_weights"] = str(save_weights(export_model(ema.module), out / "ema.pt",
+                                                      meta={**meta, "ema_decay": tc["ema_decay"]}))
         if writer is not None:
             writer.close()
         tmp = out / ".summary.json.tmp"
