@@ -12,6 +12,10 @@ given validation sets (image-pair folders or OANet HDF5 files, the ``nacnet benc
 - the classical estimators once, on the same pairs (OpenCV RANSAC and PoseLib on ratio-test
   matches, OpenCV RANSAC on all matches): horizontal lines.
 
+``--steps 1000,2000,...`` evaluates only those snapshots (a pre-registered candidate list);
+``--ema`` adds, for runs trained with ``train.ema_decay``, the weight averages under
+``<run>/snapshots/ema/`` as a series ``<run>-ema``.
+
 Pairs seen = step x the run's global batch size (from the run's ``config.yaml``), plus the pairs
 of the run it was initialised from when ``--offset-pairs RUN=N`` says so. Per-pair records are
 cached under ``--out`` (a second call only evaluates new snapshots). Writes ``curve.json``,
@@ -33,12 +37,22 @@ from typing import Any, Sequence
 import numpy as np
 
 
-def _snapshots(run: Path, every: int) -> list[tuple[int, Path]]:
+def _snapshots(run: Path, every: int, steps: Sequence[int] | None = None,
+               sub: str = "snapshots") -> list[tuple[int, Path]]:
+    """(step, path) of the run's snapshots under ``sub``: the given ``steps`` only (each must
+    exist), else every ``every``-th and the last."""
     snaps = []
-    for p in sorted((run / "snapshots").glob("step-*.pt")):
+    for p in sorted((run / sub).glob("step-*.pt")):
         m = re.fullmatch(r"step-(\d+)\.pt", p.name)
         if m:
             snaps.append((int(m.group(1)), p))
+    if steps:
+        have = dict(snaps)
+        missing = [s for s in steps if s not in have]
+        if missing:
+            raise SystemExit(f"learning_curve.py: {run / sub} has no snapshot of step(s) {missing} "
+                             f"(it has {sorted(have)})")
+        return [(s, have[s]) for s in sorted(set(steps))]
     if every > 1 and snaps:
         last = snaps[-1]
         snaps = [s for i, s in enumerate(snaps) if i % every == 0]
@@ -117,6 +131,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--data", action="append", required=True, help="validation set (repeatable)")
     ap.add_argument("--out", required=True, help="output folder (cache of per-pair records, curve.*)")
     ap.add_argument("--every", type=int, default=1, help="evaluate every k-th snapshot (and the last)")
+    ap.add_argument("--steps", default=None,
+                    help="comma-separated steps: evaluate only these snapshots (e.g. pre-registered candidates)")
+    ap.add_argument("--ema", action="store_true",
+                    help="also evaluate the weight averages of runs trained with train.ema_decay "
+                         "(<run>/snapshots/ema/, as the series '<run>-ema')")
     ap.add_argument("--offset-pairs", action="append", default=[],
                     help="RUN_NAME=N: pairs the run's initial weights had already seen (log-x axis)")
     ap.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
@@ -145,29 +164,35 @@ def main(argv: Sequence[str] | None = None) -> int:
     prev_data = json.loads(old.read_text()).get("data") if old.is_file() else None
     keep = {k: v for k, v in cached.items() if prev_data == [str(d) for d in args.data]}
     curve: dict[str, Any] = {"data": [str(d) for d in args.data], "classical": classical, "runs": keep}
+    steps = [int(s) for s in args.steps.split(",")] if args.steps else None
+    series = []
     for run_s in args.run:
         run = Path(run_s).expanduser()
+        series.append((run, run.name, "snapshots"))
+        if args.ema and (run / "snapshots" / "ema").is_dir():
+            series.append((run, f"{run.name}-ema", "snapshots/ema"))
+    for run, name, sub in series:
         bs = _batch_size(run)
         rows = []
-        done = {r["step"]: r for r in cached.get(run.name, {}).get("points", [])}
-        for step, snap in _snapshots(run, args.every):
+        done = {r["step"]: r for r in cached.get(name, {}).get("points", [])}
+        for step, snap in _snapshots(run, args.every, steps, sub):
             if step in done:
                 rows.append(done[step])
                 continue
             res = run_benchmark(args.data, BenchmarkConfig(methods=("nacnet", "nacnet+ransac"), weights=str(snap),
                                                            precision=args.precision, **common),
-                                out_dir=out / "runs" / run.name / f"step-{step:07d}", command="learning_curve.py")
+                                out_dir=out / "runs" / name / f"step-{step:07d}", command="learning_curve.py")
             pooled = _pooled(res)
-            row = {"step": step, "pairs_seen": step * bs + offsets.get(run.name, 0),
+            row = {"step": step, "pairs_seen": step * bs + offsets.get(name, offsets.get(run.name, 0)),
                    "outlier_mass": _outlier_mass(snap, samples, args.precision),
                    **pooled}
             rows.append(row)
             nac = [k for k in pooled if k.startswith("nacnet") and "ransac" not in k][0]
-            print(f"{run.name} step {step}: mAP@5 {100 * pooled[nac]['all']['mAP@5']:.1f}, outlier mass "
+            print(f"{name} step {step}: mAP@5 {100 * pooled[nac]['all']['mAP@5']:.1f}, outlier mass "
                   f"{100 * row['outlier_mass']['all']:.1f} %", file=sys.stderr)
-            curve["runs"][run.name] = {"batch_size": bs, "points": rows}
+            curve["runs"][name] = {"batch_size": bs, "points": rows}
             atomic_write_text(out / "curve.json", json.dumps(curve, indent=1))
-        curve["runs"][run.name] = {"batch_size": bs, "points": rows}
+        curve["runs"][name] = {"batch_size": bs, "points": rows}
     atomic_write_text(out / "curve.json", json.dumps(curve, indent=1))
     atomic_write_text(out / "curve.md", render(curve))
     plot(curve, out / "curve.png")
