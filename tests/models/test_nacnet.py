@@ -57,6 +57,9 @@ def test_batch_with_padding_equals_single_pairs():
             for k in ("logits", "weight_logits", "confidence", "x_denoised"):
                 torch.testing.assert_close(batched[k][i, :n], single[k][0], atol=2e-5, rtol=1e-4)
             assert (batched["confidence"][i, n:] == 0).all()
+            assert torch.isfinite(batched["E"][i]).all() and torch.isfinite(single["E"][0]).all()
+            if n < 8:  # fewer than 8 matches: the DLT's null space has dimension > 1, so E is not
+                continue  # unique and which null vector the SVD returns depends on the CPU's kernels
             s = torch.sign((batched["E"][i] * single["E"][0]).sum())
             torch.testing.assert_close(batched["E"][i] * s, single["E"][0], atol=1e-4, rtol=1e-3)
 
