@@ -204,6 +204,11 @@ def _init_from(model: NACNet, path: str) -> None:
         raise ValueError(f"train.init_from={path}: weights do not fit the model ({str(exc).splitlines()[0]})") from None
 
 
+def _cpu_state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """A detached CPU copy of ``module.state_dict()`` (what checkpoints store)."""
+    return {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
+
+
 def export_model(model: NACNet) -> NACNet:
     """The model as a weights file should hold it. Weights files do not record ``mute_noise``
     (:func:`nacnet.pretrained.save_weights`), so for a model trained with muted noise heads
@@ -336,10 +341,7 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
         from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
         ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(tc["ema_decay"]))
-        if state is not None:
-            if "ema" not in state:
-                raise ValueError(f"--resume: {last_path} holds no weight average (train.ema_decay was 0 when it "
-                                 "was written); resume with train.ema_decay=0 or start a new run folder")
+        if state is not None:  # same ema_decay as the checkpoint's run (checked above), so it holds one
             ema.load_state_dict(state["ema"])
     if tc["compile"]:
         model.set_compile(True)  # one warning and eager where torch.compile is unavailable
@@ -411,7 +413,7 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
         if info.is_main:
             obj = {
                 "format": ckpt.FORMAT, "format_version": ckpt.FORMAT_VERSION,
-                "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+                "model": _cpu_state(model),
                 "model_conf": dict(model.conf), "step": step,
                 "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                 "rng": ckpt.get_rng_state(), "best": dict(best), "num_skipped": num_skipped,
@@ -419,7 +421,7 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
                 "world_size": info.world_size,
             }
             if ema is not None:
-                obj["ema"] = {k: v.detach().cpu().clone() for k, v in ema.state_dict().items()}
+                obj["ema"] = _cpu_state(ema)
             try:
                 ckpt.atomic_save(obj, last_path)
             except OSError as exc:
@@ -445,7 +447,7 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
             new_best = {"metric": key, "value": value, "step": step}
             try:
                 ckpt.atomic_save({"format": ckpt.FORMAT, "format_version": ckpt.FORMAT_VERSION,
-                                  "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+                                  "model": _cpu_state(model),
                                   "model_conf": dict(model.conf), "step": step, "best": new_best,
                                   "config": conf}, out / ckpt.BEST)
                 best = new_best
