@@ -1,4 +1,4 @@
-name: campK-tilt25
+name: campJ-tilt15
 seed: 0
 model:
   dim: 128
@@ -53,7 +53,7 @@ data:
       subset: [500, 1000]
       swap_prob: 0.5
       tilt_prob: 0.5
-      max_tilt_deg: 25
+      max_tilt_deg: 15
   val:
     sources:
       heldout:
@@ -97,7 +97,7 @@ train:
   grad_clip: 0.5
   model_loss_start: 0
   loss_schedule: []
-  init_from: nacnet/weights/nacnet-cpu-v5-run/campI-tilt-step-0003000.pt
+  init_from: docs/models/nacnet-cpu-v5-run/campI-tilt-step-0003000.pt
   device: auto
   num_workers: 0
   threads: 1
@@ -109,6 +109,6 @@ train:
   checkpoint_every: 100
   snapshots: true
   select_metric: heldout/mAP@5
-  out_dir: /root/.cache/nacnet/runs/campK-tilt25
+  out_dir: /root/.cache/nacnet/runs/campJ-tilt15
   tensorboard: true
   progress: false

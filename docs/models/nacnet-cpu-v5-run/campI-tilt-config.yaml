@@ -1,4 +1,4 @@
-name: campJ-tilt15
+name: campI-tilt
 seed: 0
 model:
   dim: 128
@@ -41,8 +41,7 @@ data:
         type: image_pairs
         weight: 0.1
         root: ~/.cache/nacnet/photo_sets
-        sets: [alexander_bust, bundler_et, dim_cyprus, nle_tower, opensfm_lund_pi,
-          vggsfm_statue]
+        sets: [bundler_et, dim_cyprus, nle_tower, opensfm_lund_pi, vggsfm_statue]
         exclude: []
         max_keypoints: 2000
         cache_dir: null
@@ -86,10 +85,10 @@ data:
     max_matches: 0
     batch_size: 8
 train:
-  steps: 5000
+  steps: 6000
   batch_size: 16
   lr: 0.0003
-  lr_milestones: [3500]
+  lr_milestones: [5000]
   lr_gamma: 0.1
   adam_betas: [0.9, 0.999]
   adam_eps: 1.0e-08
@@ -97,18 +96,18 @@ train:
   grad_clip: 0.5
   model_loss_start: 0
   loss_schedule: []
-  init_from: nacnet/weights/nacnet-cpu-v5-run/campI-tilt-step-0003000.pt
+  init_from: docs/models/nacnet-cpu-v4-run/piece3-campF-step-0003500.pt
   device: auto
   num_workers: 0
   threads: 1
   deterministic: true
-  precision: fp32
+  precision: bf16
   compile: false
   log_every: 10
-  val_every: 500
+  val_every: 250
   checkpoint_every: 100
   snapshots: true
   select_metric: heldout/mAP@5
-  out_dir: /root/.cache/nacnet/runs/campJ-tilt15
+  out_dir: /root/.cache/nacnet/runs/campI-tilt
   tensorboard: true
   progress: false

@@ -1,4 +1,4 @@
-name: campG-spread01
+name: campK-tilt25
 seed: 0
 model:
   dim: 128
@@ -11,8 +11,8 @@ model:
   mute_noise: false
   side_info: [ratio, mutual]
 loss: {beta_in: 10.0, beta_out: 10.0, weight_cls: 1.0, weight_model: 1.0, weight_noise: 100.0,
-  weight_mass: 1.0, weight_prob_mass: 0.0, weight_spread: 0.1, model_clamp: 0.1, blocks: last,
-  noise: true}
+  weight_mass: 1.0, weight_prob_mass: 0.0, weight_spread: 0.0, weight_inlier_ess: 0.0,
+  model_clamp: 0.1, blocks: last, noise: true}
 data:
   root: ../shared/data
   prepare: true
@@ -41,7 +41,8 @@ data:
         type: image_pairs
         weight: 0.1
         root: ~/.cache/nacnet/photo_sets
-        sets: [bundler_et, dim_cyprus, nle_tower, opensfm_lund_pi, vggsfm_statue]
+        sets: [alexander_bust, bundler_et, dim_cyprus, nle_tower, opensfm_lund_pi,
+          vggsfm_statue]
         exclude: []
         max_keypoints: 2000
         cache_dir: null
@@ -51,6 +52,8 @@ data:
     augment:
       subset: [500, 1000]
       swap_prob: 0.5
+      tilt_prob: 0.5
+      max_tilt_deg: 25
   val:
     sources:
       heldout:
@@ -83,10 +86,10 @@ data:
     max_matches: 0
     batch_size: 8
 train:
-  steps: 6000
+  steps: 5000
   batch_size: 16
   lr: 0.0003
-  lr_milestones: [5000]
+  lr_milestones: [3500]
   lr_gamma: 0.1
   adam_betas: [0.9, 0.999]
   adam_eps: 1.0e-08
@@ -94,18 +97,18 @@ train:
   grad_clip: 0.5
   model_loss_start: 0
   loss_schedule: []
-  init_from: nacnet/weights/nacnet-cpu-v4-run/piece3-campF-step-0003500.pt
+  init_from: docs/models/nacnet-cpu-v5-run/campI-tilt-step-0003000.pt
   device: auto
   num_workers: 0
   threads: 1
   deterministic: true
-  precision: bf16
+  precision: fp32
   compile: false
   log_every: 10
-  val_every: 250
+  val_every: 500
   checkpoint_every: 100
   snapshots: true
   select_metric: heldout/mAP@5
-  out_dir: /root/.cache/nacnet/runs/campG-spread01
+  out_dir: /root/.cache/nacnet/runs/campK-tilt25
   tensorboard: true
   progress: false

@@ -1,4 +1,4 @@
-name: campI-tilt
+name: campH-roll
 seed: 0
 model:
   dim: 128
@@ -51,8 +51,9 @@ data:
     augment:
       subset: [500, 1000]
       swap_prob: 0.5
-      tilt_prob: 0.5
-      max_tilt_deg: 15
+      rotate_prob: 0.5
+      max_rotation_deg: 180
+      rotation_mode: shared
   val:
     sources:
       heldout:
@@ -96,7 +97,7 @@ train:
   grad_clip: 0.5
   model_loss_start: 0
   loss_schedule: []
-  init_from: nacnet/weights/nacnet-cpu-v4-run/piece3-campF-step-0003500.pt
+  init_from: docs/models/nacnet-cpu-v4-run/piece3-campF-step-0003500.pt
   device: auto
   num_workers: 0
   threads: 1
@@ -108,6 +109,6 @@ train:
   checkpoint_every: 100
   snapshots: true
   select_metric: heldout/mAP@5
-  out_dir: /root/.cache/nacnet/runs/campI-tilt
+  out_dir: /root/.cache/nacnet/runs/campH-roll
   tensorboard: true
   progress: false

@@ -94,7 +94,7 @@ train:
   grad_clip: 0.5
   model_loss_start: 0
   loss_schedule: []
-  init_from: nacnet/weights/nacnet-cpu-v4-run/piece3-campF-step-0003500.pt
+  init_from: docs/models/nacnet-cpu-v4-run/piece3-campF-step-0003500.pt
   device: auto
   num_workers: 0
   threads: 1

@@ -1,4 +1,4 @@
-name: campG-spread1
+name: campG-spread01
 seed: 0
 model:
   dim: 128
@@ -11,7 +11,7 @@ model:
   mute_noise: false
   side_info: [ratio, mutual]
 loss: {beta_in: 10.0, beta_out: 10.0, weight_cls: 1.0, weight_model: 1.0, weight_noise: 100.0,
-  weight_mass: 1.0, weight_prob_mass: 0.0, weight_spread: 1.0, model_clamp: 0.1, blocks: last,
+  weight_mass: 1.0, weight_prob_mass: 0.0, weight_spread: 0.1, model_clamp: 0.1, blocks: last,
   noise: true}
 data:
   root: ../shared/data
@@ -94,7 +94,7 @@ train:
   grad_clip: 0.5
   model_loss_start: 0
   loss_schedule: []
-  init_from: nacnet/weights/nacnet-cpu-v4-run/piece3-campF-step-0003500.pt
+  init_from: docs/models/nacnet-cpu-v4-run/piece3-campF-step-0003500.pt
   device: auto
   num_workers: 0
   threads: 1
@@ -106,6 +106,6 @@ train:
   checkpoint_every: 100
   snapshots: true
   select_metric: heldout/mAP@5
-  out_dir: /root/.cache/nacnet/runs/campG-spread1
+  out_dir: /root/.cache/nacnet/runs/campG-spread01
   tensorboard: true
   progress: false
