@@ -155,6 +155,7 @@ RATIO_TOL = 1e-6  # Lowe ratios in (1, 1 + RATIO_TOL] are float rounding of d1 /
 RESULT_KEYS = (
     "E", "R", "t", "E_raw", "inliers", "scores", "confidence", "kpts0_denoised", "kpts1_denoised",
     "num_matches", "num_inliers", "num_cheirality", "success", "reason", "warning",
+    "E_linear", "R_linear", "t_linear", "refined", "support", "quality",
 )
 
 _MODEL_CACHE: dict[str, NACNet] = {}
@@ -442,6 +443,14 @@ def _side_info_needed(model: NACNet, ratios: Any, mutual: Any, shape: str = "(N,
                          "m['ratios'], m['mutual'] (pass ratios=m['ratios'], mutual=m['mutual'])")
 
 
+def _check_refine(refine: Any, min_quality: Any) -> None:
+    if not isinstance(refine, (bool, np.bool_)):
+        raise ValueError(f"refine: expected True or False, got {refine!r}")
+    if min_quality is not None and (isinstance(min_quality, bool) or not isinstance(min_quality, (int, float, np.floating))
+                                    or not 0.0 <= float(min_quality) <= 1.0):
+        raise ValueError(f"min_quality: expected a number in [0, 1] or None, got {min_quality!r}")
+
+
 def _check_options(max_matches: Any, seed: Any, min_inliers: Any) -> None:
     if max_matches is not None and (isinstance(max_matches, bool) or not isinstance(max_matches, (int, np.integer))
                                     or max_matches < MIN_MATCHES):
@@ -488,7 +497,7 @@ def _compact(x: torch.Tensor, keep: torch.Tensor) -> tuple[torch.Tensor, torch.T
 
 
 CPU_CHUNK_MATCHES = 4096  # CPU: pairs per network call so that B x N stays about this (cache-sized)
-_PRED_KEYS = ("E", "prob_outlier", "confidence", "x_denoised")
+_PRED_KEYS = ("E", "prob_outlier", "confidence", "x_denoised", "E_prev")
 
 
 def _forward_chunked(model: NACNet, x: torch.Tensor, mask: torch.Tensor,
@@ -522,9 +531,11 @@ def _forward_chunked(model: NACNet, x: torch.Tensor, mask: torch.Tensor,
         for k, v in (side or {}).items():
             data[k] = v[a:b, :last]
         pred = model(data)
+        blocks = pred.get("blocks") or []
+        pred = {**pred, "E_prev": blocks[-2]["E"] if len(blocks) >= 2 else pred["E"]}  # quality signal
         for k in _PRED_KEYS:
             v = pred[k]
-            if k != "E" and last < N:  # back to N columns (padding: zeros)
+            if k not in ("E", "E_prev") and last < N:  # back to N columns (padding: zeros)
                 pad = torch.zeros((b - a, N - last) + tuple(v.shape[2:]), dtype=v.dtype, device=v.device)
                 v = torch.cat([v, pad], 1)
             outs[k].append(v)
@@ -648,6 +659,8 @@ def estimate_from_normalized(
     focal: torch.Tensor | None = None,
     ratios: Any = None,
     mutual: Any = None,
+    refine: bool = True,
+    min_quality: float | None = None,
 ) -> dict[str, Any]:
     """The core shared by every entry point: NACNet on normalized matches, then pose and checks.
 
@@ -670,15 +683,31 @@ def estimate_from_normalized(
         ratios, mutual: ``(B, N)`` side information (Lowe ratios in ``[0, 1]``, bool flags; values
             at padding are ignored), needed by a model with ``side_info`` (else ValueError),
             ignored by a 4-channel model (but validated when given).
+        refine: refine the linear pose on the matches the network trusts
+            (:func:`nacnet.refine.refine_poses`, beyond the paper); False: the paper's output
+            (the weighted eight-point's pose).
+        min_quality: with ``checks``, a pose whose ``quality`` (:mod:`nacnet.quality`) is below
+            this fails (reason ``"untrusted: ..."``); None: :data:`nacnet.quality.QUALITY_MIN`;
+            0 keeps every pose. Not applied with ``checks=False``.
     Returns:
         dict of batched tensors on the model's device (``B`` pairs, ``N`` columns as the input):
         ``E, R (B, 3, 3)``, ``t (B, 3)`` (float64; NaN where ``success`` is False; ``E = [t]x R``),
         ``E_raw (B, 3, 3)`` (network output), ``inliers (B, N)`` bool, ``scores (B, N)``,
         ``confidence (B, N)``, ``x_denoised (B, N, 4)`` (equal to ``x`` on padding),
         ``sampled (B, N)`` bool (seen by the network), ``num_matches``, ``num_inliers``,
-        ``num_cheirality`` ``(B,)`` int64, ``success (B,)`` bool; and lists of B strings
-        ``reason`` and ``warning``.
+        ``num_cheirality`` ``(B,)`` int64, ``success (B,)`` bool; ``E_linear, R_linear,
+        t_linear`` (the weighted eight-point's pose, NaN where ``success`` is False),
+        ``refined (B,)`` bool (the returned pose is the refined one), ``support (B,)`` int64
+        (matches within 1 px Sampson of E, NaN-pose rows 0), ``quality (B,)`` float64 in
+        ``[0, 1]`` (0 without a pose), ``quality_features`` (dict of ``(B,)``); and lists of B
+        strings ``reason`` and ``warning``.
     """
+    from nacnet.quality import QUALITY_MIN, quality_features, quality_score
+    from nacnet.refine import refine_poses, select_trusted
+
+    _check_refine(refine, min_quality)
+    if min_quality is None:
+        min_quality = QUALITY_MIN
     if not isinstance(model, NACNet):
         raise ValueError(f"model: expected a nacnet.NACNet, got {type(model).__name__}")
     if not torch.is_tensor(x) or x.dim() != 3 or x.shape[-1] != 4 or not x.is_floating_point():
@@ -814,13 +843,53 @@ def estimate_from_normalized(
         warns.append(warn)
     ok = torch.tensor([not r for r in reasons], dtype=torch.bool, device=dev)
     nan = torch.full_like(pose["R"], math.nan)
-    R = torch.where(ok[:, None, None], pose["R"], nan)
-    t = torch.where(ok[:, None], pose["t"], torch.full_like(pose["t"], math.nan))
-    E = essential_from_pose(torch.where(ok[:, None, None], R, torch.eye(3, dtype=R.dtype, device=dev)),
-                            torch.where(ok[:, None], t, torch.ones_like(t)))
-    E = torch.where(ok[:, None, None], E, nan)
+    eye = torch.eye(3, dtype=pose["R"].dtype, device=dev)
+    R_lin = torch.where(ok[:, None, None], pose["R"], nan)
+    t_lin = torch.where(ok[:, None], pose["t"], torch.full_like(pose["t"], math.nan))
+    x64 = x.double()
+    if refine:  # beyond the paper: nacnet.refine, on the matches the network trusts
+        sel = select_trusted(conf, inliers, sampled)
+        ref = refine_poses(x64, torch.where(ok[:, None, None], R_lin, eye), torch.where(ok[:, None], t_lin, 1.0),
+                           sel, ok, mask, focal, min_support=min_inliers)
+        R = torch.where(ok[:, None, None], ref["R"], nan)
+        t = torch.where(ok[:, None], ref["t"], torch.full_like(t_lin, math.nan))
+        refined = ref["refined"] & ok
+        for b, fb in enumerate(ref["fallback"]):
+            if fb and ok[b]:
+                warns[b] = f"{warns[b]}; {fb}" if warns[b] else fb
+    else:
+        R, t, refined = R_lin, t_lin, torch.zeros(B, dtype=torch.bool, device=dev)
+
+    def _E(Rm: torch.Tensor, tv: torch.Tensor) -> torch.Tensor:
+        Em = essential_from_pose(torch.where(ok[:, None, None], Rm, eye), torch.where(ok[:, None], tv, torch.ones_like(tv)))
+        return torch.where(ok[:, None, None], Em, nan)
+
+    E, E_lin = _E(R, t), _E(R_lin, t_lin)
+    n_chei = torch.where(ok, n_good, 0)
+    feats = quality_features(x64, mask, sampled, inliers.sum(1), n_chei, scores, conf, E,
+                             E_raw, pred["E_prev"].double(), R_lin, t_lin, R, t, focal)
+    quality = quality_score(feats, ok)
+    support = torch.where(ok, torch.expm1(feats["log_support"]).round().long(), 0)
+    if checks and min_quality > 0:
+        q_l = quality.tolist()
+        low = [b for b in range(B) if not reasons[b] and q_l[b] < min_quality]
+        for b in low:
+            reasons[b] = (f"untrusted: quality {q_l[b]:.2f} < {min_quality:g} (support {int(support[b])} of "
+                          f"{int(n_in_s[b])} predicted inliers within 1 px, nacnet.quality); the pose is likely "
+                          "wrong (min_quality=0 returns it anyway)")
+        if low:
+            gone = torch.zeros(B, dtype=torch.bool, device=dev)
+            gone[low] = True
+            ok = ok & ~gone
+            R, t, E = (torch.where(gone.view(-1, *[1] * (v.dim() - 1)), torch.full_like(v, math.nan), v)
+                       for v in (R, t, E))
+            R_lin, t_lin, E_lin = (torch.where(gone.view(-1, *[1] * (v.dim() - 1)), torch.full_like(v, math.nan), v)
+                                   for v in (R_lin, t_lin, E_lin))
+            refined = refined & ok
     return {
         "E": E, "R": R, "t": t, "E_raw": E_raw,
+        "E_linear": E_lin, "R_linear": R_lin, "t_linear": t_lin, "refined": refined,
+        "support": support, "quality": quality, "quality_features": feats,
         "inliers": inliers, "scores": scores, "confidence": conf, "x_denoised": xd, "sampled": sampled,
         "num_matches": count, "num_inliers": inliers.sum(1), "num_cheirality": torch.where(ok, n_good, 0),
         "success": ok, "reason": reasons, "warning": warns,
@@ -864,12 +933,19 @@ def _to_result(core: dict[str, Any], b: int, n: int | None, host: dict[str, np.n
         "success": ok,
         "reason": core["reason"][b],
         "warning": core["warning"][b],
+        "E_linear": host["E_linear"][b].copy() if ok else None,
+        "R_linear": host["R_linear"][b].copy() if ok else None,
+        "t_linear": host["t_linear"][b].copy() if ok else None,
+        "refined": bool(host["refined"][b]),
+        "support": int(host["support"][b]),
+        "quality": float(host["quality"][b]) if ran else 0.0,
     }
 
 
 def _run(k0: torch.Tensor, k1: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor, mask: torch.Tensor,
          model: NACNet, max_matches: int | None, seed: int, min_inliers: int, checks: bool,
          ratios: torch.Tensor | None = None, mutual: torch.Tensor | None = None,
+         refine: bool = True, min_quality: float | None = None,
          ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Normalize once, run the core, map the denoised matches back to pixels, copy to the host."""
     x = torch.cat([to_normalized(k0, K0), to_normalized(k1, K1)], -1)  # (B, N, 4) float64
@@ -877,7 +953,7 @@ def _run(k0: torch.Tensor, k1: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor,
     focal = 0.25 * (K0[:, 0, 0] + K0[:, 1, 1] + K1[:, 0, 0] + K1[:, 1, 1])
     core = estimate_from_normalized(x, model, mask, max_matches=max_matches, seed=seed,
                                     min_inliers=min_inliers, checks=checks, focal=focal,
-                                    ratios=ratios, mutual=mutual)
+                                    ratios=ratios, mutual=mutual, refine=refine, min_quality=min_quality)
     xd = core["x_denoised"].double()
     d0 = to_pixels(xd[..., :2], K0)
     d1 = to_pixels(xd[..., 2:], K1)
@@ -893,6 +969,8 @@ def _run(k0: torch.Tensor, k1: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor,
         "scores": scores, "confidence": conf, "kpts0_denoised": d0.float(), "kpts1_denoised": d1.float(),
         "num_matches": core["num_matches"], "num_inliers": inl.sum(1), "num_cheirality": core["num_cheirality"],
         "success": core["success"],
+        "E_linear": core["E_linear"], "R_linear": core["R_linear"], "t_linear": core["t_linear"],
+        "refined": core["refined"], "support": core["support"], "quality": core["quality"],
     }
     host = {k: v.detach().cpu().numpy() for k, v in host.items()}
     return core, host
@@ -914,6 +992,8 @@ def estimate_relative_pose(
     min_inliers: int = MIN_INLIERS,
     checks: bool = True,
     precision: str | None = None,
+    refine: bool = True,
+    min_quality: float | None = None,
 ) -> dict[str, Any]:
     """Relative pose of one calibrated pair from its pixel matches, with NACNet.
 
@@ -940,6 +1020,11 @@ def estimate_relative_pose(
             setting, :meth:`nacnet.NACNet.set_precision`; the shipped model loads with
             ``"auto"``: bf16 where the CPU / GPU has bf16 matrix instructions). The pose and
             every check run in float64 either way; see ``docs/usage.md``, "Precision".
+        refine: refine the network's linear pose (default, beyond the paper; module docstring,
+            "Refinement"); False: the paper's raw output (the weighted eight-point's pose).
+        min_quality: a pose with ``quality`` below this is returned as ``success=False``
+            (reason ``"untrusted: ..."``); None: :data:`nacnet.quality.QUALITY_MIN`; 0: keep every
+            pose that passes the checks.
     Returns:
         dict with the keys :data:`RESULT_KEYS` (module docstring): ``E, R, t`` (X1 = R X0 + t,
         ``|t| = 1``; None unless ``success``), ``inliers (N,)`` bool, ``scores (N,)``,
@@ -951,6 +1036,7 @@ def estimate_relative_pose(
         FileNotFoundError: ``model=None`` and no shipped weights in this build.
     """
     _check_options(max_matches, seed, min_inliers)
+    _check_refine(refine, min_quality)
     model, dev = _resolve_model(model, device, precision)
     _side_info_needed(model, ratios, mutual)
     k0, k1 = check_keypoints(kpts0, kpts1, dev)
@@ -970,7 +1056,7 @@ def estimate_relative_pose(
     _warn_subsampled([n], max_matches, seed)
     mask = torch.ones(1, n, dtype=torch.bool, device=dev)
     core, host = _run(k0[None], k1[None], K0t[None], K1t[None], mask, model, max_matches, seed, min_inliers, checks,
-                      None if r is None else r[None], None if mu is None else mu[None])
+                      None if r is None else r[None], None if mu is None else mu[None], refine, min_quality)
     return _to_result(core, 0, None, host)
 
 
@@ -983,6 +1069,7 @@ def _too_few(k0: torch.Tensor, k1: torch.Tensor) -> dict[str, Any]:
         "kpts0_denoised": k0.float().cpu().numpy(), "kpts1_denoised": k1.float().cpu().numpy(),
         "num_matches": n, "num_inliers": 0, "num_cheirality": 0, "success": False,
         "reason": f"only {n} match(es); the eight-point solver needs at least {MIN_MATCHES}", "warning": "",
+        "E_linear": None, "R_linear": None, "t_linear": None, "refined": False, "support": 0, "quality": 0.0,
     }
 
 
@@ -1016,6 +1103,8 @@ def estimate_relative_pose_batch(
     min_inliers: int = MIN_INLIERS,
     checks: bool = True,
     precision: str | None = None,
+    refine: bool = True,
+    min_quality: float | None = None,
 ) -> list[dict[str, Any]]:
     """Relative poses of many pairs at once (one network call on a GPU; on a CPU cache-sized chunks
     of pairs, :data:`CPU_CHUNK_MATCHES` matches per call, which is faster per pair than one call
@@ -1030,7 +1119,7 @@ def estimate_relative_pose_batch(
             side-information model, ignored by a 4-channel one): for list input lists of B
             ``(N_i,)`` arrays (``m["ratios"]``, ``m["mutual"]`` of each pair's
             :func:`nacnet.match_images`), for padded input ``(B, N)`` arrays (padding ignored).
-        model, device, max_matches, seed, min_inliers, checks, precision: as
+        model, device, max_matches, seed, min_inliers, checks, precision, refine, min_quality: as
             :func:`estimate_relative_pose`.
     Returns:
         a list of B result dicts as :func:`estimate_relative_pose` returns, in input order; each
@@ -1039,6 +1128,7 @@ def estimate_relative_pose_batch(
         denoised = input) for padded input.
     """
     _check_options(max_matches, seed, min_inliers)
+    _check_refine(refine, min_quality)
     model, dev = _resolve_model(model, device, precision)
     _side_info_needed(model, ratios, mutual, "(a list of (N_i,) arrays, one per pair, or padded (B, N))")
     r_pad = mu_pad = None
@@ -1112,5 +1202,6 @@ def estimate_relative_pose_batch(
     K0t = _stack_intrinsics(K0, "K0", B, dev)
     K1t = _stack_intrinsics(K1, "K1", B, dev)
     _warn_subsampled(m.sum(1).tolist(), max_matches, seed)
-    core, host = _run(k0, k1, K0t, K1t, m, model, max_matches, seed, min_inliers, checks, r_pad, mu_pad)
+    core, host = _run(k0, k1, K0t, K1t, m, model, max_matches, seed, min_inliers, checks, r_pad, mu_pad,
+                      refine, min_quality)
     return [_to_result(core, b, trim[b], host) for b in range(B)]

@@ -140,7 +140,7 @@ def test_core_without_checks_is_the_protocol(model):
     h0 = np.linalg.solve(K_A, np.column_stack([k0, np.ones(len(k0))]).T).T[:, :2]
     h1 = np.linalg.solve(K_B, np.column_stack([k1, np.ones(len(k1))]).T).T[:, :2]
     x = torch.tensor(np.concatenate([h0, h1], 1))[None]
-    core = estimate_from_normalized(x, model, checks=False)
+    core = estimate_from_normalized(x, model, checks=False, refine=False)  # the paper's raw output
     with torch.no_grad():
         pred = model({"x": x.float()})
     ref = pose_from_prediction(pred["E"].double(), x, pred["prob_outlier"] < 0.5)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nacnet.commands.estimate import _check_output_dir, add_model_arguments, load_model, pose_error_vs_gt
+from nacnet.commands.estimate import _check_output_dir, add_model_arguments, load_model, pose_error_vs_gt, quality_text
 from nacnet.io import atomic_write_text
 
 HELP = "run nacnet and OpenCV RANSAC on the bundled image pair; print pose errors, write a figure"
@@ -54,13 +54,17 @@ def run(args: argparse.Namespace) -> int:
     t_match = time.perf_counter() - t0
     t0 = time.perf_counter()
     res = estimate_relative_pose(m["kpts0"], m["kpts1"], pair.K0, pair.K1, model=model, seed=args.seed,
-                                 ratios=m["ratios"], mutual=m["mutual"])  # read by side-information models
+                                 ratios=m["ratios"], mutual=m["mutual"],  # read by side-information models
+                                 refine=not args.no_refine, min_quality=args.min_quality)
     t_nac = time.perf_counter() - t0
     keep = ratio_filter(m["ratios"])
     th = default_threshold_px("opencv-ransac")
     cv = estimate("opencv-ransac", m["kpts0"][keep], m["kpts1"][keep], pair.K0, pair.K1, threshold_px=th)
 
     err_nac = pose_error_vs_gt(res, R_gt, t_gt)
+    lin = {"success": res["success"], "R": res["R_linear"], "t": res["t_linear"], "reason": res["reason"],
+           "num_inliers": res["num_inliers"]}
+    err_lin = pose_error_vs_gt(lin, R_gt, t_gt)
     err_cv = pose_error_vs_gt(cv, R_gt, t_gt)
     name = getattr(model, "meta", {}).get("name") or (args.weights or "shipped weights")
     print(f"demo pair: {pair.path0.name} -> {pair.path1.name} (Strecha castle-P30, ground-truth rotation "
@@ -70,14 +74,22 @@ def run(args: argparse.Namespace) -> int:
           f"matching {t_match:.2f} s")
     print("pose error vs ground truth (deg)     rotation  translation  inliers      time")
     rows = [
-        (f"nacnet ({name}, all matches)", err_nac, res, t_nac),
+        (f"nacnet ({name}, all matches)" if not res["refined"] else "nacnet refined (default)", err_nac, res, t_nac),
+    ]
+    if res["refined"]:  # the paper's raw output, from the same call
+        rows.append(("nacnet linear (paper, --no-refine)", err_lin, lin, t_nac))
+    rows += [
         (f"OpenCV RANSAC ({th:g} px, ratio < 0.8)", err_cv, cv, cv["time_s"]),
     ]
     for label, (eR, et), r, ts in rows:
         status = "" if r["success"] else f"   failed: {r['reason']}"
         print(f"  {label:<34} {eR:9.3f} {et:12.3f} {r['num_inliers']:8d} {ts * 1e3:7.1f} ms{status}")
+    if res["refined"]:
+        print(f"  (nacnet: {name}, all matches; both nacnet rows come from one call, its time includes the "
+              "refinement)")
     if res["warning"]:
         print(f"nacnet warning: {res['warning']}")
+    print(f"nacnet {quality_text(res)}")
 
     out_dir.mkdir(parents=True, exist_ok=True)
     png = out_dir / "demo.png"
@@ -90,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
         "num_matches": int(len(keep)), "num_ratio_filtered": int(keep.sum()),
         "nacnet": {"weights": str(name), "success": res["success"], "reason": res["reason"],
                    "err_R_deg": err_nac[0], "err_t_deg": err_nac[1], "num_inliers": res["num_inliers"],
-                   "time_s": t_nac},
+                   "time_s": t_nac, "refined": res["refined"], "quality": res["quality"],
+                   "support": res["support"], "err_R_linear_deg": err_lin[0], "err_t_linear_deg": err_lin[1]},
         "opencv_ransac": {"threshold_px": th, "success": cv["success"], "reason": cv["reason"],
                           "err_R_deg": err_cv[0], "err_t_deg": err_cv[1], "num_inliers": cv["num_inliers"],
                           "time_s": cv["time_s"]},

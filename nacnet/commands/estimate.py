@@ -74,6 +74,25 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                         help="network precision (default auto: bf16 where the CPU / GPU has bf16 matrix "
                              "instructions, else fp32; the pose is computed in float64 either way)")
+    parser.add_argument("--no-refine", action="store_true",
+                        help="the paper's raw output: the weighted eight-point's pose, without the default "
+                             "RANSAC-free refinement on the trusted matches (nacnet.refine, beyond the paper)")
+    parser.add_argument("--min-quality", type=float, default=None, metavar="Q",
+                        help="poses with a quality score below Q (0..1) are reported as not trusted, no pose "
+                             "(default: nacnet.quality.QUALITY_MIN; 0 returns every pose that passes the checks)")
+
+
+def quality_text(res: dict[str, Any]) -> str:
+    """One line on the pose's quality score (nacnet.quality) and whether to trust it."""
+    from nacnet.quality import QUALITY_MIN
+
+    q = res.get("quality", 0.0)
+    head = f"quality: {q:.2f} (0..1; support {res.get('support', 0)} matches within 1 px of E)"
+    if res["success"] and q >= QUALITY_MIN:
+        return f"{head}: trusted (>= {QUALITY_MIN:g})"
+    if res["success"]:
+        return f"{head}: below {QUALITY_MIN:g} - DO NOT TRUST this pose (returned because of --min-quality)"
+    return f"{head}: no trustworthy pose for this pair"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -299,7 +318,8 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     # the matcher's Lowe ratios and mutual-NN flags: read by a side-information model, ignored otherwise
     res = estimate_relative_pose(m["kpts0"], m["kpts1"], K0, K1, model=model, seed=args.seed,
-                                 ratios=m["ratios"], mutual=m["mutual"])
+                                 ratios=m["ratios"], mutual=m["mutual"], refine=not args.no_refine,
+                                 min_quality=args.min_quality)
     t_pose = time.perf_counter() - t0
 
     print(f"images: {args.img0} ({sizes[0][0]}x{sizes[0][1]}) -> {args.img1} ({sizes[1][0]}x{sizes[1][1]})")
@@ -316,8 +336,11 @@ def run(args: argparse.Namespace) -> int:
         print("E =\n" + _fmt_matrix(res["E"]))
         print("R =\n" + _fmt_matrix(res["R"]))
         print("t = " + " ".join(f"{v: .6f}" for v in res["t"]) + "   (X1 = R X0 + t, |t| = 1)")
+        print("pose: " + ("refined on the trusted matches (nacnet.refine; --no-refine for the paper's linear pose)"
+                          if res["refined"] else "the weighted eight-point's (linear, the paper's)"))
     else:
         print(f"no pose: {res['reason']}")
+    print(quality_text(res))
     if res["warning"]:
         print(f"warning: {res['warning']}")
     err = None
@@ -326,6 +349,9 @@ def run(args: argparse.Namespace) -> int:
         tail = "" if res["success"] else " (failure: counted as 180 / 90 deg)"
         print(f"pose error vs ground truth ({gt['source']}): rotation {err[0]:.3f} deg, translation "
               f"{err[1]:.3f} deg{tail}")
+        if res["success"] and res["refined"]:
+            el = pose_error_vs_gt({"success": True, "R": res["R_linear"], "t": res["t_linear"]}, gt["R"], gt["t"])
+            print(f"  linear pose before refinement: rotation {el[0]:.3f} deg, translation {el[1]:.3f} deg")
     print(f"time: matching {t_match:.2f} s, network + pose {t_pose:.3f} s")
 
     if viz_path is not None:
@@ -343,7 +369,8 @@ def run(args: argparse.Namespace) -> int:
             "image_size0": list(sizes[0]), "image_size1": list(sizes[1]),
             "K0": np.asarray(K0).tolist(), "K1": np.asarray(K1).tolist(), "intrinsics": k_notes, "notes": notes,
             **{k: _jsonable(res[k]) for k in ("success", "reason", "warning", "num_matches", "num_inliers",
-                                              "num_cheirality", "E", "R", "t", "E_raw")},
+                                              "num_cheirality", "E", "R", "t", "E_raw", "E_linear", "R_linear",
+                                              "t_linear", "refined", "support", "quality")},
             "matches": {"kpts0": m["kpts0"].tolist(), "kpts1": m["kpts1"].tolist(),
                         "inliers": res["inliers"].tolist(), "scores": res["scores"].round(6).tolist()},
             "time_s": {"matching": t_match, "pose": t_pose},

@@ -22,8 +22,16 @@ Methods (:data:`METHODS`):
   predicted inliers = outlier probability < 0.5; pose from the predicted E on the original
   coordinates with the cheirality test of ``cv2.recoverPose``
   (:func:`nacnet.eval.protocol.pose_from_prediction`); fewer than 5 predicted inliers = failure.
+- ``nacnet+refine`` (beyond the paper; the API's default): ``nacnet``'s pose, then PoseLib's
+  robust nonlinear refinement on the matches the network trusts (:mod:`nacnet.refine`), still
+  RANSAC-free. ``nacnet`` is the paper's raw output (the API's ``refine=False``).
 - ``nacnet+ransac``: the network's predicted inliers, then OpenCV RANSAC (the ``opencv-ransac``
   default threshold) on them, as the paper's appendix.
+
+The RANSAC-free rows record each pair's ``quality`` (:mod:`nacnet.quality`); the report adds,
+under each set's table, the same metrics on the *trusted* subset (quality >=
+:data:`nacnet.quality.QUALITY_MIN`) beside the full set, with the share of trusted poses more
+than 20 deg off.
 
 Both network methods go through :func:`nacnet.api.estimate_from_normalized` with
 ``checks=False`` and ``max_matches=None`` (the lineage's protocol, the network sees every match).
@@ -107,12 +115,13 @@ __all__ = [
 ]
 
 CLASSICAL_METHODS: tuple[str, ...] = baselines.METHODS
-NETWORK_METHODS: tuple[str, ...] = ("nacnet", "nacnet+ransac")
+NETWORK_METHODS: tuple[str, ...] = ("nacnet", "nacnet+refine", "nacnet+ransac")
+RANSAC_FREE_METHODS: tuple[str, ...] = ("nacnet", "nacnet+refine")  # no threshold, no sampling
 METHODS: tuple[str, ...] = CLASSICAL_METHODS + NETWORK_METHODS
 INPUTS: tuple[str, ...] = ("ratio", "all")  # ratio-test filtered matches, or all of them
 HDF5_SUFFIXES = (".h5", ".hdf5", ".hdf")
 MIN_INLIERS = 5  # fewer predicted inliers: the pair fails (SPEC)
-_RESULTS_VERSION = 1  # bump when a record's content or its computation changes
+_RESULTS_VERSION = 2  # bump when a record's content or its computation changes
 
 
 # ----------------------------------------------------------------------------------------------
@@ -173,8 +182,8 @@ def parse_thresholds(spec: str | float | Mapping[str, float] | None) -> dict[str
                 items.append(("*", part))
     out: dict[str, float] = {}
     for k, v in items:
-        if k != "*" and (k not in METHODS or k == "nacnet"):
-            valid = [m for m in METHODS if m != "nacnet"]
+        if k != "*" and (k not in METHODS or k in RANSAC_FREE_METHODS):
+            valid = [m for m in METHODS if m not in RANSAC_FREE_METHODS]
             raise ValueError(f"threshold for unknown or unthresholded method {k!r}; expected one of "
                              f"{', '.join(valid)}")
         out[k] = _positive_px(v, f"threshold of {k}" if k != "*" else "threshold")
@@ -293,6 +302,8 @@ class Variant:
     def threshold_text(self) -> str:
         if self.method == "nacnet":
             return "p_out < 0.5"
+        if self.method == "nacnet+refine":
+            return "p_out < 0.5, refined"
         return f"{self.threshold_px:g} px"
 
 
@@ -306,7 +317,7 @@ def build_variants(config: BenchmarkConfig) -> list[Variant]:
     out: list[Variant] = []
     over = config.thresholds_px
     for m in config.methods:
-        if m == "nacnet":
+        if m in RANSAC_FREE_METHODS:
             out.append(Variant(m, config.nacnet_input, None, m))
             continue
         if m == "nacnet+ransac":
@@ -458,7 +469,8 @@ class PairEstimate(TypedDict):
     ``R (3, 3)``, ``t (3,)`` (``T_0to1``, unit t) or None on failure; ``inliers (N,)`` bool over
     *all* N matches of the sample (False for matches the method was not given); ``success``;
     ``reason`` (why it failed, else ""); ``time_s`` (estimation alone); ``num_input`` (matches
-    given to the method); ``num_inliers``.
+    given to the method); ``num_inliers``; ``quality`` (RANSAC-free nacnet rows: the pair's
+    :mod:`nacnet.quality` score; absent or None elsewhere).
     """
 
     R: np.ndarray | None
@@ -469,6 +481,7 @@ class PairEstimate(TypedDict):
     time_s: float
     num_input: int
     num_inliers: int
+    quality: float | None
 
 
 class ClassicalEstimator:
@@ -525,15 +538,20 @@ class NACNetEstimator:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
 
-    def _predict(self, x: torch.Tensor, side: Mapping[str, torch.Tensor] | None = None) -> dict[str, Any]:
+    def _predict(self, x: torch.Tensor, side: Mapping[str, torch.Tensor] | None = None,
+                 focal: float | None = None) -> dict[str, Any]:
         """The api's core on ``x (1, N, 4)`` (and ``side``: ``ratios`` / ``mutual (1, N)`` for a
         side-information model): the lineage's protocol (no degeneracy checks, no
         subsampling): inliers = outlier probability < 0.5, pose from the last block's E on the
-        original coordinates, fewer than 5 predicted inliers = failure."""
+        original coordinates, fewer than 5 predicted inliers = failure; ``nacnet+refine`` then
+        refines that pose (``focal``: the pair's mean focal length in pixels, for the
+        refinement's pixel scale)."""
         from nacnet.api import estimate_from_normalized
 
+        f = None if focal is None else torch.tensor([float(focal)], dtype=torch.float64, device=x.device)
         return estimate_from_normalized(x, self.model, max_matches=None, seed=self.seed,
-                                        min_inliers=MIN_INLIERS, checks=False, **(side or {}))
+                                        min_inliers=MIN_INLIERS, checks=False, focal=f,
+                                        refine=self.variant.method == "nacnet+refine", **(side or {}))
 
     def _side(self, sample: Mapping[str, Any], keep: np.ndarray) -> dict[str, torch.Tensor]:
         """The sample's side information that the model reads, ``(1, n)`` tensors of the kept matches."""
@@ -564,10 +582,11 @@ class NACNetEstimator:
         x = torch.as_tensor(_np(sample["x"], np.float32)[keep]).to(self.device)[None]
         side = self._side(sample, keep)
         kp = pixel_inputs(sample, self.focal) if self.variant.method == "nacnet+ransac" else None
+        focal = self._focal(sample)
         res = None
         self._sync()
         start = time.perf_counter()
-        out = self._predict(x, side)
+        out = self._predict(x, side, focal)
         if self.variant.method == "nacnet+ransac":
             sel = out["inliers"][0].cpu().numpy()
             k0, k1, K0, K1 = kp
@@ -585,11 +604,20 @@ class NACNetEstimator:
             if t is not None:
                 t = t / np.linalg.norm(t)
             reason = "" if success else out["reason"][0]
+            quality = float(out["quality"][0])
         else:
             inliers[idx[sel][res["inliers"]]] = True
             success, reason, R, t = bool(res["success"]), res["reason"], res["R"], res["t"]
+            quality = None
         return PairEstimate(R=R, t=t, inliers=inliers, success=success, reason=reason, time_s=time_s,
-                            num_input=int(keep.sum()), num_inliers=int(inliers.sum()))
+                            num_input=int(keep.sum()), num_inliers=int(inliers.sum()), quality=quality)
+
+    def _focal(self, sample: Mapping[str, Any]) -> float | None:
+        """The pair's mean focal length in pixels (``K0``, ``K1``), else ``assume_focal_px``."""
+        if sample.get("K0") is not None and sample.get("K1") is not None:
+            K0, K1 = _np(sample["K0"]).reshape(3, 3), _np(sample["K1"]).reshape(3, 3)
+            return 0.25 * float(K0[0, 0] + K0[1, 1] + K1[0, 0] + K1[1, 1])
+        return self.focal
 
 
 # ----------------------------------------------------------------------------------------------
@@ -679,6 +707,7 @@ def evaluate_pair(estimate: PairEstimate, sample: Mapping[str, Any]) -> dict[str
         "R": None if estimate["R"] is None or not estimate["success"] else np.asarray(estimate["R"]).reshape(-1).tolist(),
         "t": None if estimate["t"] is None or not estimate["success"] else np.asarray(estimate["t"]).reshape(-1).tolist(),
         "precision": None, "recall": None, "f1": None,
+        "quality": None if estimate.get("quality") is None else float(estimate["quality"]),
     }
     labels = sample.get("labels")
     if labels is not None:
@@ -1148,6 +1177,7 @@ def render_markdown(result: Mapping[str, Any]) -> str:
         lines.append("")
         lines.append(rep.markdown_table([{**r, "label": r["method"]} for r in s["variants"] if r["default"]]))
         lines.append("")
+        lines += _trusted_lines(s)
         for note in s.get("notes", []):
             lines.append(f"- {note}")
         if s.get("notes"):
@@ -1155,6 +1185,29 @@ def render_markdown(result: Mapping[str, Any]) -> str:
     if "sweep" in result:
         lines += _render_sweep(result)
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _trusted_lines(s: Mapping[str, Any]) -> list[str]:
+    """Under a set's table: each RANSAC-free row on its trusted subset (quality >= QUALITY_MIN),
+    beside the full set (never instead of it)."""
+    from nacnet.quality import QUALITY_MIN
+
+    out = []
+    for r in s["variants"]:
+        recs = [p for p in r["pairs"] if p.get("quality") is not None]
+        if r["method"] not in RANSAC_FREE_METHODS or not recs:
+            continue
+        trusted = [p for p in recs if p["success"] and p["quality"] >= QUALITY_MIN]
+        err = [max(p["err_R"], p["err_t"]) for p in trusted]
+        if trusted:
+            sm = rep.summarize(trusted)
+            out.append(f"- {r['method']}, trusted subset (quality >= {QUALITY_MIN:g}): {len(trusted)} of {len(recs)} "
+                       f"pairs; on them mAP@5 {_pct(sm['mAP@5'])}, AUC@5 {_pct(sm['AUC@5'])}; "
+                       f"{100 * np.mean(np.array(err) > 20):.1f} % of them > 20 deg off, "
+                       f"{100 * np.mean(np.array(err) < 5):.1f} % < 5 deg (full set: table above).")
+        else:
+            out.append(f"- {r['method']}, trusted subset (quality >= {QUALITY_MIN:g}): 0 of {len(recs)} pairs.")
+    return out + ([""] if out else [])
 
 
 def _render_sweep(result: Mapping[str, Any]) -> list[str]:
