@@ -9,9 +9,12 @@ refinement (:func:`nacnet.refine.refine_poses` on :func:`nacnet.refine.select_tr
 :func:`nacnet.quality.quality_features` of the returned pose. A logistic regression (Newton /
 IRLS, L2 1e-3, standardized features) separates poses within 5 deg (y = 1) from poses more
 than 20 deg off (y = 0; pairs in between are left out of the fit) on the training scenes; the
-threshold QUALITY_MIN is the smallest grid value (0.05 steps) at which at most 5 % of the
-training poses above it are more than 20 deg off. Prints the constants for nacnet/quality.py
-and the validation report (shares, reliability table).
+fit is class-balanced (the training scenes have few wrong poses: the network was trained on
+them) with a fixed ridge :data:`L2`; the threshold QUALITY_MIN is the largest grid value (0.05
+steps) that keeps at least :data:`KEEP_GOOD` of the training poses within 5 deg. The
+validation scenes are only scored, never fitted on. Prints the constants for
+nacnet/quality.py and the validation report (shares, reliability table). ``--rows FILE``
+reuses the features of an earlier ``--out`` file.
 """
 from __future__ import annotations
 
@@ -62,13 +65,15 @@ def collect(cache: Path, scenes) -> list[dict]:
     return rows
 
 
-def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-3, iters: int = 50) -> np.ndarray:
-    """Newton / IRLS for logistic regression with an intercept column already in X."""
+def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-3, iters: int = 100,
+                 sample_weight: np.ndarray | None = None) -> np.ndarray:
+    """Newton / IRLS for (weighted) logistic regression with an intercept column already in X."""
     w = np.zeros(X.shape[1])
+    sw = np.ones(len(y)) if sample_weight is None else sample_weight
     for _ in range(iters):
-        p = 1 / (1 + np.exp(-X @ w))
-        g = X.T @ (p - y) + l2 * np.r_[0, w[1:]]
-        H = X.T @ (X * (p * (1 - p))[:, None]) + l2 * np.diag(np.r_[0, np.ones(len(w) - 1)])
+        p = 1 / (1 + np.exp(-np.clip(X @ w, -60, 60)))
+        g = X.T @ (sw * (p - y)) + l2 * np.r_[0, w[1:]]
+        H = X.T @ (X * (sw * p * (1 - p))[:, None]) + l2 * np.diag(np.r_[0, np.ones(len(w) - 1)])
         step = np.linalg.solve(H, g)
         w -= step
         if np.abs(step).max() < 1e-10:
@@ -91,42 +96,72 @@ def report(rows: list[dict], q: np.ndarray, thr: float) -> dict:
     }
 
 
+L2 = 1.0  # ridge of the standardized, class-balanced fit (fixed beforehand, not tuned)
+KEEP_GOOD = 0.95  # the operating point: keep at least this share of the training poses within 5 deg
+
+
+def fit(rows: list[dict], l2: float) -> tuple[np.ndarray, float]:
+    """Logistic regression (< 5 deg against > 20 deg) on ``rows``; weights on the raw features."""
+    from nacnet.quality import FEATURES
+
+    X = np.array([[r["feats"][k] for k in FEATURES] for r in rows])
+    e = np.array([r["err"] for r in rows])
+    h = np.array([r["has_pose"] for r in rows])
+    use = h & ((e < 5) | (e > 20))
+    mu, sd = X[use].mean(0), X[use].std(0) + 1e-12
+    Z = np.c_[np.ones(use.sum()), (X[use] - mu) / sd]
+    y = (e[use] < 5).astype(float)
+    # class-balanced: both classes weigh half (the training scenes have few wrong poses)
+    sw = np.where(y > 0, 0.5 / max(y.sum(), 1.0), 0.5 / max((1 - y).sum(), 1.0)) * len(y)
+    w = fit_logistic(Z, y, l2=l2, sample_weight=sw)
+    return w[1:] / sd, float(w[0] - (w[1:] * mu / sd).sum())
+
+
+def score(rows: list[dict], W: np.ndarray, b: float) -> np.ndarray:
+    from nacnet.quality import FEATURES
+
+    X = np.array([[r["feats"][k] for k in FEATURES] for r in rows])
+    h = np.array([r["has_pose"] for r in rows])
+    return np.where(h, 1 / (1 + np.exp(-np.clip(X @ W + b, -60, 60))), 0.0)
+
+
+def log_loss(rows: list[dict], q: np.ndarray) -> float:
+    e = np.array([r["err"] for r in rows])
+    use = (e < 5) | (e > 20)
+    y = (e[use] < 5).astype(float)
+    p = np.clip(q[use], 1e-6, 1 - 1e-6)
+    return float(-np.mean(y * np.log(p) + (1 - y) * np.log(1 - p)))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--cache", default=str(Path(os.environ.get("NACNET_CACHE", "~/.cache/nacnet")).expanduser()
                                            / "refine-v5"))
     ap.add_argument("--out", default="/tmp/quality_fit.json")
+    ap.add_argument("--rows", default=None, help="features json of an earlier run (skips the refinement)")
     args = ap.parse_args()
     from nacnet.quality import FEATURES
 
     torch.set_num_threads(1)
-    tr = collect(Path(args.cache), TRAIN)
-    va = collect(Path(args.cache), VAL)
-    Xtr = np.array([[r["feats"][k] for k in FEATURES] for r in tr])
+    if args.rows:
+        with open(args.rows) as fh:
+            cached = json.load(fh)
+        tr, va = cached["train_rows"], cached["val_rows"]
+    else:
+        tr = collect(Path(args.cache), TRAIN)
+        va = collect(Path(args.cache), VAL)
+    W, b = fit(tr, L2)
+    qtr, qva = score(tr, W, b), score(va, W, b)
+    # the operating point (training scenes only): the largest threshold of the 0.05 grid that
+    # keeps at least KEEP_GOOD of the training poses within 5 deg (the training scenes have too
+    # few wrong poses, 46 of 889, for a precision target to bind there)
     etr = np.array([r["err"] for r in tr])
-    htr = np.array([r["has_pose"] for r in tr])
-    use = htr & ((etr < 5) | (etr > 20))
-    mu, sd = Xtr[use].mean(0), Xtr[use].std(0) + 1e-12
-    Z = np.c_[np.ones(use.sum()), (Xtr[use] - mu) / sd]
-    w = fit_logistic(Z, (etr[use] < 5).astype(float))
-    W = w[1:] / sd
-    b = w[0] - (w[1:] * mu / sd).sum()
-
-    def score(rows):
-        X = np.array([[r["feats"][k] for k in FEATURES] for r in rows])
-        h = np.array([r["has_pose"] for r in rows])
-        return np.where(h, 1 / (1 + np.exp(-(X @ W + b))), 0.0)
-
-    qtr, qva = score(tr), score(va)
-    thr = None
-    for c in np.round(np.arange(0.05, 1.0, 0.05), 2):
-        rep_c = report(tr, qtr, c)
-        if rep_c["success_share_gt20"] is not None and rep_c["success_share_gt20"] <= 0.05:
-            thr = float(c)
-            break
-    thr = 0.5 if thr is None else thr
-    out = {"features": list(FEATURES), "weights": W.tolist(), "bias": float(b), "threshold": thr,
+    grid = np.round(np.arange(0.05, 1.0, 0.05), 2)
+    thr = float(max([c for c in grid if (qtr[etr < 5] >= c).mean() >= KEEP_GOOD], default=0.05))
+    out = {"features": list(FEATURES), "weights": W.tolist(), "bias": float(b), "threshold": thr, "l2": L2,
+           "keep_good": KEEP_GOOD, "train_log_loss": log_loss(tr, qtr),
            "train": report(tr, qtr, thr), "val": report(va, qva, thr),
+           "val_log_loss": log_loss(va, qva),
            "train_per_scene": {s: report([r for r in tr if r["scene"] == s],
                                          qtr[[r["scene"] == s for r in tr]], thr) for s in TRAIN},
            "val_per_scene": {s: report([r for r in va if r["scene"] == s],
@@ -143,7 +178,9 @@ def main() -> None:
     out["val_reliability"] = rel
     out["val_pairs"] = [{"scene": r["scene"], "i": r["i"], "err": r["err"], "err_linear": r["err_linear"],
                          "quality": float(q)} for r, q in zip(va, qva)]
-    print(json.dumps({k: v for k, v in out.items() if k != "val_pairs"}, indent=1))
+    out["train_rows"], out["val_rows"] = tr, va
+    print(json.dumps({k: v for k, v in out.items() if k not in ("val_pairs", "train_rows", "val_rows")}, indent=1))
+    print(f"nacnet/quality.py: WEIGHTS = ({', '.join(f'{v:.6g}' for v in W)})  BIAS = {b:.6g}  QUALITY_MIN = {thr:g}")
     tmp = args.out + ".tmp"
     with open(tmp, "w") as fh:
         json.dump(out, fh)

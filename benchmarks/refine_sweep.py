@@ -72,14 +72,15 @@ def main() -> None:
                                            / "refine-v5"))
     ap.add_argument("--split", default="val")
     ap.add_argument("--out", default="/tmp/refine_sweep.json")
-    ap.add_argument("--quick", action="store_true", help="only the default option, the raw and the ceiling")
+    ap.add_argument("--quick", action="store_true", help="only the default option (nacnet.refine's constants), "
+                    "the linear pose and the ceiling")
     ap.add_argument("--sels", default="top0.1,top0.2,top0.3,top0.4,top0.5,inliers,all",
                     help="selections: topF (the fraction F of highest confidence), inliers, all")
     ap.add_argument("--losses", default="CAUCHY,HUBER,TRUNCATED")
     ap.add_argument("--scales", default="0.5,1,2,4", help="loss scales, pixels")
     args = ap.parse_args()
     from nacnet.geometry import weighted_eight_point
-    from nacnet.refine import select_trusted
+    from nacnet.refine import REFINE_LOSS, REFINE_SCALE_PX, REFINE_TOP_FRACTION, select_trusted
 
     torch.set_num_threads(1)
     scenes = VAL if args.split == "val" else TRAIN
@@ -89,7 +90,7 @@ def main() -> None:
     scales = [float(v) for v in args.scales.split(",")]
     opts = list(itertools.product(sels, losses, scales))
     if args.quick:
-        opts = [(("top", 0.3), "CAUCHY", 1.0)]
+        opts = [(("top", REFINE_TOP_FRACTION), REFINE_LOSS, REFINE_SCALE_PX)]
     res: dict[str, dict[str, list[float]]] = {}
     times: dict[str, float] = {}
     for s, pairs in data.items():
@@ -117,7 +118,7 @@ def main() -> None:
                 okg = bool(o["success"][0])
                 Rg, tg = o["R"][0], o["t"][0]
                 eg = err(Rg, tg, pair) if okg else 180.0
-                Rgr, tgr, _, _ = refine_one(pair, Rg, tg, okg, lab, "CAUCHY", 1.0)
+                Rgr, tgr, _, _ = refine_one(pair, Rg, tg, okg, lab, REFINE_LOSS, REFINE_SCALE_PX)
                 egr = err(Rgr, tgr, pair) if okg else 180.0
             else:
                 eg = egr = 180.0

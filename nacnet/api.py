@@ -15,7 +15,12 @@ Pipeline (SPEC): pixels -> normalized ``K^-1 [u, v, 1]`` (once, float64) -> NACN
 ``torch.inference_mode``) -> inliers = outlier probability < 0.5 -> E from the last block's
 weighted eight-point on the denoised matches -> (R, t) by the cheirality test of
 ``cv2.recoverPose`` on the inliers, in the *original* coordinates
-(:func:`nacnet.eval.protocol.pose_from_prediction`) -> the degeneracy checks below.
+(:func:`nacnet.eval.protocol.pose_from_prediction`) -> the degeneracy checks below. Beyond the
+paper, by default (``refine=True``): the refinement of that linear pose on the matches the network
+trusts (:mod:`nacnet.refine`: PoseLib's robust Levenberg-Marquardt on the Sampson error, no
+sampling), and the pose's quality score (:mod:`nacnet.quality`); a pose whose quality is below
+``min_quality`` fails with reason ``"untrusted: ..."``. ``refine=False`` gives the paper's raw
+output (the linear pose), which is kept in ``E_linear``, ``R_linear``, ``t_linear`` either way.
 
 Result dict (one per pair; numpy)::
 
@@ -35,6 +40,16 @@ Result dict (one per pair; numpy)::
                                cameras under the returned pose (sampled matches only).
     success (bool), reason (str: "" on success, else why), warning (str: "" or a caveat about a
                                finite pose, e.g. subsampling or a weak cheirality majority).
+    E_linear, R_linear, t_linear   the weighted eight-point's pose (the paper's output) before the
+                               refinement; equal to E, R, t with refine=False or when the
+                               refinement fell back (then ``warning`` says why). None when
+                               success is False.
+    refined (bool)             E, R, t are the refined pose.
+    support (int)              matches among all N within 1 px Sampson distance (normalized by the
+                               pair's mean focal length) of the returned E.
+    quality (float)            in [0, 1]: :mod:`nacnet.quality`'s score of the returned pose
+                               (calibrated on the training scenes; 0 without a pose). ``success``
+                               requires ``quality >= min_quality`` (checks=True).
 
 Input policies (bad input raises ``ValueError`` naming the argument and what was expected):
 
@@ -1020,8 +1035,9 @@ def estimate_relative_pose(
             setting, :meth:`nacnet.NACNet.set_precision`; the shipped model loads with
             ``"auto"``: bf16 where the CPU / GPU has bf16 matrix instructions). The pose and
             every check run in float64 either way; see ``docs/usage.md``, "Precision".
-        refine: refine the network's linear pose (default, beyond the paper; module docstring,
-            "Refinement"); False: the paper's raw output (the weighted eight-point's pose).
+        refine: refine the network's linear pose (default, beyond the paper; :mod:`nacnet.refine`,
+            ``docs/usage.md``, "Refinement"); False: the paper's raw output (the weighted
+            eight-point's pose).
         min_quality: a pose with ``quality`` below this is returned as ``success=False``
             (reason ``"untrusted: ..."``); None: :data:`nacnet.quality.QUALITY_MIN`; 0: keep every
             pose that passes the checks.

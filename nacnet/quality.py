@@ -17,12 +17,19 @@ one):
 - ``refine_shift``: how far the refinement moved the pose (degrees, the larger of the rotation
   angle and the translation-direction angle; 0 when not refined).
 
-Calibration: :data:`WEIGHTS` / :data:`BIAS` fitted (logistic regression, error < 5 deg against
-> 20 deg) on the training scenes only (``instantngp_fox``, ``lund_door``,
-``strecha_herzjesusp25``, ``astrovision_vesta``, ``ethiopianhead``) with the shipped
-``nacnet-cpu-v5`` and the default refinement, by ``benchmarks/quality_fit.py``; a pose is
-trusted (``success``) when ``quality >= QUALITY_MIN``, the threshold chosen on the same
-training scenes. Its validation numbers are in benchmarks/RESULTS.md, "Issue 26".
+Calibration: :data:`WEIGHTS` / :data:`BIAS` fitted by ``benchmarks/quality_fit.py`` on the
+**training scenes only** (``instantngp_fox``, ``lund_door``, ``strecha_herzjesusp25``,
+``astrovision_vesta``, ``ethiopianhead``: 889 pairs, SIFT-2000, the shipped ``nacnet-cpu-v5``,
+the default refinement, no degeneracy checks): a logistic regression of "error < 5 deg"
+(825 poses) against "error > 20 deg" (46 poses; pairs in between are left out), class-balanced
+(both classes weigh half: the network was trained on these scenes, so they have few wrong
+poses), ridge 1 on standardized features. So ``quality`` reads as the probability that the pose
+is within 5 deg rather than more than 20 deg off, at even prior odds. The operating point
+:data:`QUALITY_MIN` is the largest 0.05 step that keeps at least 95 % of the training poses
+within 5 deg. The validation scenes (``strecha_castlep30``, ``middlebury_dino``,
+``sceaux_castle``, ``bundler_kermit``, never trained on) were only scored: there, among the
+poses with ``quality >= QUALITY_MIN``, 1.2 % are more than 20 deg off, and 85 % of the poses
+within 5 deg pass (benchmarks/RESULTS.md, "Issue 26", with the API's checks and per mode).
 """
 
 from __future__ import annotations
@@ -36,9 +43,9 @@ __all__ = ["FEATURES", "WEIGHTS", "BIAS", "QUALITY_MIN", "quality_features", "qu
 
 FEATURES = ("support_ratio", "log_support", "block_angle", "log_neff", "cheirality", "inlier_mass", "refine_shift")
 # fitted by benchmarks/quality_fit.py on the training scenes (standardized features folded in)
-WEIGHTS = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-BIAS = 0.0
-QUALITY_MIN = 0.5
+WEIGHTS = (6.01595, 2.70977, 0.0719976, -1.1281, 13.717, 11.5744, -0.100915)
+BIAS = -31.1352
+QUALITY_MIN = 0.55
 
 
 def e_angle(Ea: torch.Tensor, Eb: torch.Tensor) -> torch.Tensor:

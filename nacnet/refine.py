@@ -46,9 +46,9 @@ __all__ = [
 ]
 
 REFINE_SELECT = "top"  # "top": the REFINE_TOP_FRACTION of the matches with the highest confidence
-REFINE_TOP_FRACTION = 0.3  # share of the pair's (sampled) matches the refinement uses
+REFINE_TOP_FRACTION = 0.1  # share of the pair's (sampled) matches the refinement uses
 REFINE_LOSS = "CAUCHY"  # PoseLib robust loss of the squared Sampson error
-REFINE_SCALE_PX = 1.0  # its scale, pixels (normalized by the pair's mean focal length)
+REFINE_SCALE_PX = 0.5  # its scale, pixels (normalized by the pair's mean focal length)
 REFINE_MAX_ITERS = 100  # Levenberg-Marquardt iterations (PoseLib's default)
 SUPPORT_PX = 1.0  # support: matches within this Sampson distance (pixels) of a pose's E
 SUPPORT_KEEP = 0.5  # refined support below this x the linear support: fall back

@@ -228,6 +228,11 @@ def test_demo_runs_and_writes_png(weights, tmp_path, capsys):
     assert res["opencv_ransac"]["success"] and max(res["opencv_ransac"]["err_R_deg"],
                                                    res["opencv_ransac"]["err_t_deg"]) < 2.0
     assert 0 <= res["nacnet"]["err_R_deg"] <= 180
+    # issue 28 / 26: the refined and the linear (paper) errors, and the quality line
+    nac = res["nacnet"]
+    assert "quality:" in out and 0.0 <= nac["quality"] <= 1.0 and 0 <= nac["err_R_linear_deg"] <= 180
+    if nac["refined"]:
+        assert "nacnet refined (default)" in out and "nacnet linear (paper, --no-refine)" in out
     png = cv2.imread(str(out_dir / "demo.png"))
     assert png is not None and png.shape[1] > 1000
 

@@ -110,7 +110,7 @@ def oracle():
 
 
 def test_api_keeps_the_linear_pose_and_the_switch_gives_the_papers_output(oracle):
-    k0, k1, R, t, _ = noisy_pair(seed=3, outliers=0.0, noise_px=1.0)
+    k0, k1, R, t, _ = noisy_pair(seed=3, n=1000, outliers=0.0, noise_px=1.0)  # 100 matches refined
     res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle, min_quality=0)
     raw = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle, refine=False, min_quality=0)
     assert res["success"] and raw["success"] and res["refined"] and not raw["refined"]
@@ -174,3 +174,96 @@ def test_a_diverging_or_unsupported_refinement_falls_back_with_a_warning(oracle,
     res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle, min_quality=0)
     assert res["success"] and not res["refined"] and "rejected" in res["warning"]
     assert np.allclose(res["R"], base["R"])
+
+
+# ----------------------------------------------------------------------------------------------
+# independent float64 reference: a plain numpy Levenberg-Marquardt on the robust Sampson cost
+
+
+def _skew_np(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _expm_so3(w: np.ndarray) -> np.ndarray:
+    th = np.linalg.norm(w)
+    if th < 1e-300:
+        return np.eye(3)
+    k = _skew_np(w / th)
+    return np.eye(3) + np.sin(th) * k + (1 - np.cos(th)) * k @ k
+
+
+def _sampson_residuals(R: np.ndarray, t: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Signed Sampson residuals ``x1^T E x0 / sqrt(|(E x0)_12|^2 + |(E^T x1)_12|^2)`` (numpy float64)."""
+    E = _skew_np(t) @ R
+    a = np.column_stack([x[:, :2], np.ones(len(x))])
+    b = np.column_stack([x[:, 2:], np.ones(len(x))])
+    Ea, Etb = a @ E.T, b @ E
+    return np.sum(b * Ea, 1) / np.sqrt(Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Etb[:, 0] ** 2 + Etb[:, 1] ** 2)
+
+
+def _cauchy_cost(r: np.ndarray, s: float) -> float:
+    return float(np.sum(s * s * np.log1p((r / s) ** 2)))
+
+
+def _tangent(t: np.ndarray) -> np.ndarray:
+    a = np.eye(3)[np.argmin(np.abs(t))]
+    b1 = np.cross(t, a)
+    b1 /= np.linalg.norm(b1)
+    return np.column_stack([b1, np.cross(t, b1)])
+
+
+def _reference_refine(x: np.ndarray, R: np.ndarray, t: np.ndarray, s: float, iters: int = 200):
+    """LM with IRLS weights 1 / (1 + r^2 / s^2) on a numeric (central difference) Jacobian: a
+    stationary point of sum s^2 log(1 + r^2 / s^2) over R in SO(3), t on the unit sphere."""
+
+    def params(R0, t0, d):
+        t1 = t0 + _tangent(t0) @ d[3:]
+        return _expm_so3(d[:3]) @ R0, t1 / np.linalg.norm(t1)
+
+    lam = 1e-3
+    cost = _cauchy_cost(_sampson_residuals(R, t, x), s)
+    for _ in range(iters):
+        r = _sampson_residuals(R, t, x)
+        J = np.empty((len(x), 5))
+        for k in range(5):
+            d = np.zeros(5)
+            d[k] = 1e-7
+            J[:, k] = (_sampson_residuals(*params(R, t, d), x) - _sampson_residuals(*params(R, t, -d), x)) / 2e-7
+        w = 1.0 / (1.0 + (r / s) ** 2)
+        H, g = J.T @ (J * w[:, None]), J.T @ (w * r)
+        step = np.linalg.solve(H + lam * np.diag(np.diag(H)), -g)
+        Rn, tn = params(R, t, step)
+        cn = _cauchy_cost(_sampson_residuals(Rn, tn, x), s)
+        if cn < cost:
+            R, t, cost, lam = Rn, tn, cn, lam * 0.3
+            if np.abs(step).max() < 1e-13:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e12:
+                break
+    return R, t, cost
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_refinement_on_true_inliers_reaches_the_float64_optimum(seed):
+    """From a perturbed start, refine_poses on the true inliers lands on the minimum of the robust
+    Sampson cost found by an independent numpy float64 optimizer, whose cost is below the truth's."""
+    rng = np.random.default_rng(seed)
+    k0, k1, R, t, inl = noisy_pair(seed=seed, n=400, noise_px=0.5, outliers=0.3)
+    R0, t0 = perturb(R, t, rng, 8.0)
+    x = np.column_stack([normalized(k0, K_A), normalized(k1, K_B)])
+    focal = 0.25 * (K_A[0, 0] + K_A[1, 1] + K_B[0, 0] + K_B[1, 1])
+    out = refine_poses(torch.from_numpy(x)[None], torch.from_numpy(R0)[None], torch.from_numpy(t0)[None],
+                       torch.from_numpy(inl)[None], torch.tensor([True]), torch.ones(1, len(x), dtype=torch.bool),
+                       torch.tensor([focal], dtype=torch.float64))
+    assert bool(out["refined"][0])
+    Rr, tr = out["R"][0].numpy(), out["t"][0].numpy()
+    s = REFINE_SCALE_PX / focal
+    Rq, tq, cost_ref = _reference_refine(x[inl], R0, t0, s)
+    cost = _cauchy_cost(_sampson_residuals(Rr, tr, x[inl]), s)
+    assert err(Rr, tr, Rq, tq) < 1e-4  # degrees
+    assert abs(cost - cost_ref) <= 1e-9 * cost_ref + 1e-18
+    assert cost <= _cauchy_cost(_sampson_residuals(R, t, x[inl]), s)  # the optimum, below the truth
+    assert cost < _cauchy_cost(_sampson_residuals(R0, t0, x[inl]), s)
+    assert err(Rr, tr, R, t) < 0.5 * err(R0, t0, R, t)
