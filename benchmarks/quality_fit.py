@@ -7,7 +7,7 @@ For each cached pair, the pipeline of the api's core without its degeneracy chec
 lineage's protocol: :func:`nacnet.eval.protocol.pose_from_prediction`), then the default
 refinement (:func:`nacnet.refine.refine_poses` on :func:`nacnet.refine.select_trusted`) and
 :func:`nacnet.quality.quality_features` of the returned pose. A logistic regression (Newton /
-IRLS, L2 1e-3, standardized features) separates poses within 5 deg (y = 1) from poses more
+IRLS, standardized features) separates poses within 5 deg (y = 1) from poses more
 than 20 deg off (y = 0; pairs in between are left out of the fit) on the training scenes; the
 fit is class-balanced (the training scenes have few wrong poses: the network was trained on
 them) with a fixed ridge :data:`L2`; the threshold QUALITY_MIN is the largest grid value (0.05

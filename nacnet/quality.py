@@ -28,7 +28,7 @@ is within 5 deg rather than more than 20 deg off, at even prior odds. The operat
 :data:`QUALITY_MIN` is the largest 0.05 step that keeps at least 95 % of the training poses
 within 5 deg. The validation scenes (``strecha_castlep30``, ``middlebury_dino``,
 ``sceaux_castle``, ``bundler_kermit``, never trained on) were only scored: there, among the
-poses with ``quality >= QUALITY_MIN``, 1.2 % are more than 20 deg off, and 85 % of the poses
+poses with ``quality >= QUALITY_MIN``, 1.2 % are more than 20 deg off, and 86 % of the poses
 within 5 deg pass (benchmarks/RESULTS.md, "Issue 26", with the API's checks and per mode).
 """
 

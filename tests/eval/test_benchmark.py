@@ -138,7 +138,7 @@ def test_classical_wrapper_all_input_and_pixel_inputs_without_keypoints():
     assert est2["success"] and _angle_deg(est2["R"], R) < 0.05
 
 
-@pytest.mark.parametrize("method", ["nacnet", "nacnet+ransac"])
+@pytest.mark.parametrize("method", ["nacnet", "nacnet+refine", "nacnet+ransac"])
 def test_network_wrapper_recovers_pose(method):
     sample, R, t = scene_sample(n_out=0, noise_px=0.0)
     cfg = _config(methods=(method,))
@@ -148,6 +148,31 @@ def test_network_wrapper_recovers_pose(method):
     assert _angle_deg(est["R"], R) < 0.2
     assert np.degrees(np.arccos(min(1.0, abs(est["t"] @ t)))) < 0.5
     assert est["num_input"] == 200 and est["inliers"].sum() >= 190 and est["time_s"] > 0
+
+
+def test_refine_row_is_the_apis_refined_pose_and_records_quality():
+    """``nacnet`` is the api core's ``refine=False`` pose, ``nacnet+refine`` its ``refine=True``
+    pose (the pair's mean focal for the pixel scale), both RANSAC-free rows record the quality."""
+    from nacnet.api import estimate_from_normalized
+
+    sample, R, t = scene_sample(n_out=0, noise_px=1.0)
+    model = _clean_model()
+    x = sample["x"].double()[None]
+    K0, K1 = sample["K0"].double(), sample["K1"].double()
+    focal = 0.25 * (K0[0, 0] + K0[1, 1] + K1[0, 0] + K1[1, 1])
+    for method, refine in (("nacnet", False), ("nacnet+refine", True)):
+        cfg = _config(methods=(method,))
+        est = bm.NACNetEstimator(bm.build_variants(cfg)[0], model, cfg)(sample)
+        core = estimate_from_normalized(x.float(), model, max_matches=None, checks=False, refine=refine,
+                                        focal=focal[None], ratios=sample["ratios"][None])
+        assert est["success"] and bool(core["refined"][0]) == refine
+        np.testing.assert_allclose(est["R"], core["R"][0].numpy(), atol=1e-9)
+        assert est["quality"] == pytest.approx(float(core["quality"][0]))
+        rec = bm.evaluate_pair(est, sample)
+        assert rec["quality"] == est["quality"] and 0.0 <= rec["quality"] <= 1.0
+    assert bm.build_variants(_config(methods=("nacnet+refine",)))[0].threshold_text == "p_out < 0.5, refined"
+    with pytest.raises(ValueError, match="unthresholded"):
+        bm.parse_thresholds("nacnet+refine=1")
 
 
 def test_network_wrapper_failure_with_few_predicted_inliers():
