@@ -267,3 +267,16 @@ def test_refinement_on_true_inliers_reaches_the_float64_optimum(seed):
     assert cost <= _cauchy_cost(_sampson_residuals(R, t, x[inl]), s)  # the optimum, below the truth
     assert cost < _cauchy_cost(_sampson_residuals(R0, t0, x[inl]), s)
     assert err(Rr, tr, R, t) < 0.5 * err(R0, t0, R, t)
+
+
+def test_cuda_equals_cpu(cuda_device, oracle):
+    """The device follows the model: the refinement (PoseLib on the host) and the quality on CUDA
+    give the CPU's result."""
+    k0, k1, R, t, _ = noisy_pair(seed=13, n=1000, outliers=0.0)
+    cpu = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle, min_quality=0)
+    m = tiny_model(all_inlier=True).to(cuda_device)
+    gpu = estimate_relative_pose(torch.tensor(k0, device=cuda_device), k1, K_A, K_B, model=m, min_quality=0)
+    assert gpu["success"] and gpu["refined"] == cpu["refined"]
+    for k in ("R", "t", "R_linear", "t_linear"):
+        assert np.abs(gpu[k] - cpu[k]).max() < 1e-5, k
+    assert abs(gpu["quality"] - cpu["quality"]) < 1e-4
