@@ -34,6 +34,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from nacnet.geometry import weighted_eight_point
+from nacnet.timing import stage
 
 default_conf: dict[str, Any] = {
     "dim": 512,  # width d of every set layer and head
@@ -51,6 +52,7 @@ default_conf: dict[str, Any] = {
 SIDE_INFO_KEYS: dict[str, str] = {"ratio": "ratios", "mutual": "mutual"}
 
 
+@stage("side features")
 def side_info_features(data: dict[str, Any], names: list[str] | tuple[str, ...], shape: tuple[int, int],
                        dtype: torch.dtype, device: torch.device) -> torch.Tensor | None:
     """The side-information channels ``(B, N, len(names))`` of a batch dict (``ratios (B, N)``
@@ -236,6 +238,61 @@ def compile_available() -> tuple[bool, str]:
     return True, ""
 
 
+_eight_point = stage("weighted eight-point")(weighted_eight_point)  # timed apart from the network
+
+# ----------------------------------------------------------------------------------------------
+# softplus off the slow path
+
+SOFTPLUS_THRESHOLD = 20.0  # F.softplus's default: above it the output is the input
+
+
+def _softplus_cpu(x: torch.Tensor) -> torch.Tensor:
+    """``F.softplus(x)`` (beta 1, threshold 20) from vectorized element-wise kernels, no autograd.
+
+    ``softplus(x) = -log(sigmoid(-x))``; the argument is clamped at the threshold (where
+    ``sigmoid`` would underflow and ``log`` return ``-inf``) and ``max(., x)`` restores the
+    identity above it (softplus(x) > x everywhere, so the maximum only acts there). float16 /
+    bfloat16 inputs are computed in float32 and rounded once, as ATen's kernel does."""
+    half = x.dtype in (torch.float16, torch.bfloat16)
+    xf = x.float() if half else x
+    y = torch.neg(xf).clamp_min_(-SOFTPLUS_THRESHOLD).sigmoid_().log_().neg_()
+    y = torch.maximum(y, xf, out=y) if not half else torch.maximum(y, xf)
+    return y.to(x.dtype) if half else y
+
+
+class _FastSoftplus(torch.autograd.Function):
+    """:func:`_softplus_cpu` forward, ATen's own ``softplus_backward`` (the gradient of
+    ``F.softplus``, bit for bit)."""
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        ctx.save_for_backward(x)
+        return _softplus_cpu(x)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        (x,) = ctx.saved_tensors
+        return torch.ops.aten.softplus_backward(grad, x, 1.0, SOFTPLUS_THRESHOLD)
+
+
+def softplus(x: torch.Tensor) -> torch.Tensor:
+    """``torch.nn.functional.softplus(x)`` (beta 1, threshold 20): the set layers' activation
+    (SPEC "Network"), any shape, same dtype and device as ``x``.
+
+    On the CPU, ATen's softplus kernel evaluates ``log1p(exp(x))`` one element at a time (no
+    SIMD ``log1p``): it took 69 % of the shipped model's forward on an AVX-512 EPYC. This runs the
+    same function through vectorized kernels (``sigmoid``, ``log``, ``maximum``): values within
+    one float32 rounding of ``F.softplus`` (< 1e-6 absolute over the whole float range; may be
+    -0.0 where ``F.softplus`` gives a positive value below 1e-7), gradient ``F.softplus``'s own
+    (ATen's ``softplus_backward``). On CUDA and other devices, and inside ``torch.compile``
+    (whose generated kernels are vectorized anyway), it is ``F.softplus`` itself."""
+    if x.device.type != "cpu" or not x.is_floating_point() or torch.compiler.is_compiling():
+        return F.softplus(x)
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _FastSoftplus.apply(x)
+    return _softplus_cpu(x)
+
+
 def masked_mean(h: torch.Tensor, mask: torch.Tensor | None, count: torch.Tensor | None) -> torch.Tensor:
     """Mean of ``h (B, N, C)`` over the real matches: ``(B, C)``."""
     if mask is None:
@@ -256,7 +313,7 @@ class SetLayer(nn.Module):
         g = self.B(masked_mean(h, mask, count)) + self.A.bias  # (B, d): per-pair bias
         y = F.linear(h, self.A.weight)
         y = y + g.unsqueeze(1)
-        return self.norm(F.softplus(y))
+        return self.norm(softplus(y))
 
 
 class ResidualSetBlock(nn.Module):
@@ -303,7 +360,7 @@ class NACBlock(nn.Module):
         with torch.autocast(dev, dtype=torch.bfloat16, enabled=bf16):
             for block in self.res_blocks:
                 h = block(h, mask, count)
-            c_hidden = self.cls_head[1](self.cls_head[0](h))
+            c_hidden = softplus(self.cls_head[0](h))  # cls_head[1] is nn.Softplus: the same function
             n_hidden = None if mute_noise else self.noise_head[1](self.noise_head[0](h))
         c = _linear_fp32(self.cls_head[2], c_hidden)
         logit_out, w = c[..., 0], c[..., 1]
@@ -421,6 +478,7 @@ class NACNet(nn.Module):
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
+    @stage("network")
     def forward(self, data: dict[str, Any]) -> dict[str, Any]:
         x = data["x"]
         if not torch.is_tensor(x) or x.dim() != 3 or x.shape[-1] != self.conf["input_dim"]:
@@ -456,7 +514,7 @@ class NACNet(nn.Module):
                 o["x_denoised"] = o["x_denoised"] * m.unsqueeze(-1)
             o["prob_outlier"] = torch.sigmoid(o["logits"])
             o["prob_inlier"] = torch.sigmoid(-o["logits"])
-            o["E"] = weighted_eight_point(o["x_denoised"], o["confidence"])
+            o["E"] = _eight_point(o["x_denoised"], o["confidence"])
             outs.append(o)
         last = {k: v for k, v in outs[-1].items() if k != "latent"}
         for o in outs:
