@@ -1114,3 +1114,24 @@ def estimate_relative_pose_batch(
     _warn_subsampled(m.sum(1).tolist(), max_matches, seed)
     core, host = _run(k0, k1, K0t, K1t, m, model, max_matches, seed, min_inliers, checks, r_pad, mu_pad)
     return [_to_result(core, b, trim[b], host) for b in range(B)]
+
+
+# ----------------------------------------------------------------------------------------------
+# per-stage timing (nacnet.timing: `nacnet estimate --verbose`, benchmarks/inference_speed.py);
+# free while no nacnet.timing.record() is open
+
+
+def _timed_stages() -> None:
+    from nacnet.timing import stage
+
+    g = globals()
+    for name, label in (("check_keypoints", "input checks"), ("check_intrinsics", "input checks"),
+                        ("check_side_info", "input checks"), ("_check_magnitude", "input checks"),
+                        ("_side_batch", "side features"), ("pose_from_prediction", "pose: decompose E + cheirality"),
+                        ("sampson_distance", "Sampson distances"), ("_degeneracy_stats", "degeneracy checks"),
+                        ("_to_result", "result building")):
+        g[name] = stage(label)(g[name])
+
+
+_timed_stages()
+

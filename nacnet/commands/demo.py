@@ -38,6 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from nacnet import timing
     from nacnet.api import estimate_relative_pose
     from nacnet.data.image_pairs import read_pairs_file
     from nacnet.data.matching import match_images
@@ -49,13 +50,16 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(args.weights, args.device, args.precision)
     R_gt, t_gt = pair.R, pair.t / np.linalg.norm(pair.t)
 
+    rec = timing.begin() if args.verbose else None
     t0 = time.perf_counter()
-    m = match_images(pair.path0, pair.path1, cache=not args.no_cache)
+    m = timing.stage("SIFT matching")(match_images)(pair.path0, pair.path1, cache=not args.no_cache)
     t_match = time.perf_counter() - t0
     t0 = time.perf_counter()
     res = estimate_relative_pose(m["kpts0"], m["kpts1"], pair.K0, pair.K1, model=model, seed=args.seed,
                                  ratios=m["ratios"], mutual=m["mutual"])  # read by side-information models
     t_nac = time.perf_counter() - t0
+    if rec is not None:
+        timing.end(rec)
     keep = ratio_filter(m["ratios"])
     th = default_threshold_px("opencv-ransac")
     cv = estimate("opencv-ransac", m["kpts0"][keep], m["kpts1"][keep], pair.K0, pair.K1, threshold_px=th)
@@ -78,6 +82,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {label:<34} {eR:9.3f} {et:12.3f} {r['num_inliers']:8d} {ts * 1e3:7.1f} ms{status}")
     if res["warning"]:
         print(f"nacnet warning: {res['warning']}")
+    if rec is not None:
+        print(timing.summary(rec, "nacnet time per stage (ms; --verbose)"))
 
     out_dir.mkdir(parents=True, exist_ok=True)
     png = out_dir / "demo.png"

@@ -74,6 +74,8 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                         help="network precision (default auto: bf16 where the CPU / GPU has bf16 matrix "
                              "instructions, else fp32; the pose is computed in float64 either way)")
+    parser.add_argument("--verbose", action="store_true", help="print the time of each stage (matching, input "
+                        "checks, network, eight-point, pose, checks, result); see nacnet.timing")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -262,6 +264,7 @@ def run(args: argparse.Namespace) -> int:
     if args.K1 is not None and args.K0 is None:
         raise ValueError("--K1 given without --K0")
 
+    from nacnet import timing
     from nacnet.api import estimate_relative_pose
     from nacnet.data import matching
     K0 = parse_intrinsics(args.K0, "--K0") if args.K0 is not None else None
@@ -279,10 +282,11 @@ def run(args: argparse.Namespace) -> int:
             k_note = f"from {pair.source}, line {pair.line}"
     model = load_model(args.weights, args.device, args.precision)
 
+    rec = timing.begin() if args.verbose else None
     t0 = time.perf_counter()
     max_size = matching.MAX_IMAGE_SIZE if args.max_size is None else args.max_size
-    m = matching.match_images(args.img0, args.img1, max_keypoints=args.max_keypoints, max_size=max_size,
-                              cache=not args.no_cache)
+    m = timing.stage("SIFT matching")(matching.match_images)(
+        args.img0, args.img1, max_keypoints=args.max_keypoints, max_size=max_size, cache=not args.no_cache)
     t_match = time.perf_counter() - t0
     sizes = [tuple(int(v) for v in m["image_size0"]), tuple(int(v) for v in m["image_size1"])]
     notes = []
@@ -301,6 +305,8 @@ def run(args: argparse.Namespace) -> int:
     res = estimate_relative_pose(m["kpts0"], m["kpts1"], K0, K1, model=model, seed=args.seed,
                                  ratios=m["ratios"], mutual=m["mutual"])
     t_pose = time.perf_counter() - t0
+    if rec is not None:
+        timing.end(rec)
 
     print(f"images: {args.img0} ({sizes[0][0]}x{sizes[0][1]}) -> {args.img1} ({sizes[1][0]}x{sizes[1][1]})")
     for note in notes:
@@ -327,6 +333,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"pose error vs ground truth ({gt['source']}): rotation {err[0]:.3f} deg, translation "
               f"{err[1]:.3f} deg{tail}")
     print(f"time: matching {t_match:.2f} s, network + pose {t_pose:.3f} s")
+    if rec is not None:
+        print(timing.summary(rec, "time per stage (ms; --verbose)"))
 
     if viz_path is not None:
         from nacnet.viz import save_pair_figure
