@@ -20,16 +20,18 @@ from __future__ import annotations
 import contextlib
 import functools
 import time
-from typing import Any, Callable, Iterator, TypeVar
+from collections.abc import Callable, Iterator
+from typing import Any, TypeVar
 
 F = TypeVar("F", bound=Callable[..., Any])
 
-_ACTIVE: "Record | None" = None  # the innermost open record (one per process: the CLI, a benchmark)
+_ACTIVE: Record | None = None  # the innermost open record (one per process: the CLI, a benchmark)
 
 
 class Record(dict):
-    """Stage name -> milliseconds (exclusive), in first-seen order; ``total_ms`` is the wall time
-    of the whole ``with record()`` block and ``calls`` counts the calls per stage."""
+    """Stage name -> milliseconds (exclusive), in the order each stage first finished;
+    ``total_ms`` is the wall time of the whole ``with record()`` block and ``calls`` counts the
+    calls per stage."""
 
     def __init__(self, sync: bool = False) -> None:
         super().__init__()

@@ -123,3 +123,52 @@ def test_model_forward_against_f_softplus(monkeypatch: pytest.MonkeyPatch, preci
     e, r = fast["E"], ref["E"]
     s = torch.sign((e * r).sum((-1, -2), keepdim=True))
     assert float((e * s - r).abs().max()) < (1e-4 if precision == "fp32" else 5e-2)
+
+
+def _grid64() -> torch.Tensor:
+    """float64's whole range: the float32 grid plus powers of two up to the largest double."""
+    powers = torch.tensor([2.0 ** e for e in range(-1074, 1024, 7)], dtype=torch.float64)
+    big = torch.tensor([1.7e308, 1e300, 1e20, 745.0, 746.0, 709.0, 710.0], dtype=torch.float64)
+    return torch.cat([_grid().double(), powers, -powers, big, -big])
+
+
+def test_values_and_gradient_float64_whole_range() -> None:
+    x = _grid64()
+    y, ref = softplus(x), F.softplus(x)
+    assert y.dtype == torch.float64
+    assert torch.equal(torch.isinf(y), torch.isinf(ref)) and not torch.isnan(y).any()
+    fin = torch.isfinite(ref)
+    assert float((y[fin] - ref[fin]).abs().max()) < 1e-12
+    xf = x[torch.isfinite(x)]
+    a, b = xf.clone().requires_grad_(True), xf.clone().requires_grad_(True)
+    g = torch.randn(xf.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    (softplus(a) * g).sum().backward()
+    (F.softplus(b) * g).sum().backward()
+    assert torch.equal(a.grad, b.grad)
+
+
+def test_input_untouched_and_layouts() -> None:
+    x = torch.randn(64, 48, generator=torch.Generator().manual_seed(4)) * 30
+    x0 = x.clone()
+    for v in (x, x.t(), x[:, ::3], x[5]):  # contiguous, transposed, strided, a view
+        y = softplus(v)
+        assert y.shape == v.shape and float((y - F.softplus(v)).abs().max()) < 1e-6
+    assert torch.equal(x, x0)  # the in-place steps act on a new tensor, never on the input
+    y = softplus(torch.empty(0, 3))
+    assert y.shape == (0, 3)
+
+
+def test_integer_input_goes_to_f_softplus() -> None:
+    with pytest.raises((RuntimeError, NotImplementedError)):  # as F.softplus: no integer kernel
+        softplus(torch.arange(3))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_is_f_softplus_itself() -> None:
+    x = _grid().cuda()
+    assert torch.equal(softplus(x), F.softplus(x))
+    a = x[torch.isfinite(x)].clone().requires_grad_(True)
+    b = a.detach().clone().requires_grad_(True)
+    softplus(a).sum().backward()
+    F.softplus(b).sum().backward()
+    assert torch.equal(a.grad, b.grad)
