@@ -42,9 +42,11 @@ load hits all alike):
 ``--op-profile``: ``torch.profiler``'s self CPU time per operator of the shipped model's forward
 (on the first validation pair), fast softplus and / or ``F.softplus``, per precision.
 
-``--check-poses``: every validation pair (SIFT-2000): E, inliers and success of the shipped model
-(fp32, the "auto" precision and bf16) with :func:`nacnet.models.nacnet.softplus` against the same
-model with ``torch.nn.functional.softplus`` patched in, in one process.
+``--check-poses``: every validation pair (SIFT-2000): E, R, t, inliers and success of the
+shipped model (fp32, the "auto" precision and bf16) with :func:`nacnet.models.nacnet.softplus`
+against the same model with ``torch.nn.functional.softplus`` patched in, in one process; beside
+it the same comparison for a correctly rounded softplus (float64, rounded once), which shows how
+far a one-rounding change of the activation alone moves the float32 network's poses.
 
 Timing: ``time.perf_counter`` per call, median over pairs x repeats, after one warm-up call per
 method and N. Threads: ``--threads`` for torch (``torch.set_num_threads`` and
@@ -318,7 +320,28 @@ def render(res: dict[str, Any], meta: dict[str, Any]) -> str:
 # poses: fast softplus vs F.softplus
 
 
+def _softplus_rounded(x: torch.Tensor) -> torch.Tensor:
+    """softplus computed in float64 and rounded once to ``x``'s dtype (the correctly rounded
+    value, up to float64's own error): the reference for float32 rounding noise."""
+    return F.softplus(x.double()).to(x.dtype)
+
+
+def _pose_diff(a: dict[str, Any], b: dict[str, Any]) -> dict[str, float] | None:
+    """max |E_a - E_b| (E up to sign), rotation and translation angle between the two poses (deg)."""
+    if a["E"] is None or b["E"] is None:
+        return None
+    de = min(np.abs(a["E"] - b["E"]).max(), np.abs(a["E"] + b["E"]).max())
+    c = np.clip((np.trace(a["R"].T @ b["R"]) - 1) / 2, -1.0, 1.0)
+    ta, tb = np.ravel(a["t"]), np.ravel(b["t"])
+    ct = np.clip(abs(ta @ tb) / max(np.linalg.norm(ta) * np.linalg.norm(tb), 1e-300), -1.0, 1.0)
+    return {"dE": float(de), "dR_deg": float(np.degrees(np.arccos(c))), "dt_deg": float(np.degrees(np.arccos(ct)))}
+
+
 def check_poses(args: argparse.Namespace) -> dict[str, Any]:
+    """Every pair of the validation scenes (SIFT-2000), shipped model, per precision: the result
+    with the fast softplus and with the correctly rounded one (float64, rounded), each against
+    the result with ``F.softplus``; the second comparison is how far float32 rounding alone
+    (a softplus that differs from ATen's by at most one rounding) moves the poses."""
     from nacnet.data.image_pairs import ImagePairDataset
     from nacnet.models.nacnet import resolve_precision
 
@@ -327,28 +350,42 @@ def check_poses(args: argparse.Namespace) -> dict[str, Any]:
     for scene in VAL_SCENES:
         ds = ImagePairDataset(Path(args.data) / scene, max_keypoints=2000)
         samples += [ds[i] for i in range(len(ds))]
+    arms = {"fast": nm.softplus, "rounded": _softplus_rounded, "aten": F.softplus}
     for prec in dict.fromkeys(["fp32", resolve_precision("auto", "cpu", 128), "bf16"]):
         model = load_pretrained(device="cpu", precision=prec)
-        worst_e, worst_name, diff_inl, diff_succ, n_ok = 0.0, "", 0, 0, 0
+        diffs: dict[str, list[dict[str, float]]] = {"fast": [], "rounded": []}
+        flips = {"fast": [0, 0], "rounded": [0, 0]}  # success differs, inlier flags differ
         for s in samples:
-            kw = {"model": model, "ratios": s["ratios"].numpy(), "mutual": s["mutual"].numpy()}
-            a = estimate_relative_pose(s["kpts0"].numpy(), s["kpts1"].numpy(), s["K0"].numpy(), s["K1"].numpy(), **kw)
+            res = {}
             fast = nm.softplus
-            nm.softplus = F.softplus
-            try:
-                b = estimate_relative_pose(s["kpts0"].numpy(), s["kpts1"].numpy(), s["K0"].numpy(), s["K1"].numpy(), **kw)
-            finally:
-                nm.softplus = fast
-            diff_succ += a["success"] != b["success"]
-            diff_inl += int((a["inliers"] != b["inliers"]).sum())
-            if a["E"] is not None and b["E"] is not None:
-                n_ok += 1
-                e = min(np.abs(a["E"] - b["E"]).max(), np.abs(a["E"] + b["E"]).max())
-                if e > worst_e:
-                    worst_e, worst_name = float(e), s["name"]
-        out[prec] = {"pairs": len(samples), "both_succeeded": n_ok, "max_abs_dE": worst_e, "worst_pair": worst_name,
-                     "success_differs": diff_succ, "inlier_flags_differ": diff_inl}
-        print(prec, json.dumps(out[prec]), flush=True)
+            for arm, fn in arms.items():
+                nm.softplus = fn
+                try:
+                    res[arm] = estimate_relative_pose(
+                        s["kpts0"].numpy(), s["kpts1"].numpy(), s["K0"].numpy(), s["K1"].numpy(), model=model,
+                        ratios=s["ratios"].numpy(), mutual=s["mutual"].numpy())
+                finally:
+                    nm.softplus = fast
+            for arm, found in diffs.items():
+                a, b = res[arm], res["aten"]
+                flips[arm][0] += a["success"] != b["success"]
+                flips[arm][1] += int((a["inliers"] != b["inliers"]).sum())
+                d = _pose_diff(a, b)
+                if d is not None:
+                    found.append({**d, "pair": s["name"]})
+        out[prec] = {}
+        for arm, ds_ in diffs.items():
+            de = np.array([d["dE"] for d in ds_])
+            dr = np.array([d["dR_deg"] for d in ds_])
+            worst = max(ds_, key=lambda d: d["dE"]) if ds_ else {}
+            out[prec][f"{arm} vs F.softplus"] = {
+                "pairs": len(samples), "both_with_pose": len(ds_), "success_differs": flips[arm][0],
+                "inlier_flags_differ": flips[arm][1], "max_dE": float(de.max()) if len(de) else None,
+                "median_dE": float(np.median(de)) if len(de) else None,
+                "pairs_dE_over_1e-6": int((de > 1e-6).sum()), "max_dR_deg": float(dr.max()) if len(dr) else None,
+                "max_dt_deg": float(max(d["dt_deg"] for d in ds_)) if ds_ else None,
+                "worst_pair": worst.get("pair")}
+            print(prec, arm, json.dumps(out[prec][f"{arm} vs F.softplus"]), flush=True)
     return out
 
 

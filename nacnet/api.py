@@ -1130,8 +1130,8 @@ def _timed_stages() -> None:
                         ("_side_batch", "side features"), ("pose_from_prediction", "pose: decompose E + cheirality"),
                         ("sampson_distance", "Sampson distances"), ("_degeneracy_stats", "degeneracy checks"),
                         ("_to_result", "result building")):
-        g[name] = stage(label)(g[name])
+        if name in g:  # a renamed function loses its mark, not the import (tests/test_timing.py checks the stages)
+            g[name] = stage(label)(g[name])
 
 
 _timed_stages()
-

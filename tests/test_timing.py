@@ -130,7 +130,7 @@ def test_estimation_path_stages() -> None:
     with record() as rec:
         estimate_relative_pose(k0, k1, K, K, model=model)
     for name in ("input checks", "network", "weighted eight-point", "pose: decompose E + cheirality",
-                 "result building"):
+                 "Sampson distances", "degeneracy checks", "result building"):
         assert name in rec, name
     assert rec.calls["weighted eight-point"] == 2  # one per NAC block
     assert sum(rec.values()) <= rec.total_ms + 1e-6
