@@ -283,10 +283,13 @@ def softplus(x: torch.Tensor) -> torch.Tensor:
     SIMD ``log1p``): it took 69 % of the shipped model's forward on an AVX-512 EPYC. This runs the
     same function through vectorized kernels (``sigmoid``, ``log``, ``maximum``): values within
     one float32 rounding of ``F.softplus`` (< 1e-6 absolute over the whole float range; may be
-    -0.0 where ``F.softplus`` gives a positive value below 1e-7), gradient ``F.softplus``'s own
-    (ATen's ``softplus_backward``). On CUDA and other devices, and inside ``torch.compile``
-    (whose generated kernels are vectorized anyway), it is ``F.softplus`` itself."""
-    if x.device.type != "cpu" or not x.is_floating_point() or torch.compiler.is_compiling():
+    0 or -0.0 where ``F.softplus`` gives a positive value below 6.2e-8, x < -16.6), gradient
+    ``F.softplus``'s own (ATen's ``softplus_backward``). On CUDA and other devices, inside
+    ``torch.compile`` (whose generated kernels are vectorized anyway) and while tracing (the
+    ONNX export's TorchScript tracer: the graph keeps one ``Softplus`` op) it is ``F.softplus``
+    itself."""
+    if (x.device.type != "cpu" or not x.is_floating_point() or torch.compiler.is_compiling()
+            or torch.jit.is_tracing()):
         return F.softplus(x)
     if torch.is_grad_enabled() and x.requires_grad:
         return _FastSoftplus.apply(x)

@@ -172,3 +172,18 @@ def test_cuda_is_f_softplus_itself() -> None:
     softplus(a).sum().backward()
     F.softplus(b).sum().backward()
     assert torch.equal(a.grad, b.grad)
+
+
+def test_onnx_export_keeps_one_softplus_op(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The ONNX export (TorchScript tracing) sees F.softplus: the exported graph's operators are
+    exactly those of the same model exported with ``F.softplus`` patched in (the regression this
+    guards: the fast path's ``maximum(..., out=)`` has no ONNX symbolic)."""
+    onnx = pytest.importorskip("onnx")
+    from nacnet.export import export_onnx
+
+    torch.manual_seed(0)
+    model = NACNet(dim=16, num_res_blocks=1, num_nac_blocks=2).eval()
+    fast = [n.op_type for n in onnx.load(str(export_onnx(model, tmp_path / "a.onnx"))).graph.node]
+    _with_f_softplus(monkeypatch)
+    ref = [n.op_type for n in onnx.load(str(export_onnx(model, tmp_path / "b.onnx"))).graph.node]
+    assert fast == ref and "Softplus" in fast
