@@ -147,3 +147,36 @@ def test_cli_verbose_prints_stages(tmp_path, capsys) -> None:
     assert "time per stage" in out and "SIFT matching" in out and "network" in out and "total" in out
     rc = main(["estimate", str(img0), str(img1), "--weights", str(w), "--K0", "919.8 921.8 506.6 335.4"])
     assert "time per stage" not in capsys.readouterr().out
+
+
+def test_first_estimate_does_not_import_torch_onnx() -> None:
+    """The eight-point's export check reads torch.onnx only once something imported it: its first
+    import cost ~0.5 s of every process's first estimate (issue 25). Fresh interpreter."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np, torch\n"
+        "from nacnet import NACNet, estimate_relative_pose\n"
+        "torch.manual_seed(0)\n"
+        "m = NACNet(dim=16, num_res_blocks=1, num_nac_blocks=2).eval()\n"
+        "rng = np.random.default_rng(0)\n"
+        "K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])\n"
+        "r = estimate_relative_pose(rng.uniform(0, 640, (300, 2)), rng.uniform(0, 480, (300, 2)), K, K, model=m)\n"
+        "assert 'torch.onnx' not in sys.modules, 'torch.onnx was imported'\n"
+        "from nacnet.geometry.solver import _exporting\n"
+        "assert _exporting() is False\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]
+
+
+def test_exporting_sees_an_onnx_export(monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch.onnx
+
+    from nacnet.geometry import solver
+
+    assert solver._exporting() is False
+    monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)
+    assert solver._exporting() is True

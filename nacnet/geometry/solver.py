@@ -18,6 +18,8 @@ How the eigen-solve is guarded (see :func:`weighted_eight_point`):
 
 from __future__ import annotations
 
+import sys
+
 import torch
 
 from nacnet.geometry._checks import check_points
@@ -59,6 +61,17 @@ def dlt_rows(x: torch.Tensor) -> torch.Tensor:
     return torch.stack([pt * p, pt * q, pt, qt * p, qt * q, qt, p, q, one], dim=-1)
 
 
+def _exporting() -> bool:
+    """Whether a trace or an ONNX export is running (data-dependent checks are skipped then).
+    ``torch.onnx`` is consulted only when something imported it: its first import takes about
+    0.5 s, which the first estimate of every process paid here (issue 25), and no export runs
+    without it."""
+    if torch.jit.is_tracing():
+        return True
+    onnx = sys.modules.get("torch.onnx")
+    return onnx is not None and bool(onnx.is_in_onnx_export())
+
+
 def weighted_eight_point(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """Weighted eight-point algorithm (weighted DLT), per SPEC.
 
@@ -79,7 +92,7 @@ def weighted_eight_point(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor
     if weights.shape != x.shape[:-1]:
         raise ValueError(f"weights: expected shape {tuple(x.shape[:-1])} to match x {tuple(x.shape)}, "
                          f"got {tuple(weights.shape)}")
-    if not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()) and bool((weights < 0).any()):
+    if not _exporting() and bool((weights < 0).any()):
         raise ValueError("weights: must be non-negative")
     dtype = x.dtype
     x64 = x.double()
