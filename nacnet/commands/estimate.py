@@ -93,6 +93,8 @@ def quality_text(res: dict[str, Any]) -> str:
     if res["success"]:
         return f"{head}: below {QUALITY_MIN:g} - DO NOT TRUST this pose (returned because of --min-quality)"
     return f"{head}: no trustworthy pose for this pair"
+    parser.add_argument("--verbose", action="store_true", help="print the time of each stage (matching, input "
+                        "checks, network, eight-point, pose, checks, result); see nacnet.timing")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -281,6 +283,7 @@ def run(args: argparse.Namespace) -> int:
     if args.K1 is not None and args.K0 is None:
         raise ValueError("--K1 given without --K0")
 
+    from nacnet import timing
     from nacnet.api import estimate_relative_pose
     from nacnet.data import matching
     K0 = parse_intrinsics(args.K0, "--K0") if args.K0 is not None else None
@@ -298,10 +301,11 @@ def run(args: argparse.Namespace) -> int:
             k_note = f"from {pair.source}, line {pair.line}"
     model = load_model(args.weights, args.device, args.precision)
 
+    rec = timing.begin() if args.verbose else None
     t0 = time.perf_counter()
     max_size = matching.MAX_IMAGE_SIZE if args.max_size is None else args.max_size
-    m = matching.match_images(args.img0, args.img1, max_keypoints=args.max_keypoints, max_size=max_size,
-                              cache=not args.no_cache)
+    m = timing.stage("SIFT matching")(matching.match_images)(
+        args.img0, args.img1, max_keypoints=args.max_keypoints, max_size=max_size, cache=not args.no_cache)
     t_match = time.perf_counter() - t0
     sizes = [tuple(int(v) for v in m["image_size0"]), tuple(int(v) for v in m["image_size1"])]
     notes = []
@@ -321,6 +325,8 @@ def run(args: argparse.Namespace) -> int:
                                  ratios=m["ratios"], mutual=m["mutual"], refine=not args.no_refine,
                                  min_quality=args.min_quality)
     t_pose = time.perf_counter() - t0
+    if rec is not None:
+        timing.end(rec)
 
     print(f"images: {args.img0} ({sizes[0][0]}x{sizes[0][1]}) -> {args.img1} ({sizes[1][0]}x{sizes[1][1]})")
     for note in notes:
@@ -353,6 +359,8 @@ def run(args: argparse.Namespace) -> int:
             el = pose_error_vs_gt({"success": True, "R": res["R_linear"], "t": res["t_linear"]}, gt["R"], gt["t"])
             print(f"  linear pose before refinement: rotation {el[0]:.3f} deg, translation {el[1]:.3f} deg")
     print(f"time: matching {t_match:.2f} s, network + pose {t_pose:.3f} s")
+    if rec is not None:
+        print(timing.summary(rec, "time per stage (ms; --verbose)"))
 
     if viz_path is not None:
         from nacnet.viz import save_pair_figure
