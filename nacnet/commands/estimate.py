@@ -80,6 +80,8 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-quality", type=float, default=None, metavar="Q",
                         help="poses with a quality score below Q (0..1) are reported as not trusted, no pose "
                              "(default: nacnet.quality.QUALITY_MIN; 0 returns every pose that passes the checks)")
+    parser.add_argument("--verbose", action="store_true", help="print the time of each stage (matching, input "
+                        "checks, network, eight-point, pose, checks, result); see nacnet.timing")
 
 
 def quality_text(res: dict[str, Any]) -> str:
@@ -93,8 +95,6 @@ def quality_text(res: dict[str, Any]) -> str:
     if res["success"]:
         return f"{head}: below {QUALITY_MIN:g} - DO NOT TRUST this pose (returned because of --min-quality)"
     return f"{head}: no trustworthy pose for this pair"
-    parser.add_argument("--verbose", action="store_true", help="print the time of each stage (matching, input "
-                        "checks, network, eight-point, pose, checks, result); see nacnet.timing")
 
 
 # ----------------------------------------------------------------------------------------------
