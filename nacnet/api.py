@@ -1239,6 +1239,9 @@ def _timed_stages() -> None:
                         ("_to_result", "result building")):
         if name in g:  # a renamed function loses its mark, not the import (tests/test_timing.py checks the stages)
             g[name] = stage(label)(g[name])
+    import nacnet.refine as _refine  # imported by the core at call time: mark the module's function
+
+    _refine.refine_poses = stage("refinement (PoseLib)")(_refine.refine_poses)
 
 
 _timed_stages()
