@@ -994,6 +994,8 @@ def estimate_relative_pose(
     precision: str | None = None,
     refine: bool = True,
     min_quality: float | None = None,
+    mode: str = "nacnet",
+    hybrid: Any = None,
 ) -> dict[str, Any]:
     """Relative pose of one calibrated pair from its pixel matches, with NACNet.
 
@@ -1021,15 +1023,27 @@ def estimate_relative_pose(
             ``"auto"``: bf16 where the CPU / GPU has bf16 matrix instructions). The pose and
             every check run in float64 either way; see ``docs/usage.md``, "Precision".
         refine: refine the network's linear pose (default, beyond the paper; module docstring,
-            "Refinement"); False: the paper's raw output (the weighted eight-point's pose).
+            "Refinement"); False: the paper's raw output (the weighted eight-point's pose). With
+            ``mode="hybrid"`` it sets the RANSAC-free pose the hybrid falls back to.
         min_quality: a pose with ``quality`` below this is returned as ``success=False``
             (reason ``"untrusted: ..."``); None: :data:`nacnet.quality.QUALITY_MIN`; 0: keep every
-            pose that passes the checks.
+            pose that passes the checks. RANSAC-free poses only (``mode="nacnet"``, and the
+            hybrid's fallback).
+        mode: ``"nacnet"`` (default; alias ``"ransac-free"``: the network's RANSAC-free pose,
+            refined unless ``refine=False``) or ``"hybrid"`` (beyond the paper: the network's
+            inlier probabilities choose and order the matches for PoseLib's five-point
+            LO-RANSAC, :mod:`nacnet.hybrid`; more accurate with the shipped weights today, see
+            ``docs/usage.md``, "Hybrid mode"; falls back to the RANSAC-free pose with a warning
+            where PoseLib finds no model).
+        hybrid: options of the hybrid mode, a :class:`nacnet.hybrid.HybridOptions` or a dict of
+            its fields (None: the defaults chosen on the validation scenes); only with
+            ``mode="hybrid"``.
     Returns:
         dict with the keys :data:`RESULT_KEYS` (module docstring): ``E, R, t`` (X1 = R X0 + t,
         ``|t| = 1``; None unless ``success``), ``inliers (N,)`` bool, ``scores (N,)``,
         ``kpts0_denoised, kpts1_denoised (N, 2)`` pixels, ``num_inliers``, ``success``,
-        ``reason``, ...
+        ``reason``, ...; with ``mode="hybrid"`` also :data:`nacnet.hybrid.HYBRID_KEYS`
+        (``solver``: ``"poselib"``, ``"opencv"`` or ``"ransac-free (fallback)"``, ...).
     Raises:
         ValueError: malformed keypoints, intrinsics, ratios or mutual flags, bad options, or a
             side-information model called without the ``ratios`` / ``mutual`` it reads.
@@ -1037,6 +1051,7 @@ def estimate_relative_pose(
     """
     _check_options(max_matches, seed, min_inliers)
     _check_refine(refine, min_quality)
+    hopts = _check_mode(mode, hybrid, ratios)
     model, dev = _resolve_model(model, device, precision)
     _side_info_needed(model, ratios, mutual)
     k0, k1 = check_keypoints(kpts0, kpts1, dev)
@@ -1052,12 +1067,40 @@ def estimate_relative_pose(
             x = torch.cat([to_normalized(k0.double(), K0t.double()), to_normalized(k1.double(), K1t.double())], -1)
             _check_magnitude(x[None], torch.ones(1, n, dtype=torch.bool, device=dev),
                              "kpts / K: the normalized keypoints K^-1 [u, v, 1]")
-        return _too_few(k0, k1)
-    _warn_subsampled([n], max_matches, seed)
-    mask = torch.ones(1, n, dtype=torch.bool, device=dev)
-    core, host = _run(k0[None], k1[None], K0t[None], K1t[None], mask, model, max_matches, seed, min_inliers, checks,
-                      None if r is None else r[None], None if mu is None else mu[None], refine, min_quality)
-    return _to_result(core, 0, None, host)
+        res = _too_few(k0, k1)
+    else:
+        _warn_subsampled([n], max_matches, seed)
+        mask = torch.ones(1, n, dtype=torch.bool, device=dev)
+        core, host = _run(k0[None], k1[None], K0t[None], K1t[None], mask, model, max_matches, seed, min_inliers,
+                          checks, None if r is None else r[None], None if mu is None else mu[None], refine,
+                          min_quality)
+        res = _to_result(core, 0, None, host)
+    if hopts is not None:  # mode="hybrid": the network's ranking feeds PoseLib (nacnet.hybrid)
+        from nacnet.hybrid import apply_hybrid
+
+        res = apply_hybrid(res, k0, k1, K0t, K1t, r, hopts, seed)
+    return res
+
+
+def _check_mode(mode: Any, hybrid: Any, ratios: Any) -> Any:
+    """``mode`` / ``hybrid`` arguments -> None (``"nacnet"``, RANSAC-free) or the hybrid options;
+    ValueError for an unknown mode, bad options, options without ``mode="hybrid"``, or the
+    ``"union"`` selection without ``ratios``."""
+    from nacnet.hybrid import check_mode, resolve_options
+
+    if check_mode(mode) != "hybrid":
+        if hybrid is not None:
+            raise ValueError(f"hybrid: options of the hybrid mode given, but mode is {mode!r}; pass mode='hybrid'")
+        return None
+    opts = resolve_options(hybrid)
+    if opts.selection == "union" and ratios is None:
+        raise ValueError("ratios: the hybrid selection 'union' adds the matches that pass the Lowe ratio test and "
+                         "needs ratios= (nacnet.match_images returns them: m['ratios'])")
+    if opts.solver == "poselib":
+        from nacnet.eval.baselines import _import_poselib
+
+        _import_poselib()  # ImportError with the install hint, before any work
+    return opts
 
 
 def _too_few(k0: torch.Tensor, k1: torch.Tensor) -> dict[str, Any]:
@@ -1105,6 +1148,8 @@ def estimate_relative_pose_batch(
     precision: str | None = None,
     refine: bool = True,
     min_quality: float | None = None,
+    mode: str = "nacnet",
+    hybrid: Any = None,
 ) -> list[dict[str, Any]]:
     """Relative poses of many pairs at once (one network call on a GPU; on a CPU cache-sized chunks
     of pairs, :data:`CPU_CHUNK_MATCHES` matches per call, which is faster per pair than one call
@@ -1119,8 +1164,9 @@ def estimate_relative_pose_batch(
             side-information model, ignored by a 4-channel one): for list input lists of B
             ``(N_i,)`` arrays (``m["ratios"]``, ``m["mutual"]`` of each pair's
             :func:`nacnet.match_images`), for padded input ``(B, N)`` arrays (padding ignored).
-        model, device, max_matches, seed, min_inliers, checks, precision, refine, min_quality: as
-            :func:`estimate_relative_pose`.
+        model, device, max_matches, seed, min_inliers, checks, precision, refine, min_quality, mode,
+            hybrid: as :func:`estimate_relative_pose` (``mode="hybrid"``: one network call for the
+            batch, then PoseLib per pair).
     Returns:
         a list of B result dicts as :func:`estimate_relative_pose` returns, in input order; each
         pair's result equals the single-pair call's up to float32 summation order. Per-match
@@ -1129,6 +1175,7 @@ def estimate_relative_pose_batch(
     """
     _check_options(max_matches, seed, min_inliers)
     _check_refine(refine, min_quality)
+    hopts = _check_mode(mode, hybrid, ratios)
     model, dev = _resolve_model(model, device, precision)
     _side_info_needed(model, ratios, mutual, "(a list of (N_i,) arrays, one per pair, or padded (B, N))")
     r_pad = mu_pad = None
@@ -1204,4 +1251,14 @@ def estimate_relative_pose_batch(
     _warn_subsampled(m.sum(1).tolist(), max_matches, seed)
     core, host = _run(k0, k1, K0t, K1t, m, model, max_matches, seed, min_inliers, checks, r_pad, mu_pad,
                       refine, min_quality)
-    return [_to_result(core, b, trim[b], host) for b in range(B)]
+    out = [_to_result(core, b, trim[b], host) for b in range(B)]
+    if hopts is not None:  # mode="hybrid": PoseLib per pair on the network's ranking (nacnet.hybrid)
+        from nacnet.hybrid import apply_hybrid
+
+        rp = None if r_pad is None else _as_tensor(r_pad, "ratios")
+        for b in range(B):
+            n_b = trim[b] if trim[b] is not None else N
+            out[b] = apply_hybrid(out[b], k0[b, :n_b], k1[b, :n_b], K0t[b], K1t[b],
+                                  None if rp is None else rp[b, :n_b], hopts, seed,
+                                  real=None if trim[b] is not None else m[b].cpu().numpy())
+    return out

@@ -5,6 +5,11 @@ trained) -> :func:`nacnet.estimate_relative_pose` -> E, R, t and the inlier coun
 optional JSON (``--json``) and a side-by-side figure (``--viz``: inliers green, outliers red,
 epipolar lines of a few inliers).
 
+``--mode hybrid`` (beyond the paper; the default stays ``nacnet``, the RANSAC-free pose): the network's inlier
+probabilities choose and order the matches for PoseLib's five-point LO-RANSAC
+(:mod:`nacnet.hybrid`); the solver, the number of selected matches and PoseLib's iterations are
+printed (and written to ``--json``).
+
 Intrinsics, in this order of precedence:
 
 1. ``--K0`` / ``--K1``: ``"fx fy cx cy"``, 9 numbers (3x3 row-major), or a text file holding
@@ -62,6 +67,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--viz", metavar="FILE.png", help="write the pair side by side: inliers green, outliers "
                         "red, epipolar lines of a few inliers")
     parser.add_argument("--no-cache", action="store_true", help="do not read or write the SIFT cache")
+    add_mode_argument(parser)
+
+
+MODE_HELP = (
+    "ransac-free (default, the paper's estimator: the pose from the network's weighted eight-point) or "
+    "hybrid (the network's inlier probabilities choose and order the matches for PoseLib's 5-point LO-RANSAC; "
+    "falls back to the RANSAC-free pose with a warning where PoseLib finds no model). MEASURED_PLACEHOLDER")
+
+
+def add_mode_argument(parser: argparse.ArgumentParser) -> None:
+    """``--mode nacnet|hybrid`` (:func:`nacnet.estimate_relative_pose`'s ``mode``)."""
+    from nacnet.hybrid import MODES
+
+    parser.add_argument("--mode", choices=MODES, default="nacnet", help=MODE_HELP)
 
 
 def add_model_arguments(parser: argparse.ArgumentParser) -> None:
@@ -319,7 +338,7 @@ def run(args: argparse.Namespace) -> int:
     # the matcher's Lowe ratios and mutual-NN flags: read by a side-information model, ignored otherwise
     res = estimate_relative_pose(m["kpts0"], m["kpts1"], K0, K1, model=model, seed=args.seed,
                                  ratios=m["ratios"], mutual=m["mutual"], refine=not args.no_refine,
-                                 min_quality=args.min_quality)
+                                 min_quality=args.min_quality, mode=args.mode)
     t_pose = time.perf_counter() - t0
 
     print(f"images: {args.img0} ({sizes[0][0]}x{sizes[0][1]}) -> {args.img1} ({sizes[1][0]}x{sizes[1][1]})")
@@ -331,16 +350,27 @@ def run(args: argparse.Namespace) -> int:
         print(f"intrinsics image0: {k_notes[0]}\nintrinsics image1: {k_notes[1]}")
     print(f"matches: {res['num_matches']} SIFT nearest-neighbour matches (unfiltered, max {args.max_keypoints} "
           "keypoints per image)")
+    if args.mode == "hybrid":
+        print(f"mode: hybrid, solver {res['solver']} ({res['num_selected']} matches selected by the network's "
+              f"scores" + (f", {res['ransac_iterations']} RANSAC iterations" if res["ransac_iterations"] else "")
+              + ")")
     print(f"inliers: {res['num_inliers']} / {res['num_matches']} (in front of both cameras: {res['num_cheirality']})")
     if res["success"]:
         print("E =\n" + _fmt_matrix(res["E"]))
         print("R =\n" + _fmt_matrix(res["R"]))
         print("t = " + " ".join(f"{v: .6f}" for v in res["t"]) + "   (X1 = R X0 + t, |t| = 1)")
-        print("pose: " + ("refined on the trusted matches (nacnet.refine; --no-refine for the paper's linear pose)"
-                          if res["refined"] else "the weighted eight-point's (linear, the paper's)"))
+        if args.mode == "hybrid" and res["solver"] in ("poselib", "opencv"):
+            print(f"pose: {res['solver']} LO-RANSAC on the matches the network ranks highest (--mode hybrid)")
+        else:
+            print("pose: " + ("refined on the trusted matches (nacnet.refine; --no-refine for the paper's linear "
+                              "pose)" if res["refined"] else "the weighted eight-point's (linear, the paper's)"))
     else:
         print(f"no pose: {res['reason']}")
-    print(quality_text(res))
+    if args.mode == "hybrid" and res["solver"] in ("poselib", "opencv"):
+        print(f"network quality score of its RANSAC-free pose: {res['quality']:.2f} (nacnet.quality; the hybrid's "
+              f"pose is {res['solver']}'s, not scored)")
+    else:
+        print(quality_text(res))
     if res["warning"]:
         print(f"warning: {res['warning']}")
     err = None
@@ -352,12 +382,13 @@ def run(args: argparse.Namespace) -> int:
         if res["success"] and res["refined"]:
             el = pose_error_vs_gt({"success": True, "R": res["R_linear"], "t": res["t_linear"]}, gt["R"], gt["t"])
             print(f"  linear pose before refinement: rotation {el[0]:.3f} deg, translation {el[1]:.3f} deg")
-    print(f"time: matching {t_match:.2f} s, network + pose {t_pose:.3f} s")
+    print(f"time: matching {t_match:.2f} s, network + pose {t_pose:.3f} s"
+          + (f" (of which PoseLib {res['time_ransac_s']:.3f} s)" if args.mode == "hybrid" else ""))
 
     if viz_path is not None:
         from nacnet.viz import save_pair_figure
 
-        title = (f"nacnet: {res['num_inliers']} / {res['num_matches']} inliers"
+        title = (f"nacnet{' hybrid' if args.mode == 'hybrid' else ''}: {res['num_inliers']} / {res['num_matches']} inliers"
                  + (f", error R {err[0]:.2f} deg, t {err[1]:.2f} deg" if err is not None and res["success"] else "")
                  + ("" if res["success"] else f" - no pose: {res['reason']}"))
         save_pair_figure(viz_path, args.img0, args.img1, m["kpts0"], m["kpts1"], res["inliers"],
@@ -371,6 +402,9 @@ def run(args: argparse.Namespace) -> int:
             **{k: _jsonable(res[k]) for k in ("success", "reason", "warning", "num_matches", "num_inliers",
                                               "num_cheirality", "E", "R", "t", "E_raw", "E_linear", "R_linear",
                                               "t_linear", "refined", "support", "quality")},
+            "mode": args.mode,
+            **({k: _jsonable(res[k]) for k in ("solver", "num_selected", "ransac_iterations", "time_ransac_s")}
+               if args.mode == "hybrid" else {}),
             "matches": {"kpts0": m["kpts0"].tolist(), "kpts1": m["kpts1"].tolist(),
                         "inliers": res["inliers"].tolist(), "scores": res["scores"].round(6).tolist()},
             "time_s": {"matching": t_match, "pose": t_pose},

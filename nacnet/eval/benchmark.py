@@ -27,6 +27,11 @@ Methods (:data:`METHODS`):
   RANSAC-free. ``nacnet`` is the paper's raw output (the API's ``refine=False``).
 - ``nacnet+ransac``: the network's predicted inliers, then OpenCV RANSAC (the ``opencv-ransac``
   default threshold) on them, as the paper's appendix.
+- ``nacnet+poselib``: the hybrid mode (``mode="hybrid"`` of the API, :mod:`nacnet.hybrid` with
+  its default :class:`~nacnet.hybrid.HybridOptions`; the threshold override sets its
+  ``threshold_px``): the network's inlier probabilities choose and order the matches for
+  PoseLib's LO-RANSAC (seed ``seed``); the refined RANSAC-free pose (``nacnet+refine``'s)
+  where PoseLib finds no model. Its time is the network, the refinement and PoseLib together.
 
 The RANSAC-free rows record each pair's ``quality`` (:mod:`nacnet.quality`); the report adds,
 under each set's table, the same metrics on the *trusted* subset (quality >=
@@ -115,7 +120,7 @@ __all__ = [
 ]
 
 CLASSICAL_METHODS: tuple[str, ...] = baselines.METHODS
-NETWORK_METHODS: tuple[str, ...] = ("nacnet", "nacnet+refine", "nacnet+ransac")
+NETWORK_METHODS: tuple[str, ...] = ("nacnet", "nacnet+refine", "nacnet+ransac", "nacnet+poselib")
 RANSAC_FREE_METHODS: tuple[str, ...] = ("nacnet", "nacnet+refine")  # no threshold, no sampling
 METHODS: tuple[str, ...] = CLASSICAL_METHODS + NETWORK_METHODS
 INPUTS: tuple[str, ...] = ("ratio", "all")  # ratio-test filtered matches, or all of them
@@ -323,6 +328,11 @@ def build_variants(config: BenchmarkConfig) -> list[Variant]:
         if m == "nacnet+ransac":
             th = over.get(m, over.get("*", baselines.default_threshold_px("opencv-ransac", ratio_filtered=True)))
             out.append(Variant(m, config.nacnet_input, float(th), m))
+            continue
+        if m == "nacnet+poselib":
+            from nacnet.hybrid import HybridOptions
+
+            out.append(Variant(m, config.nacnet_input, float(over.get(m, over.get("*", HybridOptions().threshold_px))), m))
             continue
         default = over.get(m, over.get("*", baselines.default_threshold_px(
             m, ratio_filtered=config.classical_input == "ratio")))
@@ -534,6 +544,26 @@ class NACNetEstimator:
         self.focal = config.assume_focal_px
         self.side_info: list[str] = list(getattr(model, "conf", {}).get("side_info", []))
 
+    def _hybrid(self, out: Mapping[str, Any], sample: Mapping[str, Any], kp: tuple[np.ndarray, ...],
+                idx: np.ndarray) -> dict[str, Any]:
+        """``nacnet+poselib``: :func:`nacnet.hybrid.estimate_from_scores` on the network's scores of
+        the kept matches; the RANSAC-free pose of ``out`` where PoseLib finds no model."""
+        import dataclasses
+
+        from nacnet.hybrid import HybridOptions, estimate_from_scores
+
+        k0, k1, K0, K1 = kp
+        opts = dataclasses.replace(HybridOptions(), threshold_px=self.variant.threshold_px)
+        ratios = sample.get("ratios")
+        r = estimate_from_scores(k0[idx], k1[idx], K0, K1, out["scores"][0].cpu().numpy(), options=opts,
+                                 ratios=None if ratios is None else _np(ratios)[idx], seed=self.seed)
+        if r["success"]:
+            return r
+        ok = bool(out["success"][0])
+        return {"success": ok, "reason": "" if ok else out["reason"][0], "inliers": out["inliers"][0].cpu().numpy(),
+                "R": out["R"][0].double().cpu().numpy() if ok else None,
+                "t": out["t"][0].double().cpu().numpy() if ok else None}
+
     def _sync(self) -> None:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
@@ -544,14 +574,15 @@ class NACNetEstimator:
         side-information model): the lineage's protocol (no degeneracy checks, no
         subsampling): inliers = outlier probability < 0.5, pose from the last block's E on the
         original coordinates, fewer than 5 predicted inliers = failure; ``nacnet+refine`` then
-        refines that pose (``focal``: the pair's mean focal length in pixels, for the
+        refines that pose (and so does ``nacnet+poselib``, whose fallback is the API's default
+        RANSAC-free pose; ``focal``: the pair's mean focal length in pixels, for the
         refinement's pixel scale)."""
         from nacnet.api import estimate_from_normalized
 
         f = None if focal is None else torch.tensor([float(focal)], dtype=torch.float64, device=x.device)
         return estimate_from_normalized(x, self.model, max_matches=None, seed=self.seed,
                                         min_inliers=MIN_INLIERS, checks=False, focal=f,
-                                        refine=self.variant.method == "nacnet+refine", **(side or {}))
+                                        refine=self.variant.method in ("nacnet+refine", "nacnet+poselib"), **(side or {}))
 
     def _side(self, sample: Mapping[str, Any], keep: np.ndarray) -> dict[str, torch.Tensor]:
         """The sample's side information that the model reads, ``(1, n)`` tensors of the kept matches."""
@@ -581,7 +612,7 @@ class NACNetEstimator:
         idx = np.flatnonzero(keep)
         x = torch.as_tensor(_np(sample["x"], np.float32)[keep]).to(self.device)[None]
         side = self._side(sample, keep)
-        kp = pixel_inputs(sample, self.focal) if self.variant.method == "nacnet+ransac" else None
+        kp = pixel_inputs(sample, self.focal) if self.variant.method in ("nacnet+ransac", "nacnet+poselib") else None
         focal = self._focal(sample)
         res = None
         self._sync()
@@ -592,6 +623,9 @@ class NACNetEstimator:
             k0, k1, K0, K1 = kp
             res = baselines.estimate("opencv-ransac", k0[idx[sel]], k1[idx[sel]], K0, K1,
                                      threshold_px=self.variant.threshold_px, seed=self.seed, **self.opts)
+        elif self.variant.method == "nacnet+poselib":
+            res = self._hybrid(out, sample, kp, idx)
+            sel = np.ones(len(idx), dtype=bool)
         else:
             success = bool(out["success"][0])  # reads the result: waits for the device
         self._sync()
@@ -765,6 +799,12 @@ def _variant_key(variant: Variant, config: BenchmarkConfig, weights_digest: str 
         import poselib
 
         parts += [getattr(poselib, "__version__", ""), config.poselib_max_iters]
+    elif variant.method == "nacnet+poselib":
+        import poselib
+
+        from nacnet.hybrid import HybridOptions
+
+        parts += [getattr(poselib, "__version__", ""), repr(HybridOptions())]
     else:
         parts += [config.opencv_max_iters, config.opencv_prob]
     if variant.method in NETWORK_METHODS:
@@ -922,7 +962,7 @@ def _run_benchmark(
             estimators[v.label] = est
         else:
             estimators[v.label] = ClassicalEstimator(v, config)
-    if "poselib" in config.methods:
+    if "poselib" in config.methods or "nacnet+poselib" in config.methods:
         baselines._import_poselib()  # a clear ImportError before any work
 
     out = Path(out_dir) if out_dir is not None else None
