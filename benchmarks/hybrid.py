@@ -6,20 +6,25 @@ Two phases:
    ``middlebury_dino``, ``sceaux_castle``, ``bundler_kermit``; SIFT-2000 nearest-neighbour
    matches from the benchmark's cache) the network's outputs on all matches, through the
    benchmark's ``nacnet`` protocol (:func:`nacnet.api.estimate_from_normalized`,
-   ``checks=False``, ``max_matches=None``, 1 torch thread): scores, predicted inliers,
-   RANSAC-free pose, and the forward + pose time. Written atomically to
-   ``$CACHE/hybrid24/<weights digest>.npz`` (default ``~/.cache/nacnet``).
-2. sweep on the cache (the same matches for every row): the RANSAC-free pose, ``nacnet+ransac``
+   ``checks=False``, ``max_matches=None``, 1 torch thread): scores, predicted inliers, the
+   paper's linear RANSAC-free pose (``refine=False``, timed: forward + pose) and the API's
+   default refined one (``refine=True``, :mod:`nacnet.refine`; its extra time). Written
+   atomically to ``$CACHE/hybrid24/<weights>-<digest>-v2.npz`` (default ``~/.cache/nacnet``).
+2. sweep on the cache (the same matches for every row): the two RANSAC-free poses, ``nacnet+ransac``
    (OpenCV RANSAC on the predicted inliers, 0.5 px, the benchmark's row), PoseLib and OpenCV
    (RANSAC, USAC LO-RANSAC) on ratio-test and on all matches, and the hybrid variants
    (:class:`nacnet.hybrid.HybridOptions`: top fraction, probability threshold, union with the
    ratio test, all matches, each with and without PROSAC ordering; OpenCV USAC as solver), each
-   through the library function the API runs (:func:`nacnet.hybrid.estimate_from_scores`).
+   through the library function the API runs (:func:`nacnet.hybrid.estimate_from_scores`; where
+   it finds no model, the API's fallback: the refined RANSAC-free pose).
    PoseLib seed 0. Reports mAP@5/10/20 and AUC@5 pooled over the pairs (each pair counts once)
    and mAP@5 per scene, median ms per pair of the network (forward + RANSAC-free pose) and of
    the robust solver separately, and PoseLib's median / mean RANSAC iterations.
 
-    nice -n 10 python benchmarks/hybrid.py --out /tmp/hyb/hybrid.json   # prints the Markdown table
+    OMP_NUM_THREADS=1 nice -n 10 python benchmarks/hybrid.py --out /tmp/hyb/hybrid.json   # prints the table
+
+Finished rows are kept as JSON files in ``<out>.rows/`` and reused by a rerun (a grid change
+computes only the new rows). Numbers: ``benchmarks/RESULTS.md``, "Issue 24".
 """
 
 from __future__ import annotations
@@ -49,14 +54,15 @@ def build_cache(data_root: Path, weights: str | None, cache_dir: Path | None) ->
 
     path = resolve_weights(weights)
     digest = file_digest(path)[:16]
-    out = cache_root(cache_dir) / "hybrid24" / f"{Path(path).stem}-{digest}.npz"
+    out = cache_root(cache_dir) / "hybrid24" / f"{Path(path).stem}-{digest}-v2.npz"
     if out.exists():
         return out
     torch.set_num_threads(1)
     model = load_pretrained(path, "cpu")
     rows: dict[str, list[Any]] = {k: [] for k in ("set", "name", "kpts0", "kpts1", "K0", "K1", "ratios", "mutual",
                                                   "scores", "net_inliers", "R_net", "t_net", "net_success",
-                                                  "R_gt", "t_gt", "time_net_s")}
+                                                  "R_ref", "t_ref", "R_gt", "t_gt", "time_net_s",
+                                                  "time_refine_s")}
     # warm-up (first-call allocations), untimed
     g = torch.Generator().manual_seed(0)
     estimate_from_normalized(torch.rand(1, 256, 4, generator=g) - 0.5, model, max_matches=None, checks=False,
@@ -68,15 +74,25 @@ def build_cache(data_root: Path, weights: str | None, cache_dir: Path | None) ->
             x = torch.as_tensor(np.asarray(smp["x"], dtype=np.float32))[None]
             side = {"ratios": torch.as_tensor(np.asarray(smp["ratios"], np.float32))[None],
                     "mutual": torch.as_tensor(np.asarray(smp["mutual"], bool))[None]}
+            # the paper's output (refine=False): network + weighted eight-point + cheirality, timed
             t0 = time.perf_counter()
-            o = estimate_from_normalized(x, model, max_matches=None, seed=0, checks=False, **side)
+            o = estimate_from_normalized(x, model, max_matches=None, seed=0, checks=False, refine=False, **side)
             ok = bool(o["success"][0])
             dt = time.perf_counter() - t0
+            # the API's default RANSAC-free pose (refine=True, nacnet.refine), timed as a whole
+            f = torch.tensor([0.25 * float(smp["K0"][0, 0] + smp["K0"][1, 1] + smp["K1"][0, 0] + smp["K1"][1, 1])],
+                             dtype=torch.float64)
+            t0 = time.perf_counter()
+            o2 = estimate_from_normalized(x, model, max_matches=None, seed=0, checks=False, focal=f, **side)
+            ok2 = bool(o2["success"][0])
+            dt2 = time.perf_counter() - t0
+            assert ok2 == ok and torch.equal(o2["scores"], o["scores"])  # the same network outputs
             for k, v in (("set", s), ("name", smp["name"]), ("kpts0", smp["kpts0"]), ("kpts1", smp["kpts1"]),
                          ("K0", smp["K0"]), ("K1", smp["K1"]), ("ratios", smp["ratios"]), ("mutual", smp["mutual"]),
                          ("scores", o["scores"][0]), ("net_inliers", o["inliers"][0]),
                          ("R_net", o["R"][0]), ("t_net", o["t"][0]), ("net_success", ok),
-                         ("R_gt", smp["R"]), ("t_gt", smp["t"]), ("time_net_s", dt)):
+                         ("R_ref", o2["R"][0]), ("t_ref", o2["t"][0]),
+                         ("R_gt", smp["R"]), ("t_gt", smp["t"]), ("time_net_s", dt), ("time_refine_s", dt2 - dt)):
                 rows[k].append(np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v))
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp.npz")
@@ -138,6 +154,10 @@ def variants(pairs: list[dict[str, Any]], quick: bool) -> list[tuple[str, Any]]:
         return {"R": p["R_net"], "t": p["t_net"], "success": bool(p["net_success"]), "time_s": 0.0, "net": True,
                 "num_input": len(p["scores"])}
 
+    def refined(p):  # the API's default mode "nacnet": time_s = the refinement's share
+        return {"R": p["R_ref"], "t": p["t_ref"], "success": bool(p["net_success"]),
+                "time_s": float(p["time_refine_s"]), "net": True, "num_input": len(p["scores"])}
+
     def classical(method, use_ratio, th):
         def f(p):
             keep = ratio_filter(p["ratios"]) if use_ratio else np.ones(len(p["ratios"]), bool)
@@ -157,14 +177,16 @@ def variants(pairs: list[dict[str, Any]], quick: bool) -> list[tuple[str, Any]]:
         def f(p):
             r = estimate_from_scores(p["kpts0"], p["kpts1"], p["K0"], p["K1"], p["scores"], ratios=p["ratios"],
                                      options=opts, seed=0)
-            if not r["success"]:  # the API's fallback: the RANSAC-free pose
-                return {**ransac_free(p), "time_s": r["time_ransac_s"], "iters": r["ransac_iterations"],
+            if not r["success"]:  # the API's fallback: the default RANSAC-free pose (refined)
+                return {**refined(p), "time_s": r["time_ransac_s"], "iters": r["ransac_iterations"],
                         "num_input": r["num_selected"]}
             return {"R": r["R"], "t": r["t"], "success": True, "time_s": r["time_ransac_s"], "net": True,
                     "iters": r["ransac_iterations"], "num_input": r["num_selected"]}
         return f
 
-    out: list[tuple[str, Any]] = [("nacnet (RANSAC-free)", ransac_free), ("nacnet+ransac (OpenCV RANSAC 0.5 px on p>0.5)", nac_ransac)]
+    out: list[tuple[str, Any]] = [("nacnet (RANSAC-free, paper: linear pose)", ransac_free),
+                                  ("nacnet+refine (RANSAC-free, API default)", refined),
+                                  ("nacnet+ransac (OpenCV RANSAC 0.5 px on p>0.5)", nac_ransac)]
     for method, th_r, th_a in (("poselib", 0.5, 0.5), ("opencv-ransac", 0.5, 0.5), ("opencv-lo-ransac", 0.5, 1.0)):
         out.append((f"{method}, ratio<0.8, {th_r:g} px", classical(method, True, th_r)))
         out.append((f"{method}, all, {th_a:g} px", classical(method, False, th_a)))
@@ -176,7 +198,14 @@ def variants(pairs: list[dict[str, Any]], quick: bool) -> list[tuple[str, Any]]:
         grid.append(HybridOptions(selection="union", min_prob=0.5, prosac=prosac))
         grid.append(HybridOptions(selection="all", prosac=prosac))
     if not quick:
+        grid.append(HybridOptions(selection="top", fraction=0.5, threshold_px=1.0))
+        grid.append(HybridOptions(selection="top", fraction=0.5, prosac=False, threshold_px=1.0))
         grid.append(HybridOptions(selection="top", fraction=0.5, max_iters=10000))
+        # added after the first pass (p>0.5 without PROSAC led): its neighbours
+        grid.append(HybridOptions(selection="prob", min_prob=0.3, prosac=False))
+        grid.append(HybridOptions(selection="prob", min_prob=0.7, prosac=False))
+        grid.append(HybridOptions(selection="prob", min_prob=0.5, prosac=False, threshold_px=1.0))
+        grid.append(HybridOptions(selection="prob", min_prob=0.5, prosac=False, max_iters=10000))
         grid.append(HybridOptions(selection="top", fraction=0.5, solver="opencv"))
     for o in grid:
         out.append((f"hybrid {o.label}, {o.threshold_px:g} px", hybrid(o)))

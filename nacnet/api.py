@@ -36,6 +36,13 @@ Result dict (one per pair; numpy)::
     success (bool), reason (str: "" on success, else why), warning (str: "" or a caveat about a
                                finite pose, e.g. subsampling or a weak cheirality majority).
 
+Modes (``mode=`` of :func:`estimate_relative_pose` and :func:`estimate_relative_pose_batch`):
+``"nacnet"`` (default; alias ``"ransac-free"``) the pipeline above, RANSAC-free;
+``"hybrid"`` (beyond the paper, :mod:`nacnet.hybrid`) the same network call, then the matches
+the network trusts (inlier probability > 0.5 by default), in score order, go to PoseLib's
+five-point LO-RANSAC, whose pose and inliers are returned (the RANSAC-free pose with a warning
+where PoseLib finds no model), with the extra keys :data:`nacnet.hybrid.HYBRID_KEYS`.
+
 Input policies (bad input raises ``ValueError`` naming the argument and what was expected):
 
 - keypoints: numpy arrays, torch tensors (any device) or nested lists, shape ``(N, 2)``; float16,

@@ -79,7 +79,12 @@ MIN_POSE_MATCHES = 5  # the five-point solver
 @dataclass(frozen=True)
 class HybridOptions:
     """Settings of the hybrid mode (module docstring); the defaults are the rule chosen on the
-    validation scenes (``benchmarks/hybrid.py``, ``benchmarks/RESULTS.md``, issue 24).
+    validation scenes (``benchmarks/hybrid.py``, ``benchmarks/RESULTS.md``, "Issue 24"): the
+    matches with inlier probability > 0.5 (the network's own predicted inliers; at least the
+    best 50), in score order, uniform sampling (PROSAC measured no better and slower), PoseLib
+    at 0.5 px with its default 100000 iterations cap. Best mAP@5 of the 29 rows on the 127
+    validation pairs (92.9 %, PoseLib alone on ratio-test matches 92.1 %); the differences
+    between the leading rules are one or two pairs.
 
     - ``selection``: ``"top"``, ``"prob"``, ``"union"`` or ``"all"`` (:data:`SELECTIONS`).
     - ``fraction``: share of the matches ``"top"`` keeps, in (0, 1].
@@ -93,11 +98,11 @@ class HybridOptions:
     - ``min_selected``: keep at least this many matches (best scores first).
     """
 
-    selection: str = "top"
+    selection: str = "prob"
     fraction: float = 0.5
     min_prob: float = 0.5
     ratio_max: float = 0.8
-    prosac: bool = True
+    prosac: bool = False
     solver: str = "poselib"
     threshold_px: float = 0.5
     max_iters: int | None = None

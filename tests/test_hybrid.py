@@ -139,6 +139,50 @@ def test_constant_scores_give_plain_poselib(selection, prosac):
     assert res["ransac_iterations"] == info["iterations"]
 
 
+def test_ranked_prosac_equals_poselib_on_hand_sorted_matches():
+    """The hybrid pipeline = PoseLib called directly on the top half of the matches sorted by
+    decreasing score (Python's sorted, stable), with PROSAC: same pose, inliers, iterations."""
+    k0, k1, R, t, labels = pixel_pair(seed=12, outliers=0.5)
+    rng = np.random.default_rng(5)
+    scores = np.round(np.where(labels, 0.7, 0.3) + 0.2 * rng.normal(size=len(labels)), 2)  # with ties
+    res = estimate_from_scores(k0, k1, K, K, scores, options=HybridOptions(selection="top", fraction=0.5,
+                                                                          min_selected=1), seed=11)
+    order = sorted(range(len(scores)), key=lambda i: -scores[i])
+    kth = sorted(scores, reverse=True)[int(np.ceil(0.5 * len(scores))) - 1]
+    order = [i for i in order if scores[i] >= kth]  # the top half, ties at the cut kept
+    cam = {"model": "PINHOLE", "width": 641, "height": 481, "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+    pose, info = poselib.estimate_relative_pose(k0[order], k1[order], cam, cam,
+                                                {"max_epipolar_error": 0.5, "seed": 11,
+                                                 "progressive_sampling": True}, {})
+    assert res["num_selected"] == len(order)
+    assert np.allclose(res["R"], pose.R, atol=1e-12)
+    assert np.allclose(res["t"], pose.t / np.linalg.norm(pose.t), atol=1e-12)
+    ref_inl = np.zeros(len(k0), bool)
+    ref_inl[np.array(order)[np.asarray(info["inliers"], bool)]] = True
+    assert np.array_equal(res["inliers"], ref_inl) and res["ransac_iterations"] == info["iterations"]
+    assert _pose_err(res["R"], res["t"], R, t) < 1.0
+
+
+def test_deterministic_with_a_seed():
+    """Same seed: bit-identical results (API, network + PoseLib); the seed reaches PoseLib."""
+    k0, k1, _, _, _ = pixel_pair(seed=13, outliers=0.6)
+    model = tiny_model()
+    a = estimate_relative_pose(k0, k1, K, K, model=model, mode="hybrid", seed=4)
+    b = estimate_relative_pose(k0, k1, K, K, model=model, mode="hybrid", seed=4)
+    assert a["success"] and b["success"]
+    for key in ("R", "t", "E", "inliers", "scores"):
+        assert np.array_equal(a[key], b[key]), key
+    assert a["ransac_iterations"] == b["ransac_iterations"]
+    # estimate_from_scores: the same; other seeds give PoseLib other samples (iteration counts differ
+    # for at least one of a few seeds, all near the same pose)
+    scores = np.random.default_rng(0).random(len(k0))
+    opts = HybridOptions(selection="all", prosac=False)
+    runs = [estimate_from_scores(k0, k1, K, K, scores, options=opts, seed=s) for s in (0, 0, 1, 2, 3)]
+    assert np.array_equal(runs[0]["R"], runs[1]["R"]) and np.array_equal(runs[0]["inliers"], runs[1]["inliers"])
+    assert len({r["ransac_iterations"] for r in runs[1:]}) > 1 or any(
+        not np.array_equal(r["inliers"], runs[0]["inliers"]) for r in runs[2:])
+
+
 def test_opencv_solver_matches_opencv_usac():
     import cv2
 
@@ -304,3 +348,40 @@ def test_cli_estimate_mode_hybrid(tmp_path, capsys):
     assert "mode: hybrid, solver poselib" in out
     # the random network's ranking still gives PoseLib enough: the bundled pair's pose is recovered
     assert max(res["ground_truth"]["err_R_deg"], res["ground_truth"]["err_t_deg"]) < 2.0
+
+
+def test_demo_shows_the_three_rows(tmp_path, capsys):
+    import json
+
+    from nacnet.cli import main
+    from nacnet.pretrained import save_weights
+
+    w = save_weights(tiny_model(), tmp_path / "tiny.pt")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rc = main(["demo", "--weights", str(w), "--out", str(tmp_path / "demo")])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "nacnet refined (default)" in out or "RANSAC-free" in out or "nacnet (" in out
+    assert "nacnet hybrid (its scores -> poselib)" in out and "OpenCV RANSAC (0.5 px" in out
+    res = json.loads((tmp_path / "demo" / "demo.json").read_text())
+    hyb = res["nacnet_hybrid"]
+    # the bundled ground truth; OpenCV RANSAC on this pair is < 2 deg (test_cli_estimate), so is the hybrid
+    assert hyb["success"] and hyb["solver"] == "poselib" and max(hyb["err_R_deg"], hyb["err_t_deg"]) < 2.0
+    assert hyb["num_selected"] > 0 and hyb["ransac_iterations"] > 0
+
+
+@pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="needs CUDA")
+def test_cuda_inputs_same_as_cpu():
+    """Device follows the inputs: torch CUDA keypoints give the CPU call's pose (PoseLib runs on
+    the host either way)."""
+    import torch
+
+    k0, k1, R, t, _ = pixel_pair(seed=14, outliers=0.3)
+    model = tiny_model()
+    cpu = estimate_relative_pose(k0, k1, K, K, model=model, mode="hybrid")
+    gpu = estimate_relative_pose(torch.tensor(k0, device="cuda"), torch.tensor(k1, device="cuda"), K, K,
+                                 model=model.to("cuda"), mode="hybrid")
+    assert gpu["success"] and gpu["solver"] == "poselib"
+    assert _pose_err(gpu["R"], gpu["t"], R, t) < 1.0
+    assert _pose_err(gpu["R"], gpu["t"], cpu["R"], cpu["t"]) < 0.1

@@ -3,14 +3,16 @@
 On ``nacnet/assets/demo`` (Strecha castle-P30 images 0003 / 0006 with their ground-truth pose,
 see the README there): SIFT-2000 nearest-neighbour matches (:func:`nacnet.match_images`), then
 
-- nacnet on all (unfiltered) matches, as it was trained: the RANSAC-free pose (the paper's,
-  the default mode) and the hybrid mode (``mode="hybrid"``: the network's inlier probabilities
-  choose and order the matches for PoseLib's LO-RANSAC, :mod:`nacnet.hybrid`);
+- nacnet on all (unfiltered) matches, as it was trained: the RANSAC-free pose (the default
+  mode, refined unless ``--no-refine``; the paper's linear pose as a row of its own when it
+  was refined) and the hybrid mode (``mode="hybrid"``: the network's inlier probabilities
+  choose and order the matches for PoseLib's LO-RANSAC, :mod:`nacnet.hybrid`; from the same
+  network call);
 - OpenCV RANSAC (``cv2.findEssentialMat`` + ``recoverPose``,
   :func:`nacnet.eval.baselines.estimate` with its tuned default threshold, 1000 iterations) on
   the ratio-test filtered matches (ratio < 0.8), the classical methods' usual input;
 
-prints the three pose errors against the ground truth (rotation, translation, in degrees; the
+prints the pose errors of each (RANSAC-free, hybrid, OpenCV RANSAC) against the ground truth (rotation, translation, in degrees; the
 lineage's definitions) and writes ``DIR/demo.png`` (nacnet's inliers green, outliers red,
 epipolar lines of a few inliers) and ``DIR/demo.json``. Offline, a few seconds on a CPU.
 """

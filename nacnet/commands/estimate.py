@@ -5,10 +5,11 @@ trained) -> :func:`nacnet.estimate_relative_pose` -> E, R, t and the inlier coun
 optional JSON (``--json``) and a side-by-side figure (``--viz``: inliers green, outliers red,
 epipolar lines of a few inliers).
 
-``--mode hybrid`` (beyond the paper; the default stays ``nacnet``, the RANSAC-free pose): the network's inlier
-probabilities choose and order the matches for PoseLib's five-point LO-RANSAC
+``--mode hybrid`` (beyond the paper; the default stays ``nacnet``, the RANSAC-free pose): the
+network's inlier probabilities choose and order the matches for PoseLib's five-point LO-RANSAC
 (:mod:`nacnet.hybrid`); the solver, the number of selected matches and PoseLib's iterations are
-printed (and written to ``--json``).
+printed (and written to ``--json``). More accurate today, at the cost of PoseLib after the
+network (``--help`` and ``benchmarks/RESULTS.md``, "Issue 24", give the numbers).
 
 Intrinsics, in this order of precedence:
 
@@ -71,9 +72,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 MODE_HELP = (
-    "ransac-free (default, the paper's estimator: the pose from the network's weighted eight-point) or "
-    "hybrid (the network's inlier probabilities choose and order the matches for PoseLib's 5-point LO-RANSAC; "
-    "falls back to the RANSAC-free pose with a warning where PoseLib finds no model). MEASURED_PLACEHOLDER")
+    "nacnet (default: the network's RANSAC-free pose, refined unless --no-refine) or hybrid (beyond the paper: "
+    "PoseLib's 5-point LO-RANSAC on the matches the network predicts as inliers, p > 0.5; falls back to the "
+    "RANSAC-free pose with a warning where PoseLib finds no model). Today hybrid is the more accurate: on 127 "
+    "validation pairs mAP@5 92.9 %% against 62.2 %% (nacnet, refined) and 39.4 %% (--no-refine), about "
+    "PoseLib alone on ratio-test matches (92.1 %%); it costs the network plus PoseLib, 373 + 78 ms per pair "
+    "against 373 + 14 ms for nacnet on a loaded 2-core CPU (benchmarks/RESULTS.md, Issue 24)")
 
 
 def add_mode_argument(parser: argparse.ArgumentParser) -> None:
