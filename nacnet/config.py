@@ -133,6 +133,20 @@ SOURCE_SCHEMAS: dict[str, dict[str, Any]] = {
         "cache_dir": None,  # SIFT feature / match cache (null = $NACNET_CACHE or ~/.cache/nacnet)
         "cache": True,  # keep samples in memory (per process)
     },
+    "rendered": {
+        "type": "rendered",
+        "weight": 1.0,  # relative share in the training mix
+        "root": None,  # photo root: set folders with images/ and photos/<name>/images (null = data.root)
+        "sets": [],  # photo sets under root ([] = every set found)
+        "exclude": None,  # sets left out (null = the validation scenes found under root,
+        # nacnet.data.rendered.VALIDATION_SCENES; [] = none)
+        "num_pairs": 10000,  # pairs of the set (item i rendered from (seed, i))
+        "seed": 0,  # the set's seed
+        "config": {},  # RenderedConfig fields (nacnet.data.rendered), defaults elsewhere
+        "disk_cache": True,  # render each pair once into <cache_dir>/rendered/<key>/ (npz)
+        "cache_dir": None,  # rendered-pair cache root (null = $NACNET_CACHE or ~/.cache/nacnet)
+        "cache": True,  # also keep loaded samples in memory (per process)
+    },
     "hdf5": {
         "type": "hdf5",
         "weight": 1.0,  # relative share in the training mix
@@ -269,6 +283,21 @@ def _check_sources(conf: dict[str, Any]) -> None:
                 if merged["generator"] not in SYNTHETIC_GENERATORS:
                     raise ValueError(f"config key {path}.generator: expected one of {list(SYNTHETIC_GENERATORS)}, "
                                      f"got {merged['generator']!r}")
+            if kind == "rendered":
+                from dataclasses import fields
+
+                from nacnet.data.rendered import RenderedConfig
+
+                known = [f.name for f in fields(RenderedConfig)]
+                if not isinstance(merged["config"], Mapping):
+                    raise ValueError(f"config key {path}.config: expected a mapping of RenderedConfig fields, "
+                                     f"got {merged['config']!r}")
+                for k in merged["config"]:
+                    if k not in known:
+                        raise ValueError(f"unknown config key '{path}.config.{k}'{close_matches_hint(k, known)}")
+                if merged["exclude"] is not None and not isinstance(merged["exclude"], list):
+                    raise ValueError(f"config key {path}.exclude: expected a list of set names or null, "
+                                     f"got {merged['exclude']!r}")
             if isinstance(merged.get("weight"), float) and merged["weight"] < 0:
                 raise ValueError(f"config key {path}.weight: must be >= 0, got {merged['weight']}")
             sources[name] = merged

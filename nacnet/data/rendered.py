@@ -896,9 +896,14 @@ class RenderedPairs(Dataset):
 
 def build_rendered_source(src: Mapping[str, Any], data_root: str) -> RenderedPairs:
     """The :class:`RenderedPairs` of a resolved ``type: rendered`` source config (keys of
-    :data:`nacnet.config.SOURCE_SCHEMAS` ``["rendered"]``)."""
-    root = src.get("root") or data_root
-    photos = select_photos(root, src.get("sets") or (), src.get("exclude") or ())
+    :data:`nacnet.config.SOURCE_SCHEMAS` ``["rendered"]``); ``root`` null: ``data_root``;
+    ``exclude`` null: the :data:`VALIDATION_SCENES` found under the root."""
+    root = os.path.expanduser(str(src.get("root") or data_root))
+    exclude = src.get("exclude")
+    if exclude is None:  # the validation scenes never serve as textures
+        found = list_photo_sets(root)
+        exclude = [n for n in VALIDATION_SCENES if n in found]
+    photos = select_photos(root, src.get("sets") or (), exclude)
     return RenderedPairs(photos, RenderedConfig.from_dict(src.get("config") or {}), num_pairs=src["num_pairs"],
                          seed=src["seed"], cache=src.get("disk_cache", True), cache_dir=src.get("cache_dir"))
 

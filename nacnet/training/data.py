@@ -1,6 +1,6 @@
 """Datasets and loaders of a training run, built from the resolved config.
 
-- :func:`build_source`: one data source (``synthetic``, ``image_pairs``, ``hdf5``) as a dataset
+- :func:`build_source`: one data source (``synthetic``, ``image_pairs``, ``rendered``, ``hdf5``) as a dataset
   of sample dicts (:mod:`nacnet.data.sample`), optionally cached in memory, or (``data.prepare``)
   *prepared*: every sample computed once up front and stored on disk (:class:`PreparedSource`).
 - :class:`TrainTransform`: what happens to each training sample, with the sample's own generator
@@ -267,6 +267,16 @@ def build_source(src: Mapping[str, Any], data_root: str, prepare: bool = False,
                  for p in _sets_of(src, data_root)]
         ds = parts[0] if len(parts) == 1 else ConcatDataset(parts)
         cache = src["cache"]
+    elif kind == "rendered":
+        from nacnet.data.rendered import build_rendered_source
+
+        try:
+            ds = build_rendered_source(src, data_root)
+        except (ValueError, TypeError) as e:  # name the config key the user has to fix
+            raise ValueError(f"{key or 'rendered source'}: {e}") from None
+        cache = False  # its own disk cache (nacnet.data.rendered); never prepared
+        if src["cache"]:
+            ds = MemoryCache(ds)
     elif kind == "hdf5":
         from nacnet.data.oanet_hdf5 import OANetHDF5Dataset
 
