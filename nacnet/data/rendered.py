@@ -908,8 +908,11 @@ def build_rendered_source(src: Mapping[str, Any], data_root: str) -> RenderedPai
                          seed=src["seed"], cache=src.get("disk_cache", True), cache_dir=src.get("cache_dir"))
 
 
-# validation scenes of the project's protocol: never used as textures by default
-VALIDATION_SCENES = ("strecha_castlep30", "middlebury_dino", "sceaux_castle", "bundler_kermit")
+# validation scenes of the project's protocol (nacnet/configs/cpu-campaign.yaml and the photo
+# sets of the model card's validation, nacnet/weights/nacnet-cpu-v5.md): never used as textures
+# by default
+VALIDATION_SCENES = ("strecha_castlep30", "middlebury_dino", "sceaux_castle", "bundler_kermit",
+                     "hloc_sacre_coeur", "vggsfm_british_museum", "vggsfm_kitchen")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -919,8 +922,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--root", default=os.environ.get("NACNET_SHARED_DATA", "../shared/data"),
                    help="data root (set folders with images/, photos/<name>/images)")
     p.add_argument("--sets", nargs="*", default=[], help="photo sets (default: all found)")
-    p.add_argument("--exclude", nargs="*", default=list(VALIDATION_SCENES),
-                   help="sets left out (default: the four validation scenes)")
+    p.add_argument("--exclude", nargs="*", default=None,
+                   help="sets left out (default: the validation scenes found under --root, VALIDATION_SCENES)")
     p.add_argument("--num-pairs", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--start", type=int, default=0, help="first item to render")
@@ -934,8 +937,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         import yaml
 
         conf = yaml.safe_load(Path(a.config).read_text()) or {}
-    ds = RenderedPairs(select_photos(a.root, a.sets, a.exclude), conf, num_pairs=a.num_pairs, seed=a.seed,
-                       cache_dir=a.cache_dir)
+    ds = build_rendered_source({"root": a.root, "sets": a.sets, "exclude": a.exclude, "config": conf,
+                                "num_pairs": a.num_pairs, "seed": a.seed, "cache_dir": a.cache_dir}, a.root)
     stop = a.num_pairs if a.stop is None else min(a.stop, a.num_pairs)
     n = ds.fill(progress=not a.no_progress, indices=range(a.start, stop))
     print(f"rendered {n} pair(s) into {ds.folder}")
