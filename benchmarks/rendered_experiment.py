@@ -21,7 +21,8 @@ set except the validation scenes, read from the cache ``benchmarks/rendered_pair
 scenes of ``../shared/data`` (``strecha_castlep30``, ``middlebury_dino``, ``sceaux_castle``,
 ``bundler_kermit``; all matches, no RANSAC): mAP@5, AUC@5, outlier weight mass (the confidence
 mass on GT outliers), precision / recall of the predicted inliers, per scene; v5 itself first.
-Prints a Markdown table and writes ``--out``/results.json.
+Prints a Markdown table (metrics in %) and writes ``--out``/results.json; a second call with the
+same ``--out`` skips the runs already there and prints the table again.
 """
 
 from __future__ import annotations
@@ -130,9 +131,9 @@ def main() -> int:
             continue
         m = results[name]["metrics"]
         r = row(m)
-        print(f"| {name} | {r['mAP@5']:.1f} ({r['num_pairs']:.0f}) | {r['AUC@5']:.1f} | "
-              f"{r['outlier_confidence']:.4f} | {r['precision']:.3f} | {r['recall']:.3f} | "
-              + " | ".join(f"{m[f'{s}/mAP@5']:.1f}" for s in VAL_SETS) + " |")
+        print(f"| {name} | {100 * r['mAP@5']:.1f} ({r['num_pairs']:.0f}) | {100 * r['AUC@5']:.1f} | "
+              f"{100 * r['outlier_confidence']:.2f} % | {r['precision']:.3f} | {r['recall']:.3f} | "
+              + " | ".join(f"{100 * m[f'{s}/mAP@5']:.1f}" for s in VAL_SETS) + " |")
     return 0
 
 
