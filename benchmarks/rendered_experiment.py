@@ -97,8 +97,8 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     res_path = out / "results.json"
     results = json.loads(res_path.read_text()) if res_path.exists() else {}
-    results["setup"] = {"steps": a.steps, "batch": a.batch, "lr": a.lr, "rendered_pairs": a.rendered_pairs,
-                        "command": " ".join(sys.argv), "loadavg_start": os.getloadavg()}
+    results.setdefault("setup", {"steps": a.steps, "batch": a.batch, "lr": a.lr, "rendered_pairs": a.rendered_pairs,
+                                 "command": " ".join(sys.argv), "loadavg_start": os.getloadavg()})
     base = base_config(a)
     if "v5" not in results:
         t0 = time.time()
@@ -120,7 +120,7 @@ def main() -> int:
                          "pairs_per_s": summary.get("pairs_per_s")}
         res_path.write_text(json.dumps(results, indent=1))
         print(name, row(summary["final_val"]), flush=True)
-    results["setup"]["loadavg_end"] = os.getloadavg()
+    results["setup"].setdefault("loadavg_end", os.getloadavg())
     res_path.write_text(json.dumps(results, indent=1))
 
     print("\n| model | mAP@5 (all) | AUC@5 | outlier weight mass | precision | recall | "
