@@ -42,12 +42,25 @@ def _seed():
     np.random.seed(0)
 
 
+#: ``NACNET_REQUIRE_SHARED=1`` (set by ``.ci/run``): a missing ``../shared`` reference fails the
+#: tests that need it instead of skipping them, so CI cannot stay green without its references.
+REQUIRE_SHARED = os.environ.get("NACNET_REQUIRE_SHARED", "0") not in ("", "0")
+
+
+def require_shared(path: str | os.PathLike, what: str = "shared data") -> str:
+    """Skip the calling test (fail it under ``NACNET_REQUIRE_SHARED=1``) when ``path`` is missing."""
+    path = os.path.abspath(path)
+    if not os.path.exists(path):
+        msg = f"{what} not found at {path}"
+        if REQUIRE_SHARED:
+            pytest.fail(f"{msg} (NACNET_REQUIRE_SHARED=1: the references must be present)", pytrace=False)
+        pytest.skip(msg)
+    return path
+
+
 @pytest.fixture
 def shared_data() -> str:
-    path = os.path.abspath(SHARED_DATA)
-    if not os.path.isdir(path):
-        pytest.skip(f"shared data not found at {path}")
-    return path
+    return require_shared(SHARED_DATA)
 
 
 @pytest.fixture(scope="module")

@@ -118,6 +118,54 @@ def _lr_factor(milestones: list[int], gamma: float):
     return factor
 
 
+def build_optimizer(model: torch.nn.Module, tc: Mapping[str, Any]) -> tuple[
+        list[torch.nn.Parameter], torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
+    """The trainer's optimizer over ``model``'s trainable parameters, from the ``train`` section
+    ``tc``: Adam (``lr``, ``adam_betas``, ``adam_eps``, ``weight_decay``) and a per-step schedule
+    that multiplies the lr by ``lr_gamma`` at each of ``lr_milestones`` (the official code's
+    ``MultiStepLR``, counted in steps). Returns ``(params, optimizer, scheduler)``."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=tc["lr"], betas=tuple(tc["adam_betas"]), eps=tc["adam_eps"],
+                                 weight_decay=tc["weight_decay"])
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_factor(tc["lr_milestones"], tc["lr_gamma"]))
+    return params, optimizer, scheduler
+
+
+def train_step(net: torch.nn.Module, batch: Mapping[str, Any], loss_fn: NACNetLoss, optimizer: torch.optim.Optimizer,
+               params: list[torch.nn.Parameter], grad_clip: float, info: ddp.DistInfo,
+               ) -> tuple[dict[str, torch.Tensor], torch.Tensor, bool]:
+    """One optimizer step (steps 1-3 of the module docstring; the schedule and the weight
+    average are the caller's).
+
+    Forward ``batch`` (a collated batch: ``x (B, N, 4)`` normalized coordinates, ``mask``,
+    ``labels``, ``x_clean``, ``E``, ``virtual``) through ``net``, ``loss_fn``, zero the gradients
+    (``set_to_none``), backward, clip the global gradient 2-norm of ``params`` at ``grad_clip``
+    (0: no clipping, the norm is only measured), and step ``optimizer`` unless the loss or the
+    norm is non-finite on some rank (then the gradients are dropped and nothing changes).
+
+    Returns:
+        ``(losses, grad_norm, finite)``: ``loss_fn``'s dict, the gradient norm before clipping
+        (0-dim tensor) and whether the optimizer stepped (the same on every rank).
+    """
+    pred = net(batch)
+    losses = loss_fn(pred, batch)
+    total = losses["total"]
+    optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    if grad_clip > 0:
+        gnorm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    else:
+        grads = [p.grad.detach().norm() for p in params if p.grad is not None]
+        gnorm = torch.linalg.vector_norm(torch.stack(grads)) if grads else torch.zeros(())
+    finite = bool(torch.isfinite(total).item()) and bool(torch.isfinite(gnorm).item())
+    finite = ddp.all_true(finite, info)
+    if finite:
+        optimizer.step()
+    else:
+        optimizer.zero_grad(set_to_none=True)
+    return losses, gnorm, finite
+
+
 def loss_conf_at(conf: Mapping[str, Any], step: int) -> dict[str, Any]:
     """The loss config in force at ``step``: the ``loss`` section, updated by every
     ``train.loss_schedule`` entry with ``entry["step"] <= step`` (in step order, later entries
@@ -357,10 +405,7 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
 
         net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
                                       find_unused_parameters=True)
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=tc["lr"], betas=tuple(tc["adam_betas"]), eps=tc["adam_eps"],
-                                 weight_decay=tc["weight_decay"])
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_factor(tc["lr_milestones"], tc["lr_gamma"]))
+    params, optimizer, scheduler = build_optimizer(model, tc)
     loss_fns: dict[str, NACNetLoss] = {}
 
     def loss_at(s: int) -> NACNetLoss:
@@ -517,24 +562,12 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
         if DEFERRED in batch:  # pairs of generator: torch sources, made here on the device
             batch = complete_batch(batch, streams, step, info.rank, info.world_size, device,
                                    conf["data"]["train"]["max_matches"], conf["data"]["train"]["clean_inliers"])
-        pred = net(batch)
-        losses = loss_at(step)(pred, batch)
+        losses, gnorm, finite = train_step(net, batch, loss_at(step), optimizer, params, tc["grad_clip"], info)
         total = losses["total"]
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        if tc["grad_clip"] > 0:
-            gnorm = torch.nn.utils.clip_grad_norm_(params, tc["grad_clip"])
-        else:
-            grads = [p.grad.detach().norm() for p in params if p.grad is not None]
-            gnorm = torch.linalg.vector_norm(torch.stack(grads)) if grads else torch.zeros(())
-        finite = bool(torch.isfinite(total).item()) and bool(torch.isfinite(gnorm).item())
-        finite = ddp.all_true(finite, info)
         if finite:
-            optimizer.step()
             if ema is not None:
                 ema.update_parameters(model)
         else:
-            optimizer.zero_grad(set_to_none=True)
             num_skipped += 1
             skipped_steps.append(step)
             if info.is_main:
