@@ -71,3 +71,32 @@ def write_odd_images(folder, src: np.ndarray) -> dict:
         out[name] = folder / f"{name}.png"
         cv2.imwrite(str(out[name]), img)
     return out
+
+
+def pairs_line_ground_truth(pairs_txt: str | Path, line: int = 0) -> dict:
+    """One line of a SuperGlue-format ``pairs.txt`` (38 columns: ``path0 path1 rot0 rot1 K0(9)
+    K1(9) T_0to1(16)``), read with numpy: image paths (relative to the file's folder), ``K0``,
+    ``K1``, ``R`` (the file's 10-digit rotation projected onto SO(3)) and ``t`` of T_0to1."""
+    pairs_txt = Path(pairs_txt)
+    tok = [ln.split() for ln in pairs_txt.read_text().splitlines() if ln.strip()][line]
+    assert len(tok) == 38
+    vals = np.array([float(v) for v in tok[4:]])
+    T = vals[18:].reshape(4, 4)
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    return {"img0": pairs_txt.parent / tok[0], "img1": pairs_txt.parent / tok[1], "K0": vals[:9].reshape(3, 3),
+            "K1": vals[9:18].reshape(3, 3), "R": U @ Vt, "t": T[:3, 3]}
+
+
+def demo_ground_truth() -> dict:
+    """The bundled demo pair's line (:func:`pairs_line_ground_truth`)."""
+    return pairs_line_ground_truth(Path(__file__).resolve().parents[1] / "nacnet" / "assets" / "demo" / "pairs.txt")
+
+
+def pose_errors_deg_np(R: np.ndarray, t: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray) -> tuple[float, float]:
+    """Rotation error (angle of ``R R_gt^T``) and translation-direction error folded to [0, 90]
+    (the sign of t is not observable from E), degrees, float64 numpy. ``R_gt`` must be a rotation
+    to ~1e-12 (near 0 deg the arccos amplifies a 1e-7 scale error to 0.003 deg)."""
+    R, t, R_gt, t_gt = (np.asarray(a, dtype=np.float64) for a in (R, t, R_gt, t_gt))
+    c = np.clip((np.trace(R @ R_gt.T) - 1.0) / 2.0, -1.0, 1.0)
+    ct = abs(float(t @ t_gt)) / (np.linalg.norm(t) * np.linalg.norm(t_gt))
+    return float(np.degrees(np.arccos(c))), float(np.degrees(np.arccos(min(ct, 1.0))))

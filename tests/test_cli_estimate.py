@@ -1,15 +1,19 @@
 """``nacnet estimate`` and ``nacnet demo`` end to end, and the CLI's hostile inputs (issue 6).
 
-A tiny random-init model (``--weights PATH``) keeps this fast; accuracy is not the point here, so
-the checks are on the outputs: the pose (or the failure reason), the pose error vs the ground
-truth being reported, the JSON and the PNG. The demo's OpenCV RANSAC row checks the bundled
-pair's intrinsics and ground truth independently (it must be accurate).
+The success path runs the shipped default weights (issue 27): ``nacnet estimate`` and ``nacnet demo``
+on pairs with true ground truth must succeed, with errors under a bound stated from the
+measurement, and the error they print / write must equal one the test recomputes (numpy) from
+the pose they report and the ground truth of the pairs file. The input-handling tests use a tiny
+random-init model (``--weights PATH``) to stay fast; there the exit code must agree with the
+JSON's ``success``. The demo's OpenCV RANSAC row checks the bundled pair's intrinsics and ground
+truth independently (it must be accurate).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import cv2
@@ -41,43 +45,91 @@ def run_cli(capsys, *argv: str) -> tuple[int, str, list[str]]:
     return rc, cap.out, cap.err.strip().splitlines()
 
 
-def test_estimate_on_shared_pair_with_gt(shared_data, weights, tmp_path, capsys):
-    d = Path(shared_data) / "lund_door"
-    if not (d / "pairs.txt").is_file():
-        pytest.skip("lund_door not in the shared data")
-    img0, img1 = d / "images" / "DSC_0001.jpg", d / "images" / "DSC_0002.jpg"
+# nacnet-cpu-v5 (the default), measured (AMD EPYC, torch 2.16 CPU): the bundled demo pair
+# 0.475 / 2.365 deg (rotation / translation), lund_door line 1 0.061 / 0.783 deg, the same pair
+# listed swapped 0.140 / 2.295 deg. Bounds: 2x the measurement.
+MEASURED_DEG = {"demo": (0.475, 2.365), "lund": (0.061, 0.783), "lund_swapped": (0.140, 2.295)}
+FACTOR = 2.0
+PRINTED = re.compile(r"pose error vs ground truth \((.+)\): rotation (\d+\.\d{3}) deg, translation (\d+\.\d{3}) deg")
+
+
+def _check_reported_error(out: str, res: dict, gt: dict, case: str) -> tuple[float, float]:
+    """The printed and JSON pose errors equal the ones recomputed here from the reported pose."""
+    from helpers import pose_errors_deg_np
+
+    assert res["success"] and res["reason"] == "", res["reason"]
+    eR, et = pose_errors_deg_np(np.array(res["R"]), np.array(res["t"]), gt["R"], gt["t"])
+    (m,) = PRINTED.findall(out)
+    assert abs(float(m[1]) - eR) <= 5.1e-4 and abs(float(m[2]) - et) <= 5.1e-4, (m, eR, et)
+    js = res["ground_truth"]
+    assert abs(js["err_R_deg"] - eR) < 1e-6 and abs(js["err_t_deg"] - et) < 1e-6, (js, eR, et)
+    bound = tuple(FACTOR * v for v in MEASURED_DEG[case])
+    assert eR < bound[0] and et < bound[1], (case, eR, et, bound)
+    return eR, et
+
+
+def test_estimate_default_weights_on_the_demo_pair(tmp_path, capsys):
+    from helpers import demo_ground_truth
+
+    gt = demo_ground_truth()
     js, png = tmp_path / "out" / "r.json", tmp_path / "out" / "r.png"
-    rc, out, err = run_cli(capsys, "estimate", img0, img1, "--weights", weights, "--pairs", d / "pairs.txt",
-                           "--json", js, "--viz", png)
-    assert rc in (0, 1), err
-    assert "pose error vs ground truth" in out and "pairs.txt, line 1" in out
-    assert "intrinsics: from" in out and "inliers:" in out
+    rc, out, err = run_cli(capsys, "estimate", DEMO0, DEMO1, "--pairs", DEMO_DIR / "pairs.txt", "--json", js,
+                           "--viz", png)
+    assert rc == 0 and err == [], err
     res = json.loads(js.read_text())
-    for key in ("success", "reason", "num_matches", "num_inliers", "E", "R", "t", "K0", "matches", "ground_truth"):
-        assert key in res
-    assert res["num_matches"] == len(res["matches"]["kpts0"]) == len(res["matches"]["inliers"])
-    gt = res["ground_truth"]
-    assert 0.0 <= gt["err_R_deg"] <= 180.0 and 0.0 <= gt["err_t_deg"] <= 90.0
-    if res["success"]:
-        assert rc == 0 and np.allclose(np.linalg.norm(res["t"]), 1.0) and "R =" in out
-    else:
-        assert rc == 1 and res["R"] is None and len(err) == 1 and err[0].startswith("nacnet estimate: no pose:")
+    assert res["num_matches"] == 2000 == len(res["matches"]["kpts0"]) == len(res["matches"]["inliers"])
+    assert res["num_inliers"] == sum(res["matches"]["inliers"]) and f"inliers: {res['num_inliers']} / 2000" in out
+    assert np.isclose(np.linalg.norm(res["t"]), 1.0) and "R =" in out
+    assert np.allclose(res["K0"], gt["K0"]) and np.allclose(res["K1"], gt["K1"])
+    _check_reported_error(out, res, gt, "demo")
     img = cv2.imread(str(png))
     assert img is not None and img.shape[1] > img.shape[0]
-    # the same pair listed swapped: the pose is inverted, K swapped (same camera here)
-    rc2, out2, _ = run_cli(capsys, "estimate", img1, img0, "--weights", weights, "--pairs", d / "pairs.txt")
-    assert "listed swapped; pose inverted" in out2
+
+
+def test_estimate_default_weights_on_shared_pair_with_gt(shared_data, tmp_path, capsys):
+    from helpers import pairs_line_ground_truth
+
+    d = Path(shared_data) / "lund_door"
+    gt = pairs_line_ground_truth(d / "pairs.txt", 0)
+    img0, img1 = d / "images" / "DSC_0001.jpg", d / "images" / "DSC_0002.jpg"
+    assert (gt["img0"], gt["img1"]) == (img0, img1)
+    js = tmp_path / "r.json"
+    rc, out, err = run_cli(capsys, "estimate", img0, img1, "--pairs", d / "pairs.txt", "--json", js)
+    assert rc == 0 and err == [], err
+    assert "pairs.txt, line 1)" in out and "intrinsics: from" in out
+    _check_reported_error(out, json.loads(js.read_text()), gt, "lund")
+    # the same pair listed swapped: the pose is inverted (T_1to0 = T_0to1^-1), K swapped
+    rc, out, err = run_cli(capsys, "estimate", img1, img0, "--pairs", d / "pairs.txt", "--json", js)
+    assert rc == 0 and "listed swapped; pose inverted" in out
+    inv = dict(gt, R=gt["R"].T, t=-gt["R"].T @ gt["t"], K0=gt["K1"], K1=gt["K0"])
+    _check_reported_error(out, json.loads(js.read_text()), inv, "lund_swapped")
+
+
+def _rc_agrees(rc: int, js: Path, err: list[str]) -> dict:
+    """Exit code 0 with a pose, 1 with one 'no pose: <reason>' line on stderr (tiny random model)."""
+    res = json.loads(js.read_text())
+    if res["success"]:
+        assert rc == 0 and res["R"] is not None and np.isclose(np.linalg.norm(res["t"]), 1.0), (rc, err)
+    else:
+        assert rc == 1 and res["R"] is None and res["reason"], (rc, res["reason"])
+        assert err == [f"nacnet estimate: no pose: {res['reason']}"], err
+    return res
 
 
 def test_estimate_demo_pair_K_and_exif_fallback(weights, tmp_path, capsys):
-    rc, out, err = run_cli(capsys, "estimate", DEMO0, DEMO1, "--weights", weights, "--K0", DEMO_K)
-    assert rc in (0, 1) and "intrinsics: from --K0/--K1 (--K1 = --K0)" in out
+    js = tmp_path / "r.json"
+    rc, out, err = run_cli(capsys, "estimate", DEMO0, DEMO1, "--weights", weights, "--K0", DEMO_K, "--json", js)
+    assert "intrinsics: from --K0/--K1 (--K1 = --K0)" in out
+    res = _rc_agrees(rc, js, err)
+    assert np.allclose(res["K0"], [[919.8266667, 0, 506.5633333], [0, 921.8365625, 335.4339502], [0, 0, 1]])
     kfile = tmp_path / "K.txt"
     kfile.write_text("919.8266667 0 506.5633333\n0 921.8365625 335.4339502\n0 0 1\n")
-    rc, out, _ = run_cli(capsys, "estimate", DEMO0, DEMO1, "--weights", weights, "--K0", kfile, "--K1", kfile)
-    assert rc in (0, 1) and "from --K0/--K1" in out
-    rc, out, _ = run_cli(capsys, "estimate", DEMO0, DEMO1, "--weights", weights)
-    assert rc in (0, 1) and "no EXIF focal length: assumed f = 1.2 * max(w, h) = 1228.8 px" in out
+    rc, out, err = run_cli(capsys, "estimate", DEMO0, DEMO1, "--weights", weights, "--K0", kfile, "--K1", kfile,
+                           "--json", js)
+    assert "from --K0/--K1" in out and np.allclose(_rc_agrees(rc, js, err)["K1"], res["K0"])
+    rc, out, err = run_cli(capsys, "estimate", DEMO0, DEMO1, "--weights", weights, "--json", js)
+    assert "no EXIF focal length: assumed f = 1.2 * max(w, h) = 1228.8 px" in out
+    assert np.allclose(_rc_agrees(rc, js, err)["K0"], [[1228.8, 0, 511.5], [0, 1228.8, 341.0], [0, 0, 1]])
 
 
 def test_parse_intrinsics_and_exif(tmp_path):
@@ -145,8 +197,7 @@ def test_estimate_image_formats(weights, tmp_path, capsys, kind):
     files = _write_images(tmp_path)
     rc, out, err = run_cli(capsys, "estimate", files[kind], files["small"], "--weights", weights, "--K0",
                            "360 360 199.5 133", "--viz", tmp_path / "v.png", "--json", tmp_path / "v.json")
-    assert rc in (0, 1), err
-    n = json.loads((tmp_path / "v.json").read_text())["num_matches"]
+    n = _rc_agrees(rc, tmp_path / "v.json", err)["num_matches"]
     assert n > 100 and f"matches: {n}" in out and (tmp_path / "v.png").is_file()
 
 
@@ -166,7 +217,7 @@ def test_estimate_huge_image_is_resized_with_a_note(weights, tmp_path, capsys):
     cv2.imwrite(str(big), g, [cv2.IMWRITE_JPEG_QUALITY, 50])
     rc, out, err = run_cli(capsys, "estimate", big, DEMO1, "--weights", weights, "--no-cache", "--max-size", "1024",
                            "--json", tmp_path / "h.json")
-    assert rc in (0, 1)
+    _rc_agrees(rc, tmp_path / "h.json", err)
     assert "note: image0 is 8000x6000 px: SIFT ran on a copy resized to 1024 px long side" in out
     assert json.loads((tmp_path / "h.json").read_text())["image_size0"] == [8000, 6000]
 
@@ -218,16 +269,34 @@ def test_demo_assets():
         assert needed in readme
 
 
-def test_demo_runs_and_writes_png(weights, tmp_path, capsys):
+def test_demo_default_weights_reports_the_true_error(tmp_path, capsys):
+    """``nacnet demo`` (shipped default): success, and the error it prints and writes equals the
+    one recomputed here from the README path's pose (same matches, model and seed) and the GT."""
+    import nacnet
+    from helpers import demo_ground_truth, pose_errors_deg_np
+
     out_dir = tmp_path / "demo"
-    rc, out, err = run_cli(capsys, "demo", "--weights", weights, "--out", out_dir)
-    assert rc == 0, err
-    assert "pose error vs ground truth" in out and "nacnet (" in out and "OpenCV RANSAC (0.5 px" in out
+    rc, out, err = run_cli(capsys, "demo", "--out", out_dir)
+    assert rc == 0 and err == [], err
+    assert "pose error vs ground truth" in out and "OpenCV RANSAC (0.5 px" in out
     res = json.loads((out_dir / "demo.json").read_text())
     # independent check of the bundled K and ground truth: OpenCV RANSAC is accurate on this pair
     assert res["opencv_ransac"]["success"] and max(res["opencv_ransac"]["err_R_deg"],
                                                    res["opencv_ransac"]["err_t_deg"]) < 2.0
-    assert 0 <= res["nacnet"]["err_R_deg"] <= 180
+    gt = demo_ground_truth()
+    m = nacnet.match_images(gt["img0"], gt["img1"])
+    api = nacnet.estimate_relative_pose(m["kpts0"], m["kpts1"], gt["K0"], gt["K1"], model=nacnet.load_pretrained(),
+                                        ratios=m["ratios"], mutual=m["mutual"])
+    eR, et = pose_errors_deg_np(api["R"], api["t"], gt["R"], gt["t"])
+    nac = res["nacnet"]
+    assert nac["weights"] == "nacnet-cpu-v5" and nac["success"] and nac["reason"] == ""
+    assert nac["num_inliers"] == api["num_inliers"]
+    assert abs(nac["err_R_deg"] - eR) < 1e-6 and abs(nac["err_t_deg"] - et) < 1e-6, (nac, eR, et)
+    (row,) = [ln for ln in out.splitlines() if ln.strip().startswith("nacnet (nacnet-cpu-v5, all matches)")]
+    pR, pt, pn = row.split(")")[-1].split()[:3]
+    assert abs(float(pR) - eR) <= 5.1e-4 and abs(float(pt) - et) <= 5.1e-4 and int(pn) == api["num_inliers"], row
+    bound = tuple(FACTOR * v for v in MEASURED_DEG["demo"])
+    assert eR < bound[0] and et < bound[1], (eR, et, bound)
     png = cv2.imread(str(out_dir / "demo.png"))
     assert png is not None and png.shape[1] > 1000
 
