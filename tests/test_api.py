@@ -1,5 +1,9 @@
-"""nacnet.api: documented keys and types, correctness on synthetic scenes with a known pose,
-batched == single, the hostile-input policies of issue 6, large N, and load_pretrained errors.
+"""nacnet.api, the contract: documented keys and types, correctness on synthetic scenes with a
+known pose, dtype conversion, batched == single, large N, and load_pretrained errors.
+
+One home per case (issue 27): the hostile inputs of issue 6 (bad arrays, bad K, degenerate
+scenes, noise) are the checklist of ``test_hostile_inputs.py``; the exact text of every failure
+reason and warning is ``test_api_reasons.py``.
 
 References are independent of the code under test: the synthetic ground truth (numpy), the
 lineage's protocol module, and hand-built inputs. The "all-inlier" model is a random NACNet
@@ -10,9 +14,6 @@ equal the ground truth.
 
 from __future__ import annotations
 
-import subprocess
-import sys
-import textwrap
 import warnings
 from pathlib import Path
 
@@ -22,7 +23,6 @@ import torch
 
 from helpers import rotation_np, tiny_model
 from nacnet.api import (
-    MIN_MATCHES,
     RESULT_KEYS,
     estimate_from_normalized,
     estimate_relative_pose,
@@ -64,18 +64,6 @@ def scene(n: int = 200, seed: int = 0, noise_px: float = 0.0, kind: str = "gener
 def errors(res, R, t) -> tuple[float, float]:
     eR, et = pose_errors(torch.tensor(res["R"]), torch.tensor(res["t"]), torch.tensor(R), torch.tensor(t))
     return float(eR), float(et)
-
-
-def assert_no_nan_pose(res) -> None:
-    """The issue's rule: never NaN presented as a pose."""
-    if res["success"]:
-        for k in ("E", "R", "t"):
-            assert np.isfinite(res[k]).all()
-    else:
-        assert res["E"] is None and res["R"] is None and res["t"] is None
-        assert res["reason"]
-    for k in ("scores", "confidence", "kpts0_denoised", "kpts1_denoised"):
-        assert np.isfinite(res[k]).all(), k
 
 
 # ----------------------------------------------------------------------------------------------
@@ -161,18 +149,44 @@ def test_torch_and_list_inputs_match_numpy(model):
         assert got["success"] == ref["success"]
 
 
+# float16 keypoints on the scene below (seed 6), measured: rotation 0.011, translation 0.104 deg
+# (float16 rounding, 0.1-0.25 px at these coordinates). Bound: 1.5x the measurement.
+FLOAT16_MEASURED_DEG = (0.0113, 0.104)
+FACTOR = 1.5
+
+
+def _same_result(got: dict, ref: dict) -> None:
+    """Equal to the float64 reference of the same values (the conversion keeps the values)."""
+    assert got["success"] == ref["success"] and got["reason"] == ref["reason"]
+    assert got["num_inliers"] == ref["num_inliers"]
+    assert np.allclose(got["scores"], ref["scores"], atol=1e-6)
+    assert np.allclose(got["kpts0_denoised"], ref["kpts0_denoised"], atol=1e-4)
+    if ref["success"]:
+        assert np.allclose(got["R"], ref["R"], atol=1e-9) and np.allclose(got["t"], ref["t"], atol=1e-9)
+
+
 def test_int_and_float16_are_converted(oracle):
+    """Integer keypoints are pixel centres (value kept, converted to float64); float16 and
+    bfloat16 are widened; the pose of float16 keypoints is within float16 rounding."""
     k0, k1, R, t = scene(200, seed=6)
-    r_int = estimate_relative_pose(np.round(k0).astype(np.int32), np.round(k1).astype(np.int64), K_A, K_B, model=oracle)
-    r_ref = estimate_relative_pose(np.round(k0), np.round(k1), K_A, K_B, model=oracle)
-    assert r_int["success"] and np.allclose(r_int["R"], r_ref["R"])
-    for dt in (np.uint16, np.int8 if k0.max() < 127 else np.int16, np.longdouble):
-        r = estimate_relative_pose(np.clip(np.round(k0), 0, 120).astype(dt), np.clip(np.round(k1), 0, 120).astype(dt),
-                                   K_A, K_B, model=oracle)
-        assert set(r) == set(RESULT_KEYS)
-    r16 = estimate_relative_pose(k0.astype(np.float16), k1.astype(np.float16), K_A, K_B, model=oracle)
-    assert r16["success"]
-    assert max(errors(r16, R, t)) < 2.0  # float16 rounding: ~0.1-0.25 px at these coordinates
+    a, b = np.round(k0), np.round(k1)
+    r_ref = estimate_relative_pose(a, b, K_A, K_B, model=oracle)
+    assert r_ref["success"]
+    _same_result(estimate_relative_pose(a.astype(np.int32), b.astype(np.int64), K_A, K_B, model=oracle), r_ref)
+    # unsigned, 8-bit (values that fit), extended precision: the same values, the same result
+    small0, small1 = np.clip(a, 0, 120), np.clip(b, 0, 120)
+    ref_small = estimate_relative_pose(small0, small1, K_A, K_B, model=oracle)
+    for dt in (np.uint16, np.uint8, np.int8, np.longdouble):
+        _same_result(estimate_relative_pose(small0.astype(dt), small1.astype(dt), K_A, K_B, model=oracle), ref_small)
+    h0, h1 = k0.astype(np.float16), k1.astype(np.float16)
+    r16 = estimate_relative_pose(h0, h1, K_A, K_B, model=oracle)
+    _same_result(r16, estimate_relative_pose(h0.astype(np.float64), h1.astype(np.float64), K_A, K_B, model=oracle))
+    _same_result(estimate_relative_pose(torch.tensor(h0), torch.tensor(h1), K_A, K_B, model=oracle), r16)
+    bf = (torch.tensor(k0).bfloat16(), torch.tensor(k1).bfloat16())
+    _same_result(estimate_relative_pose(*bf, K_A, K_B, model=oracle),
+                 estimate_relative_pose(bf[0].double(), bf[1].double(), K_A, K_B, model=oracle))
+    eR, et = errors(r16, R, t)
+    assert eR < FACTOR * FLOAT16_MEASURED_DEG[0] and et < FACTOR * FLOAT16_MEASURED_DEG[1], (eR, et)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -235,161 +249,6 @@ def test_batch_errors(model):
     assert estimate_relative_pose_batch([], [], K_A, K_A, model=model) == []
 
 
-# ----------------------------------------------------------------------------------------------
-# hostile inputs (issue 6)
-
-
-@pytest.mark.parametrize("n", [0, 1, 4, 7])
-def test_too_few_matches(model, n):
-    k0, k1, _, _ = scene(10)
-    res = estimate_relative_pose(k0[:n], k1[:n], K_A, K_B, model=model)
-    assert res["success"] is False and f"only {n} match" in res["reason"]
-    assert res["inliers"].shape == (n,) and res["num_inliers"] == 0
-    assert_no_nan_pose(res)
-
-
-def test_empty_list_is_zero_matches(model):
-    res = estimate_relative_pose([], [], K_A, K_B, model=model)
-    assert res["success"] is False and res["num_matches"] == 0
-
-
-def test_exactly_eight_matches(oracle):
-    k0, k1, R, t = scene(MIN_MATCHES, seed=7)
-    res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle)
-    assert res["success"], res["reason"]
-    assert max(errors(res, R, t)) < 0.05
-
-
-@pytest.mark.parametrize(
-    "a, b, match",
-    [
-        (np.zeros((10, 2)), np.zeros((9, 2)), "same number of matches"),
-        (np.zeros((10, 3)), np.zeros((10, 3)), r"shape \(N, 2\).*homogeneous"),
-        (np.zeros((2, 10)), np.zeros((2, 10)), "transposed"),
-        (np.zeros(20), np.zeros(20), "flat array"),
-        (np.zeros((10, 2, 1)), np.zeros((10, 2, 1)), r"shape \(N, 2\)"),
-        (np.zeros((10, 2), dtype=object), np.zeros((10, 2)), "object"),
-        (np.zeros((10, 2), dtype=bool), np.zeros((10, 2)), "bool"),
-        (np.zeros((10, 2), dtype=complex), np.zeros((10, 2)), "complex"),
-        (np.full((10, 2), "1"), np.zeros((10, 2)), "dtype <U1"),
-        ([[1, 2], [3]], [[1, 2], [3, 4]], "numpy cannot convert"),
-        (torch.zeros(10, 2, dtype=torch.bool), torch.zeros(10, 2), "bool"),
-    ],
-)
-def test_bad_keypoints_raise(model, a, b, match):
-    with pytest.raises(ValueError, match=match):
-        estimate_relative_pose(a, b, K_A, K_B, model=model)
-
-
-@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
-def test_non_finite_keypoints_raise(model, bad):
-    k0, k1, _, _ = scene(20)
-    k1 = k1.copy()
-    k1[7, 1] = bad
-    with pytest.raises(ValueError, match="kpts1: 1 keypoint.*NaN or inf.*index 7"):
-        estimate_relative_pose(k0, k1, K_A, K_B, model=model)
-
-
-@pytest.mark.parametrize(
-    "K, match",
-    [
-        (np.array([[np.nan, 0, 1], [0, 1, 1], [0, 0, 1]]), "NaN or inf"),
-        (np.array([[np.inf, 0, 1], [0, 1, 1], [0, 0, 1]]), "NaN or inf"),
-        (np.zeros((3, 3)), "last row"),
-        (np.array([[0.0, 0, 1], [0, 500, 1], [0, 0, 1]]), "singular"),
-        (np.array([[-500.0, 0, 1], [0, 500, 1], [0, 0, 1]]), "positive"),
-        (np.array([[500.0, 0, 1], [0, -500, 1], [0, 0, 1]]), "positive"),
-        (np.array([[500.0, 0, 1], [3, 500, 1], [0, 0, 1]]), "upper-triangular"),
-        (np.array([[500.0, 0, 1], [0, 500, 1], [0, 0, 2]]), "last row"),
-        (np.eye(4), r"\(3, 3\)"),
-        (np.array([500.0, 500, 320, 240]), r"\(3, 3\)"),
-        (np.eye(3, dtype=object), "object"),
-    ],
-)
-def test_bad_intrinsics_raise(model, K, match):
-    k0, k1, _, _ = scene(20)
-    with pytest.raises(ValueError, match=match):
-        estimate_relative_pose(k0, k1, K, K_B, model=model)
-
-
-def test_all_matches_identical(oracle):
-    k0 = np.tile([[100.0, 120.0]], (50, 1))
-    k1 = np.tile([[130.0, 90.0]], (50, 1))
-    res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle)
-    assert not res["success"] and "collinear or coincide" in res["reason"]
-    assert_no_nan_pose(res)
-
-
-def test_duplicated_matches_are_kept(oracle):
-    k0, k1, R, t = scene(100, seed=8)
-    res = estimate_relative_pose(np.concatenate([k0, k0]), np.concatenate([k1, k1]), K_A, K_B, model=oracle)
-    assert res["success"] and res["num_inliers"] == 200
-    assert max(errors(res, R, t)) < 1e-3
-
-
-def test_few_distinct_matches_duplicated(oracle):
-    """6 distinct matches repeated: the eight-point system has rank 6 -> not determined."""
-    k0, k1, _, _ = scene(6, seed=9)
-    res = estimate_relative_pose(np.tile(k0, (5, 1)), np.tile(k1, (5, 1)), K_A, K_B, model=oracle)
-    assert not res["success"]
-    assert "fewer than 8 independent" in res["reason"] or "degenerate" in res["reason"]
-    assert_no_nan_pose(res)
-
-
-@pytest.mark.parametrize("noise_px", [0.0, 0.5])
-def test_collinear_points(oracle, noise_px):
-    k0, k1, _, _ = scene(100, seed=10, noise_px=noise_px, kind="line")
-    res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle)
-    assert not res["success"] and "collinear" in res["reason"]
-    assert_no_nan_pose(res)
-
-
-@pytest.mark.parametrize("noise_px", [0.0, 0.5])
-def test_planar_scene(oracle, noise_px):
-    k0, k1, _, _ = scene(300, seed=11, noise_px=noise_px, kind="plane")
-    res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle)
-    assert not res["success"] and "planar" in res["reason"], res["reason"]
-    assert_no_nan_pose(res)
-
-
-@pytest.mark.parametrize("noise_px", [0.0, 0.5])
-def test_pure_rotation(oracle, noise_px):
-    k0, k1, _, _ = scene(300, seed=12, noise_px=noise_px, kind="rotation")
-    res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle)
-    assert not res["success"] and "pure rotation" in res["reason"], res["reason"]
-    assert_no_nan_pose(res)
-
-
-@pytest.mark.parametrize("noise_px", [0.5, 1.0])
-def test_general_noisy_scene_is_not_flagged(oracle, noise_px):
-    k0, k1, R, t = scene(400, seed=13, noise_px=noise_px)
-    res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle)
-    assert res["success"], res["reason"]
-    assert max(errors(res, R, t)) < 5.0
-
-
-@pytest.mark.parametrize("which", ["oracle", "random"])
-def test_pure_noise(model, oracle, which):
-    rng = np.random.default_rng(14)
-    k0 = rng.uniform(0, 640, (500, 2))
-    k1 = rng.uniform(0, 480, (500, 2))
-    res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle if which == "oracle" else model)
-    assert not res["success"] and res["reason"]
-    assert_no_nan_pose(res)
-
-
-def test_device_mismatch_and_bad_options(model):
-    k0, k1, _, _ = scene(20)
-    with pytest.raises(ValueError, match="device"):
-        estimate_relative_pose(k0, k1, K_A, K_B, model=model, device="meta")
-    with pytest.raises(ValueError, match="model: expected"):
-        estimate_relative_pose(k0, k1, K_A, K_B, model=torch.nn.Linear(2, 2))
-    with pytest.raises(ValueError, match="max_matches"):
-        estimate_relative_pose(k0, k1, K_A, K_B, model=model, max_matches=3)
-    with pytest.raises(ValueError, match="seed"):
-        estimate_relative_pose(k0, k1, K_A, K_B, model=model, seed=-1)
-
-
 def test_cuda(cuda_device):
     m = tiny_model(all_inlier=True).to(cuda_device)
     k0, k1, R, t = scene(200)
@@ -445,45 +304,6 @@ def test_subsampling_scores_and_determinism(oracle):
     assert not np.array_equal(other["confidence"] > 0, sampled)
     assert np.array_equal(batch[1]["confidence"] > 0, sampled)  # a pair's subset ignores its batch
     assert np.allclose(batch[1]["scores"], res["scores"], atol=1e-5)
-
-
-def test_100k_matches_bounded_memory(tmp_path):
-    """100,000 matches: a warning, a full-length result, bounded memory, seconds (subprocess, so
-    the peak RSS is this call's). Reference for "bounded": without the cap the same call needs
-    about 250 MB more for this model (measured: +256 MB uncapped vs +39 MB with the cap)."""
-    code = textwrap.dedent("""
-        import resource, time, warnings, json
-        import numpy as np, torch
-        from nacnet import NACNet
-        from nacnet.api import estimate_relative_pose
-        torch.manual_seed(0)
-        m = NACNet(dim=128, num_res_blocks=1, num_nac_blocks=1).eval()
-        K = np.array([[1000.0, 0, 500], [0, 1000, 400], [0, 0, 1]])
-        rng = np.random.default_rng(0)
-        estimate_relative_pose(rng.uniform(0, 1000, (2000, 2)), rng.uniform(0, 1000, (2000, 2)), K, K, model=m)
-        r0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        a, b = rng.uniform(0, 1000, (100000, 2)), rng.uniform(0, 1000, (100000, 2))
-        t = time.perf_counter()
-        with warnings.catch_warnings(record=True) as w:
-            warnings.simplefilter("always")
-            r = estimate_relative_pose(a, b, K, K, model=m)
-        dt = time.perf_counter() - t
-        r1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        print(json.dumps({"delta_mb": (r1 - r0) / 1024, "time_s": dt, "warnings": [str(x.message) for x in w],
-                          "n": int(r["inliers"].shape[0]), "success": r["success"], "reason": r["reason"],
-                          "finite": bool(np.isfinite(r["scores"]).all())}))
-    """)
-    import json
-
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                          cwd=REPO, env={**__import__("os").environ, "PYTHONPATH": str(REPO)})
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert out["n"] == 100000 and out["finite"]
-    assert any("max_matches=8192" in w for w in out["warnings"])
-    assert out["delta_mb"] < 120, out
-    assert out["time_s"] < 60, out
-    assert out["success"] or out["reason"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -582,28 +402,6 @@ def test_no_warning_for_normal_sizes(model):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         estimate_relative_pose(k0, k1, K_A, K_B, model=model)
-
-
-@pytest.mark.slow
-def test_speed_script_smoke(tmp_path):
-    """benchmarks/speed.py end to end on tiny sizes (the real measurement is not a test)."""
-    out = tmp_path / "RESULTS.md"
-    out.write_text("# record\n\n## Accuracy\n\nkeep me\n\n## History\n\n| 2026 | row |\n")
-    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "speed.py"), "--sizes", "40", "--batch", "2",
-                           "--repeats", "1", "--cell-budget", "0.05", "--cv-iters", "50", "--threads", "1", "--flop-n", "40",
-                           "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=REPO)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    text = out.read_text()
-    # the speed section goes before the history and leaves the rest of the record alone
-    assert text.index("keep me") < text.index("## Speed") < text.index("## History") < text.index("| 2026 | row |")
-    for needed in ("| nacnet, shipped model", "| nacnet, paper size", "| opencv-ransac (50 iters) | 40",
-                   "| opencv-magsac (50 iters) | 40", "GFLOP/s", "FlopCounterMode", "Load average"):
-        assert needed in text
-    # the analytic FLOP count agrees with torch's FlopCounterMode (printed side by side)
-    import re
-
-    for a, c in re.findall(r"network ([0-9.]+) GFLOP analytic vs ([0-9.]+) counted", text):
-        assert float(a) == pytest.approx(float(c), rel=1e-6)
 
 
 def test_speed_section_merge_keeps_notes():

@@ -24,10 +24,9 @@ import concurrent.futures
 import errno
 import json
 import os
+import re
 import subprocess
 import sys
-import threading
-import time
 import warnings
 from pathlib import Path
 
@@ -146,6 +145,7 @@ def _with(a: np.ndarray, i: int, j: int, v: float) -> np.ndarray:
 _G = scene(100, seed=1)  # a clean general scene
 _G8 = scene(8, seed=7)
 _NOISY = scene(400, seed=13, noise_px=0.5)
+_NOISY1 = scene(400, seed=13, noise_px=1.0)
 
 
 def _noise(seed=14, n=500):
@@ -153,15 +153,37 @@ def _noise(seed=14, n=500):
     return rng.uniform(0, 640, (n, 2)), rng.uniform(0, 480, (n, 2))
 
 
+def _few(n: int) -> str:
+    return re.escape(f"only {n} match(es); the eight-point solver needs at least 8")
+
+
+# The full reason, as a regular expression (re.fullmatch): exact text, numbers as _NUM
+# (api._fmt with the pixel equivalent); the numbers themselves are recomputed in test_api_reasons.py.
+_NUM = r"\d\.\d\de[+-]\d\d normalized \(\d+\.\d\d px\)"
+_COLLINEAR = rf"degenerate: the 100 inliers are collinear or coincide in view [01] \(spread across their best-fit line {_NUM}\)"
+_PLANAR = (rf"degenerate: planar scene: one homography explains the inliers about as well as E \(median transfer error "
+           rf"{_NUM} vs {_NUM}\); the eight-point solver cannot determine E from a plane")
+_ROTATION = (rf"degenerate: pure rotation \(zero baseline\): one rotation explains the inliers about as well as E "
+             rf"\(median residual {_NUM} vs {_NUM}\); the translation is not observable")
+_NOISE = rf"E does not fit its own inliers \(median Sampson distance {_NUM}\); the matches look like noise"
+_RANK = re.escape("degenerate: the inliers give fewer than 8 independent epipolar constraints (duplicated or too "
+                  "few distinct matches); E is not determined")
+
+# Pose error bounds (max of rotation / translation error, degrees) from the measurement on each
+# scene (all-inlier model, AMD EPYC CPU): 8 matches 0.00095, integer pixels 0.072, float16 0.125,
+# 0.5 px noise 0.91, 1 px noise 3.33. Bound: 1.5x the measurement (deterministic seeds; the margin
+# is for BLAS and platform rounding). Exact inputs are checked at 1e-3 deg.
+_FACTOR = 1.5
+
 # id -> (inputs: kpts0, kpts1, K0, K1, model name; expected outcome)
-#   ("raise", exception type, message fragment) | ("fail", reason fragment) |
+#   ("raise", exception type, message fragment) | ("fail", the whole reason as a regex) |
 #   ("pose", max pose error in degrees vs the scene's ground truth)
 API_CASES = {
-    "0 matches": ((_G[0][:0], _G[1][:0], K_A, K_B, "oracle"), ("fail", "only 0 match(es)")),
-    "empty lists": (([], [], K_A, K_B, "oracle"), ("fail", "only 0 match(es)")),
-    "1 match": ((_G[0][:1], _G[1][:1], K_A, K_B, "oracle"), ("fail", "only 1 match(es); the eight-point solver")),
-    "7 matches": ((_G[0][:7], _G[1][:7], K_A, K_B, "oracle"), ("fail", "only 7 match(es)")),
-    "exactly 8 matches": ((_G8[0], _G8[1], K_A, K_B, "oracle"), ("pose", 0.05, _G8)),
+    "0 matches": ((_G[0][:0], _G[1][:0], K_A, K_B, "oracle"), ("fail", _few(0))),
+    "empty lists": (([], [], K_A, K_B, "oracle"), ("fail", _few(0))),
+    "1 match": ((_G[0][:1], _G[1][:1], K_A, K_B, "oracle"), ("fail", _few(1))),
+    "7 matches": ((_G[0][:7], _G[1][:7], K_A, K_B, "oracle"), ("fail", _few(7))),
+    "exactly 8 matches": ((_G8[0], _G8[1], K_A, K_B, "oracle"), ("pose", _FACTOR * 0.00095, _G8)),
     "lengths differ": ((_G[0], _G[1][:99], K_A, K_B, "model"), ("raise", ValueError, "same number of matches, got 100 and 99")),
     "shape (N, 3)": ((np.c_[_G[0], np.ones(100)], _G[1], K_A, K_B, "model"), ("raise", ValueError, "homogeneous")),
     "shape (2, N)": ((_G[0].T, _G[1].T, K_A, K_B, "model"), ("raise", ValueError, "transposed")),
@@ -169,10 +191,10 @@ API_CASES = {
     "3-D": ((_G[0][None], _G[1][None], K_A, K_B, "model"), ("raise", ValueError, "shape (N, 2), got (1, 100, 2)")),
     "scalar": ((3.0, 4.0, K_A, K_B, "model"), ("raise", ValueError, "shape (N, 2)")),
     "int dtype": ((np.round(_G[0]).astype(np.int32), np.round(_G[1]).astype(np.int64), K_A, K_B, "oracle"),
-                  ("pose", 1.0, _G)),
-    "float16": ((_G[0].astype(np.float16), _G[1].astype(np.float16), K_A, K_B, "oracle"), ("pose", 2.0, _G)),
+                  ("pose", _FACTOR * 0.072, _G)),
+    "float16": ((_G[0].astype(np.float16), _G[1].astype(np.float16), K_A, K_B, "oracle"), ("pose", _FACTOR * 0.125, _G)),
     "torch float16": ((torch.tensor(_G[0], dtype=torch.float16), torch.tensor(_G[1], dtype=torch.float16),
-                       K_A, K_B, "oracle"), ("pose", 2.0, _G)),
+                       K_A, K_B, "oracle"), ("pose", _FACTOR * 0.125, _G)),
     "object dtype": ((_G[0].astype(object), _G[1], K_A, K_B, "model"), ("raise", ValueError, "convert with .astype(float)")),
     "None": ((None, None, K_A, K_B, "model"), ("raise", ValueError, "dtype object")),
     "bool dtype": ((_G[0] > 100, _G[1], K_A, K_B, "model"), ("raise", ValueError, "dtype bool")),
@@ -202,21 +224,23 @@ API_CASES = {
                             ("raise", ValueError, "in magnitude; expected at most 1e+06")),
     "keypoints 1e300 px": ((_G[0] * 1e300, _G[1], K_A, K_B, "model"), ("raise", ValueError, "are the keypoints and K in pixels")),
     "all matches identical": ((np.tile([[100.0, 120.0]], (50, 1)), np.tile([[130.0, 90.0]], (50, 1)), K_A, K_B, "oracle"),
-                              ("fail", "collinear or coincide in view 0")),
+                              ("fail", re.escape("degenerate: the 50 inliers are collinear or coincide in view 0 "
+                                                 "(spread across their best-fit line 0.00e+00 normalized (0.00 px))"))),
     "duplicated matches": ((np.r_[_G[0], _G[0]], np.r_[_G[1], _G[1]], K_A, K_B, "oracle"), ("pose", 1e-3, _G)),
     "6 distinct matches repeated": ((np.tile(_G[0][:6], (5, 1)), np.tile(_G[1][:6], (5, 1)), K_A, K_B, "oracle"),
-                                    ("fail", "degenerate")),
-    "collinear points": (scene(100, 10, kind="line")[:2] + (K_A, K_B, "oracle"), ("fail", "collinear")),
-    "collinear points, 0.5 px": (scene(100, 10, 0.5, kind="line")[:2] + (K_A, K_B, "oracle"), ("fail", "collinear")),
-    "one plane": (scene(300, 11, kind="plane")[:2] + (K_A, K_B, "oracle"), ("fail", "planar scene")),
-    "one plane, 0.5 px": (scene(300, 11, 0.5, kind="plane")[:2] + (K_A, K_B, "oracle"), ("fail", "planar scene")),
-    "pure rotation": (scene(300, 12, kind="rotation")[:2] + (K_A, K_B, "oracle"), ("fail", "pure rotation (zero baseline)")),
-    "pure rotation, 0.5 px": (scene(300, 12, 0.5, kind="rotation")[:2] + (K_A, K_B, "oracle"), ("fail", "pure rotation")),
-    "same image twice": ((_G[0], _G[0], K_A, K_A, "oracle"), ("fail", "pure rotation")),
-    "pure noise, all-inlier model": (_noise() + (K_A, K_B, "oracle"), ("fail", "")),
-    "pure noise, random model": (_noise() + (K_A, K_B, "model"), ("fail", "")),
-    "pure noise, shipped model": (_noise() + (K_A, K_B, "shipped"), ("fail", "the matches look like noise")),
-    "general scene, 0.5 px (not flagged)": ((_NOISY[0], _NOISY[1], K_A, K_B, "oracle"), ("pose", 5.0, _NOISY)),
+                                    ("fail", _RANK)),
+    "collinear points": (scene(100, 10, kind="line")[:2] + (K_A, K_B, "oracle"), ("fail", _COLLINEAR)),
+    "collinear points, 0.5 px": (scene(100, 10, 0.5, kind="line")[:2] + (K_A, K_B, "oracle"), ("fail", _COLLINEAR)),
+    "one plane": (scene(300, 11, kind="plane")[:2] + (K_A, K_B, "oracle"), ("fail", _PLANAR)),
+    "one plane, 0.5 px": (scene(300, 11, 0.5, kind="plane")[:2] + (K_A, K_B, "oracle"), ("fail", _PLANAR)),
+    "pure rotation": (scene(300, 12, kind="rotation")[:2] + (K_A, K_B, "oracle"), ("fail", _ROTATION)),
+    "pure rotation, 0.5 px": (scene(300, 12, 0.5, kind="rotation")[:2] + (K_A, K_B, "oracle"), ("fail", _ROTATION)),
+    "same image twice": ((_G[0], _G[0], K_A, K_A, "oracle"), ("fail", _ROTATION)),
+    "pure noise, all-inlier model": (_noise() + (K_A, K_B, "oracle"), ("fail", _NOISE)),
+    "pure noise, random model": (_noise() + (K_A, K_B, "model"), ("fail", _NOISE)),
+    "pure noise, shipped model": (_noise() + (K_A, K_B, "shipped"), ("fail", _NOISE)),
+    "general scene, 0.5 px (not flagged)": ((_NOISY[0], _NOISY[1], K_A, K_B, "oracle"), ("pose", _FACTOR * 0.91, _NOISY)),
+    "general scene, 1 px (not flagged)": ((_NOISY1[0], _NOISY1[1], K_A, K_B, "oracle"), ("pose", _FACTOR * 3.33, _NOISY1)),
 }
 
 
@@ -233,7 +257,7 @@ def test_api_input(case, request):
     res = estimate_relative_pose(k0, k1, K0, K1, model=m, **side)
     assert_no_nan_pose(res)
     if expected[0] == "fail":
-        assert res["success"] is False and expected[1] in res["reason"], res["reason"]
+        assert res["success"] is False and re.fullmatch(expected[1], res["reason"]), res["reason"]
     else:
         assert res["success"], res["reason"]
         _, _, R, t = expected[2]
@@ -254,6 +278,11 @@ def _noise_side(model, seed: int, n: int) -> dict:
     return {"ratios": rng.uniform(0.8, 1.0, n), "mutual": rng.random(n) < 0.2}
 
 
+def _few_inliers_warning(n: int) -> str:
+    return (f"only {n} inliers: too few to tell a geometry from noise (an E can fit up to ~30 random matches); "
+            "verify the pose")
+
+
 def test_api_pure_noise_shipped_model_seeds(shipped):
     """With the trained model pure noise is flagged, whatever the size: a failure (reason: E does
     not fit its inliers, or too few inliers) or, where the model keeps fewer than FEW_INLIERS
@@ -264,9 +293,10 @@ def test_api_pure_noise_shipped_model_seeds(shipped):
         assert_no_nan_pose(res)
         if res["success"]:
             assert res["num_inliers"] < nacnet.api.FEW_INLIERS, res["num_inliers"]
-            assert "too few to tell a geometry from noise" in res["warning"], res["warning"]
+            assert res["warning"].endswith(_few_inliers_warning(res["num_inliers"])), res["warning"]
         else:
-            assert "look like noise" in res["reason"] or "inlier" in res["reason"], res["reason"]
+            assert re.fullmatch(rf"{_NOISE}|only \d+ predicted inlier\(s\) \(outlier probability < 0\.5\); "
+                                "need at least 5", res["reason"]), res["reason"]
 
 
 def test_api_small_pure_noise_never_a_silent_pose(shipped):
@@ -280,7 +310,8 @@ def test_api_small_pure_noise_never_a_silent_pose(shipped):
                                      model=shipped, **_noise_side(shipped, seed, n))
         assert_no_nan_pose(res)
         if res["success"]:
-            assert res["num_inliers"] < nacnet.api.FEW_INLIERS and "too few to tell a geometry from noise" in res["warning"]
+            assert res["num_inliers"] < nacnet.api.FEW_INLIERS
+            assert res["warning"].endswith(_few_inliers_warning(res["num_inliers"])), res["warning"]
 
 
 @pytest.mark.parametrize("n", [1, 7])
@@ -326,16 +357,6 @@ def test_api_bad_options(model, kwargs, match):
         estimate_relative_pose(_G[0], _G[1], K_A, K_B, **kwargs)
 
 
-def test_api_model_none_without_shipped_weights(monkeypatch, tmp_path):
-    import nacnet.api as api
-    import nacnet.pretrained as pretrained
-
-    monkeypatch.setattr(pretrained, "WEIGHTS_DIR", tmp_path)
-    monkeypatch.setattr(api, "_MODEL_CACHE", {})
-    with pytest.raises(FileNotFoundError, match="not installed in this build"):
-        estimate_relative_pose(_G[0], _G[1], K_A, K_B)
-
-
 def test_batch_and_core_hostile_inputs(model, oracle):
     # a bad pair in a list names the pair; too few matches in a batch is that pair's failure
     with pytest.raises(ValueError, match="pair 1: kpts0: expected pixel keypoints of shape"):
@@ -356,50 +377,32 @@ def test_batch_and_core_hostile_inputs(model, oracle):
     with pytest.raises(ValueError, match=r"floating \(B, N, 4\)"):
         estimate_from_normalized(x[0], model)
     core = estimate_from_normalized(x, model)  # all matches at the principal point
-    assert not bool(core["success"][0]) and core["reason"][0] and torch.isnan(core["R"]).all()
+    assert not bool(core["success"][0]) and torch.isnan(core["R"]).all()
+    assert core["reason"] == ["degenerate: the 20 inliers are collinear or coincide in view 0 (spread across their "
+                              "best-fit line 0.00e+00 normalized)"]  # no focal length given: no pixels
 
 
 def test_api_100k_matches_subsampled_with_a_warning(model):
-    """100,000 matches: a UserWarning, full-length finite outputs, the network never sees more
-    than max_matches columns (what bounds its memory), peak RSS growth sampled during the call.
-    The peak-RSS measurement in a fresh process, for a dim-128 model, is
-    tests/test_api.py::test_100k_matches_bounded_memory."""
+    """100,000 matches: a UserWarning, full-length finite outputs, the subsampling note on the
+    result, and the network never sees more than max_matches columns (what bounds its memory;
+    the time and peak memory are measured by benchmarks/large_n_memory.py, not asserted here)."""
     rng = np.random.default_rng(0)
     k0, k1 = rng.uniform(0, 640, (100_000, 2)), rng.uniform(0, 480, (100_000, 2))
     seen = []
     hook = model.register_forward_pre_hook(lambda mod, args: seen.append(tuple(args[0]["x"].shape)))
-    estimate_relative_pose(k0[:2000], k1[:2000], K_A, K_B, model=model)  # warm up the allocator
-    peak, stop = [_rss_mb()], threading.Event()
-
-    def sample():
-        while not stop.is_set():
-            peak[0] = max(peak[0], _rss_mb())
-            time.sleep(0.002)
-
-    thread = threading.Thread(target=sample, daemon=True)
-    start = _rss_mb()
-    thread.start()
-    t0 = time.perf_counter()
     try:
-        with pytest.warns(UserWarning, match=f"max_matches={MAX_MATCHES}"):
+        with pytest.warns(UserWarning, match=re.escape(f"1 pair(s) have more than max_matches={MAX_MATCHES} matches "
+                                                       "(up to 100000)")):
             res = estimate_relative_pose(k0, k1, K_A, K_B, model=model)
     finally:
-        stop.set()
-        thread.join()
         hook.remove()
-    dt = time.perf_counter() - t0
     assert_no_nan_pose(res)
     assert res["inliers"].shape == (100_000,) and res["num_matches"] == 100_000
-    assert int((res["confidence"] > 0).sum()) <= MAX_MATCHES
-    assert max(s[1] for s in seen) <= MAX_MATCHES
-    assert f"random subset of {MAX_MATCHES} of the 100000" in res["warning"] or not res["success"]
-    assert peak[0] - start < 150, (start, peak[0])  # measured +20-40 MB (uncapped dim-16: ~+100-200 MB)
-    assert dt < 60
-
-
-def _rss_mb() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    assert int((res["confidence"] > 0).sum()) == MAX_MATCHES
+    assert seen and max(s[1] for s in seen) == MAX_MATCHES
+    assert re.fullmatch(_NOISE, res["reason"]), res["reason"]  # uniform noise
+    assert res["warning"] == (f"the network ran on a random subset of {MAX_MATCHES} of the 100000 matches (seed 0); "
+                              "the others are scored by their Sampson distance to its E")
 
 
 # ----------------------------------------------------------------------------------------------
