@@ -63,6 +63,12 @@ def shared_data() -> str:
     return require_shared(SHARED_DATA)
 
 
+@pytest.fixture
+def needs_lund_door() -> str:
+    """The lund_door development set (``usefixtures``), skipped or failed as :func:`require_shared`."""
+    return require_shared(os.path.join(SHARED_DATA, "lund_door", "pairs.txt"), "the lund_door development set")
+
+
 @pytest.fixture(scope="module")
 def model():
     """A seeded random dim-16 NACNet (``helpers.tiny_model()``)."""

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import SHARED_DATA
+from conftest import SHARED_DATA, require_shared
 from nacnet.cli import main
 from nacnet.official import convert_checkpoint, infer_stage, load_official, official_layout, torch_load
 from nacnet.pretrained import load_pretrained, read_weights
@@ -33,8 +33,7 @@ TOL = {"f64": 1e-10, "f32": 1e-5}
 
 @pytest.fixture(scope="module")
 def ref() -> Path:
-    if not (REF / "stage2.ckpt").is_file():
-        pytest.skip(f"official NACNet fixtures not found at {REF}")
+    require_shared(REF / "stage2.ckpt", "official NACNet fixtures")
     return REF
 
 

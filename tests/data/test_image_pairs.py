@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import require_shared
 import torch
 from torch.utils.data import DataLoader
 
@@ -17,7 +18,7 @@ from nacnet.data.sample import collate
 
 DATA_ROOT = Path(os.environ.get("NACNET_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))  # as tests/conftest.py
 LUND = DATA_ROOT / "lund_door"
-needs_data = pytest.mark.skipif(not (LUND / "pairs.txt").is_file(), reason="lund_door development set not found")
+needs_data = pytest.mark.usefixtures("needs_lund_door")  # skips, or fails under NACNET_REQUIRE_SHARED=1
 
 # a valid line: identity-ish K, 10 degrees about y, t along x
 _c, _s = np.cos(np.radians(10)), np.sin(np.radians(10))
@@ -146,8 +147,7 @@ def test_list_sets_real():
 @pytest.fixture(scope="module")
 def lund_ds(tmp_path_factory):
     """The first two lund_door pairs with a per-module cache (SIFT is paid once)."""
-    if not (LUND / "pairs.txt").is_file():
-        pytest.skip("lund_door development set not found")
+    require_shared(LUND / "pairs.txt", "the lund_door development set")
     cache = tmp_path_factory.mktemp("cache")
     pairs = read_pairs_file(LUND / "pairs.txt")[:2]
     ds = ImagePairDataset(LUND, cache_dir=cache, pairs=pairs)

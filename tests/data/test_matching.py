@@ -12,12 +12,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import require_shared
 
 from nacnet.data import matching as M
 
 DATA_ROOT = Path(os.environ.get("NACNET_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))  # as tests/conftest.py
 LUND = DATA_ROOT / "lund_door"
-needs_data = pytest.mark.skipif(not (LUND / "pairs.txt").is_file(), reason="lund_door development set not found")
+needs_data = pytest.mark.usefixtures("needs_lund_door")  # skips, or fails under NACNET_REQUIRE_SHARED=1
 
 
 def _first_pair() -> tuple[Path, Path, np.ndarray, np.ndarray, np.ndarray]:
@@ -43,8 +44,7 @@ def real_pair():
 @pytest.fixture(scope="module")
 def small_images(tmp_path_factory):
     """Two 320-px crops of a real pair saved as PNG (fast SIFT for cache tests)."""
-    if not (LUND / "pairs.txt").is_file():
-        pytest.skip("lund_door development set not found")
+    require_shared(LUND / "pairs.txt", "the lund_door development set")
     p0, p1, *_ = _first_pair()
     d = tmp_path_factory.mktemp("small")
     out = []

@@ -8,7 +8,6 @@ directions (the pseudo-GT is up to a similarity).
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -35,11 +34,9 @@ TOL_DIR_DEG = 3.0
 
 @pytest.fixture(scope="module")
 def lund(tmp_path_factory):
-    from conftest import SHARED_DATA
+    from conftest import SHARED_DATA, require_shared
 
-    shared_data = os.path.abspath(SHARED_DATA)
-    if not os.path.isdir(shared_data):
-        pytest.skip(f"shared data not found at {shared_data}")
+    shared_data = require_shared(SHARED_DATA)
     src = Path(shared_data) / "lund_door" / "images"
     photos = tmp_path_factory.mktemp("photos") / "lund"
     (photos / "images").mkdir(parents=True)

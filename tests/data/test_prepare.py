@@ -13,6 +13,7 @@ import cv2
 import h5py
 import numpy as np
 import pytest
+from conftest import require_shared
 from helpers import essential_np
 
 from nacnet.cli import main as cli_main
@@ -30,8 +31,7 @@ SHARED_DATA = os.environ.get("NACNET_SHARED_DATA", str(Path(__file__).resolve().
 @pytest.fixture(scope="module")
 def set_folder(tmp_path_factory) -> Path:
     src = Path(SHARED_DATA).resolve() / "lund_door"
-    if not (src / "pairs.txt").is_file():
-        pytest.skip(f"shared data not found at {src}")
+    require_shared(src / "pairs.txt", "the lund_door development set")
     root = tmp_path_factory.mktemp("door3")
     (root / "images").mkdir()
     for name in IMAGES:

@@ -15,6 +15,7 @@ import os
 import cv2
 import numpy as np
 import pytest
+from conftest import require_shared
 import torch
 
 from nacnet.cli import main as cli_main
@@ -241,9 +242,7 @@ def test_parse_and_config_errors():
 @pytest.fixture
 def lund_door(shared_data):
     path = os.path.join(shared_data, "lund_door")
-    if not os.path.isdir(path):
-        pytest.skip("lund_door not in the shared data")
-    return path
+    return require_shared(path, "lund_door in the shared data")
 
 
 @pytest.mark.slow
