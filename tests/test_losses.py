@@ -31,6 +31,20 @@ def test_model_loss_zero_at_gt_and_clamped():
     assert model_loss(E_bad, v, clamp=1e9).item() >= model_loss(E_bad, v).item()
 
 
+def test_model_loss_hand_computed():
+    """R = I, t = (1, 0, 0) (E = [t]x): the epipolar lines are horizontal, so the symmetric
+    epipolar distance of (p, q) <-> (p', q') is (q - q')^2 in each view: d = 2 (q - q')^2.
+    Matches with q - q' = 0, 0.1, 0.5 give d = 0, 0.02, 0.5; clamped at 0.1: mean 0.04. The
+    second pair, t = (0, 1, 0), has vertical lines: d = 2 (p - p')^2. E's scale does not matter."""
+    E = torch.tensor([[[0.0, 0, 0], [0, 0, -1], [0, 1, 0]], [[0.0, 0, 1], [0, 0, 0], [-1, 0, 0]]], dtype=torch.float64)
+    E[1] *= 7.0
+    v = torch.tensor([[[0.3, 0.2, -0.4, 0.2], [0.0, 0.1, 0.5, 0.0], [0.1, -0.2, 0.2, 0.3]],
+                      [[0.2, 0.3, 0.2, -0.4], [0.1, 0.0, 0.0, 0.5], [0.0, 0.0, 0.5, 0.5]]], dtype=torch.float64)
+    np.testing.assert_allclose(model_loss(E, v).numpy(), [0.04, (0.0 + 0.02 + 0.1) / 3], rtol=1e-12)
+    np.testing.assert_allclose(model_loss(E, v, clamp=1e9).numpy(), [0.52 / 3, 0.52 / 3], rtol=1e-12)
+    np.testing.assert_allclose(model_loss(E, v, clamp=0.01).numpy(), [0.02 / 3, 0.02 / 3], rtol=1e-12)
+
+
 def test_noise_loss_hand_computed():
     x_clean = torch.zeros(1, 3, 4)
     x_den = torch.tensor([[[3.0, 4.0, 0.0, 1.0], [0.0, 0.0, 6.0, 8.0], [100.0, 100, 100, 100]]])
