@@ -7,7 +7,7 @@ Sections (the same grouping as ``docs/robustness.md``):
    through :func:`nacnet.cli.main` with ``capfd`` (file-descriptor capture, so the C libraries'
    stderr output counts too) and, for a subset, as real processes (``python -m nacnet``);
 3. files: ``pairs.txt``, OANet HDF5, weights, and the data sources built from them;
-4. training faults: non-finite loss / gradient, interrupted and disk-full checkpoint writes;
+4. training faults: non-finite loss / gradient (interrupted and disk-full checkpoint writes: tests/training/test_checkpoint.py);
 5. properties (hypothesis): finite in -> finite out, never NaN as a pose, invariances.
 
 Every case asserts its documented outcome: an exception type and a message fragment, or
@@ -21,7 +21,6 @@ training (pure noise), the shipped weights.
 from __future__ import annotations
 
 import concurrent.futures
-import errno
 import json
 import os
 import re
@@ -957,26 +956,7 @@ def test_training_skips_nan_inf_loss_and_nan_gradient(tmp_path, monkeypatch):
     assert all(torch.isfinite(v).all() for v in final.values())
 
 
-@pytest.mark.parametrize("exc", [OSError(errno.ENOSPC, "No space left on device"), KeyboardInterrupt()],
-                         ids=["disk full", "interrupted"])
-def test_failed_checkpoint_write_keeps_the_last_good_one(tmp_path, monkeypatch, exc):
-    from nacnet.training import checkpoint as ckpt
-
-    path = tmp_path / "last.pt"
-    good = {"format": ckpt.FORMAT, "format_version": 1, "model": {"w": torch.ones(20, 20)}, "model_conf": {}, "step": 5}
-    ckpt.atomic_save(good, path)
-    before = path.read_bytes()
-
-    def failing(obj, f):
-        f.write(b"PK\x03\x04 half a checkpoint" * 200)  # part of it reached the disk
-        f.flush()
-        raise exc
-
-    monkeypatch.setattr(ckpt, "_write", failing)
-    with pytest.raises(type(exc)):
-        ckpt.atomic_save({**good, "step": 10}, path)
-    assert path.read_bytes() == before and ckpt.load_checkpoint(path)["step"] == 5
-    assert not list(tmp_path.glob(".*.tmp"))  # the partial temp file is gone
+# (a failed checkpoint write keeping the last good one: tests/training/test_checkpoint.py, one home)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -23,8 +23,10 @@ def test_line_fitting_quick(tmp_path):
     # inlier noise is N(0, 0.02^2) per axis: mean |distance to the line| = 0.02 sqrt(2 / pi)
     assert abs(before - 0.02 * np.sqrt(2 / np.pi)) < 0.002
     assert after < 0.95 * before
+    # inlier F1 measured 0.460 (--quick, seeded; AMD EPYC CPU); labelling every point an inlier
+    # scores 2 * 0.1 / 1.1 = 0.18 (100 inliers of 1000). Bound: the measurement / 1.5 = 0.31.
     f1 = float(re.search(r"F1 ([0-9.]+)", proc.stdout).group(1))
-    assert 0.0 <= f1 <= 1.0
+    assert 0.460 / 1.5 < f1 <= 1.0, f1
     assert out.is_file() and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list(out.parent.glob(".*tmp*"))
 
