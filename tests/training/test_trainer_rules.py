@@ -233,3 +233,26 @@ def test_ddp_run_resumed_matches_an_uninterrupted_run(tmp_path, tiny_config, wri
     assert single["world_size"] == 1
     a, b = _weights(out / "weights.pt"), _weights(tmp_path / "single" / "weights.pt")
     assert all(torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-5) for k in a)
+
+
+# ----------------------------------------------------------------------------------------------
+# data loading workers; the batch / world-size rule
+
+
+def test_loader_workers_give_the_same_run(tmp_path, tiny_config):
+    """num_workers = 2 (worker processes build the batches) trains exactly like num_workers = 0:
+    the batch order comes from the seeded sampler. (The tiny synthetic source builds pair i from
+    its own seed, so this does not exercise the per-worker seeding of random augmentation.)"""
+    a = train(resolve_config(tiny_config(steps=4, num_workers=0)), out_dir=tmp_path / "w0")
+    b = train(resolve_config(tiny_config(steps=4, num_workers=2)), out_dir=tmp_path / "w2")
+    assert a["steps"] == b["steps"] == 4
+    wa, wb = _weights(tmp_path / "w0" / "weights.pt"), _weights(tmp_path / "w2" / "weights.pt")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_batch_size_must_divide_among_the_processes(tmp_path, tiny_config):
+    conf = resolve_config(tiny_config(steps=2, batch_size=4))
+    three = DistInfo(rank=0, world_size=3, local_rank=0, device=torch.device("cpu"))
+    with pytest.raises(ValueError) as info:
+        trainer_mod._train(conf, tmp_path, False, three)
+    assert str(info.value) == "train.batch_size=4 is not divisible by the number of processes (3)"
