@@ -238,7 +238,10 @@ def compile_available() -> tuple[bool, str]:
     return True, ""
 
 
-_eight_point = stage("weighted eight-point")(weighted_eight_point)  # timed apart from the network
+@stage("weighted eight-point")  # timed apart from the network
+def _eight_point(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """:func:`nacnet.geometry.weighted_eight_point`, looked up at call time (so it can be patched)."""
+    return weighted_eight_point(x, w)
 
 # ----------------------------------------------------------------------------------------------
 # softplus off the slow path
