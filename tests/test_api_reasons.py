@@ -345,3 +345,21 @@ def test_a_clean_pose_has_no_reason_and_no_warning(oracle):
         res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle)
     _assert_pose(res, R, t)
     assert res["warning"] == "" and res["num_cheirality"] == 200
+
+
+def test_reason_untrusted_quality(oracle):
+    """The quality gate (nacnet.quality): a pose that passes every check but scores below
+    ``min_quality`` (default QUALITY_MIN = 0.55) is a failure with its own reason; min_quality=0
+    returns the same pose. The weak-cheirality scene scores low (measured 0.32)."""
+    from nacnet.quality import QUALITY_MIN
+
+    k0, k1, R, t = behind_scene(40, 60)
+    res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle)
+    assert res["success"] is False and res["E"] is None and res["R"] is None and res["t"] is None
+    assert 0.0 <= res["quality"] < QUALITY_MIN == 0.55
+    assert res["reason"] == (f"untrusted: quality {res['quality']:.2f} < 0.55 (support {res['support']} of "
+                             f"{res['num_inliers']} predicted inliers within 1 px, nacnet.quality); the pose is "
+                             "likely wrong (min_quality=0 returns it anyway)")
+    kept = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle, min_quality=0)
+    _assert_pose(kept, R, t)
+    assert kept["quality"] == res["quality"]
