@@ -6,12 +6,18 @@ Examples::
     nacnet prepare --from colmap /data/scene/sparse/0 --images /data/scene/images \\
         --out scene-sift-2000.hdf5 --min-covisibility 100 --max-pairs-per-image 10
     nacnet prepare --from photos /data/my_photos --out ~/sets/my_scene [--format hdf5]
+    nacnet prepare --from photos ../shared/data/photos/bundler_et --out ~/sets/bundler_et \
+        --model datasets/scenes/bundler_et          # reuse a committed model: no SfM
+    nacnet prepare --from registry datasets --out ~/.cache/nacnet/registry_sets   # every set
 
 ``--from pairs/colmap`` write an OANet-layout HDF5 file, read by
 :class:`nacnet.data.oanet_hdf5.OANetHDF5Dataset` (and by OANet-style code). ``--from photos``
 reconstructs a photo folder with pycolmap (:mod:`nacnet.data.photos`) and writes an image-pair
 set folder (the format of ``../shared/data``), plus with ``--format hdf5`` the OANet-layout file
-of its pairs (``SET/<name>-sift-<k>.hdf5``). See ``docs/data.md``.
+of its pairs (``SET/<name>-sift-<k>.hdf5``); ``--model datasets/scenes/<name>`` reuses a
+committed registry entry instead of running SfM, ``--export-entry NAME`` writes one after an SfM
+build. ``--from registry`` builds every scene of the scene registry (:mod:`nacnet.data.registry`)
+without SfM. See ``docs/data.md``.
 """
 
 from __future__ import annotations
@@ -25,13 +31,16 @@ HELP = ("write an OANet-layout HDF5 training/test file from an image-pair folder
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from nacnet.data.matching import DEFAULT_MAX_KEYPOINTS, MAX_IMAGE_SIZE
 
-    parser.add_argument("--from", dest="source", choices=("pairs", "colmap", "photos"), required=True,
+    parser.add_argument("--from", dest="source", choices=("pairs", "colmap", "photos", "registry"),
+                        required=True,
                         help="'pairs': a folder with pairs.txt (SuperGlue format: path0 path1 rot0 rot1 K0 K1 "
                              "T_0to1) and the images; 'colmap': a COLMAP model folder (cameras, images, points3D); "
-                             "'photos': a folder of photos (DIR/images/ if present), reconstructed with pycolmap")
-    parser.add_argument("input", metavar="PATH", help="the image-pair folder, the COLMAP model folder or the photo folder")
+                             "'photos': a folder of photos (DIR/images/ if present), reconstructed with pycolmap; "
+                             "'registry': the scene registry folder (datasets/): builds every set, no SfM")
+    parser.add_argument("input", metavar="PATH", help="the image-pair folder, the COLMAP model folder, the photo folder or the registry folder")
     parser.add_argument("--out", required=True, metavar="FILE.hdf5|SET",
-                        help="output file; --from photos: the set folder (a second run resumes it)")
+                        help="output file; --from photos: the set folder (a second run resumes it); --from registry: "
+                             "the folder that receives one set folder per scene")
     parser.add_argument("--images", metavar="DIR", help="--from colmap: folder the model's image names are relative to")
     parser.add_argument("--pairs-file", metavar="FILE",
                         help="--from pairs: a pairs file other than PATH/pairs.txt (image paths relative to PATH)")
@@ -70,6 +79,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="pseudo-GT check: also require the rotation to agree with PoseLib's within DEG "
                         "(default: not checked; the measured rule uses the support ratio alone)")
     g.add_argument("--seed", type=int, default=0, help="random seed of the mapper and the check (default 0)")
+    g.add_argument("--model", metavar="ENTRY",
+                   help="reuse a committed registry entry (datasets/scenes/<name>): no SfM, the entry's poses and "
+                        "pairs exactly (the selection and check options are then not used)")
+    g.add_argument("--export-entry", metavar="NAME",
+                   help="after the SfM build, write the registry entry datasets/scenes/NAME (see --registry)")
+    g.add_argument("--registry", metavar="DIR", help="registry folder for --export-entry (default: the repository's "
+                   "datasets/)")
+    r = parser.add_argument_group("--from registry")
+    r.add_argument("--scenes", metavar="NAMES", help="comma-separated scene names (default: every scene and the "
+                   "wide-baseline set)")
+    r.add_argument("--shared-data", metavar="DIR", help="the shared data root (default: $NACNET_SHARED_DATA or "
+                   "../shared/data beside the repository)")
 
 
 def _run_photos(args: argparse.Namespace) -> int:
@@ -83,6 +104,20 @@ def _run_photos(args: argparse.Namespace) -> int:
             raise ValueError(f"{flag} is not used by --from photos")
     if args.max_side < 64:
         raise ValueError(f"--max-side must be at least 64 px, got {args.max_side}")
+    if args.model is not None:
+        from pathlib import Path
+
+        from nacnet.data.registry import build_scene
+
+        entry = Path(args.model)
+        if not (entry / "entry.json").is_file():
+            raise FileNotFoundError(f"--model: no registry entry at {entry} (expected datasets/scenes/<name> with "
+                                    "entry.json)")
+        if args.export_entry is not None:
+            raise ValueError("--export-entry writes an entry from an SfM build; with --model nothing is rebuilt")
+        out = build_scene(entry.name, args.out, registry=entry.parent.parent, photo_folder=args.input)
+        print(f"wrote {out} from the registry entry {entry} (no SfM)")
+        return 0
     selection = PairSelection(max_rotation_deg=args.max_rotation, min_baseline=args.min_baseline,
                               min_covisibility=args.min_covis)
     rule = CheckRule()
@@ -96,6 +131,22 @@ def _run_photos(args: argparse.Namespace) -> int:
                               max_keypoints=args.max_keypoints)
     for line in summary.lines():
         print(line)
+    if args.export_entry is not None:
+        from nacnet.data.registry import default_registry, export_entry
+
+        d = export_entry(args.out, args.registry or default_registry(), args.export_entry, args.input)
+        print(f"wrote the registry entry {d} (add its record to registry.json: kind, role, source, licence)")
+    return 0
+
+
+def _run_registry(args: argparse.Namespace) -> int:
+    from nacnet.data.registry import build_registry
+
+    scenes = [s.strip() for s in args.scenes.split(",") if s.strip()] if args.scenes else None
+    done = build_registry(args.out, registry=args.input, shared_data=args.shared_data, scenes=scenes,
+                          progress=not args.no_progress)
+    for name, path in done.items():
+        print(f"{name}: {path}")
     return 0
 
 
@@ -108,6 +159,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--max-size must be positive, got {args.max_size}")
     if args.source == "photos":
         return _run_photos(args)
+    if args.source == "registry":
+        return _run_registry(args)
     common = dict(max_keypoints=args.max_keypoints, max_size=args.max_size, cache_dir=args.cache_dir,
                   progress=not args.no_progress, overwrite=args.overwrite)
     if args.source == "pairs":

@@ -446,7 +446,7 @@ def select_candidates(views: dict[int, _View], sel: PairSelection) -> tuple[list
 
 
 def _fmt(a: np.ndarray) -> str:
-    return " ".join(f"{float(v):.10g}" for v in np.asarray(a, np.float64).reshape(-1))
+    return " ".join(repr(float(v)) for v in np.asarray(a, np.float64).reshape(-1))  # exact float64 round trip
 
 
 def _check_out(out: Path, folder: Path) -> None:
