@@ -79,6 +79,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="pseudo-GT check: also require the rotation to agree with PoseLib's within DEG "
                         "(default: not checked; the measured rule uses the support ratio alone)")
     g.add_argument("--seed", type=int, default=0, help="random seed of the mapper and the check (default 0)")
+    g.add_argument("--mapper-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a pycolmap IncrementalMapperOptions field (repeatable), e.g. for driving "
+                        "sequences init_min_tri_angle=4 init_max_forward_motion=1")
     g.add_argument("--model", metavar="ENTRY",
                    help="reuse a committed registry entry (datasets/scenes/<name>): no SfM, the entry's poses and "
                         "pairs exactly (the selection and check options are then not used)")
@@ -125,10 +128,19 @@ def _run_photos(args: argparse.Namespace) -> int:
         rule = replace(rule, min_support_ratio=args.check_min_support)
     if args.check_max_rot_err is not None:
         rule = replace(rule, max_err_R=args.check_max_rot_err)
+    mapper = {}
+    for item in args.mapper_option:
+        key, sep, value = item.partition("=")
+        try:
+            mapper[key.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not key.strip():
+            raise ValueError(f"--mapper-option: expected KEY=NUMBER, got {item!r}")
     summary = build_photo_set(args.input, args.out, matcher=args.matcher, max_side=args.max_side, camera=args.camera,
                               selection=selection, rule=rule, seed=args.seed, cache_dir=args.cache_dir,
                               progress=not args.no_progress, hdf5=args.format == "hdf5",
-                              max_keypoints=args.max_keypoints)
+                              max_keypoints=args.max_keypoints, mapper_options=mapper or None)
     for line in summary.lines():
         print(line)
     if args.export_entry is not None:

@@ -238,9 +238,12 @@ def reconstruct(
     root: Path, names: list[str], work: Path, *, matcher: Matcher = "exhaustive", max_side: int = DEFAULT_MAX_SIDE,
     camera: CameraMode = "shared", seed: int = 0, progress: bool = True, log: Callable[[str], None] = print,
     times: dict[str, float] | None = None, reused: list[str] | None = None,
+    mapper_options: dict[str, float] | None = None,
 ) -> Path:
     """Run (or resume) pycolmap SfM of ``names`` under ``root`` in ``work`` and undistort;
-    returns the undistorted model folder (``work/undistorted/sparse``).
+    returns the undistorted model folder (``work/undistorted/sparse``). ``mapper_options``:
+    fields of ``pycolmap.IncrementalMapperOptions`` to override (e.g. driving sequences:
+    ``{"init_min_tri_angle": 4, "init_max_forward_motion": 1.0}``).
 
     Raises:
         ValueError: no model could be built (unrelated pictures, too little overlap or texture).
@@ -306,6 +309,10 @@ def reconstruct(
                              "reconstruction: are they photos of one scene, with overlap?")
         opts = pycolmap.IncrementalPipelineOptions()
         opts.random_seed = int(seed)
+        for key, value in (mapper_options or {}).items():
+            if not hasattr(opts.mapper, key) or key.startswith("_"):
+                raise ValueError(f"mapper option {key!r}: not a field of pycolmap.IncrementalMapperOptions")
+            setattr(opts.mapper, key, type(getattr(opts.mapper, key))(value))
         tmp = work / "sparse.partial"
         if tmp.exists():
             shutil.rmtree(tmp)
@@ -476,6 +483,7 @@ def build_photo_set(
     log: Callable[[str], None] = print,
     hdf5: bool = False,
     max_keypoints: int = DEFAULT_MAX_KEYPOINTS,
+    mapper_options: dict[str, float] | None = None,
 ) -> PhotoSetSummary:
     """Reconstruct a photo folder and write a checked image-pair set (see the module docstring).
 
@@ -492,6 +500,8 @@ def build_photo_set(
         hdf5: also write ``out/<name>-sift-<max_keypoints>.hdf5``, the OANet layout of the kept
             pairs (:func:`nacnet.data.prepare.prepare_from_pairs`: SIFT nearest-neighbour matches).
         max_keypoints: SIFT keypoints per image of that file (lineage: 2000).
+        mapper_options: overrides of ``pycolmap.IncrementalMapperOptions`` (see
+            :func:`reconstruct`); part of the reconstruction settings.
     Returns:
         a :class:`PhotoSetSummary`.
     Raises:
@@ -516,9 +526,11 @@ def build_photo_set(
     work = out / WORK_DIR
     settings = {"version": _SETTINGS_VERSION, "images": names, "matcher": matcher, "max_side": int(max_side),
                 "camera": camera, "seed": int(seed)}
+    if mapper_options:  # recorded only when given, so sets built before the option still resume
+        settings["mapper"] = {str(k): float(v) for k, v in sorted(mapper_options.items())}
     if (work / SETTINGS_FILE).is_file():
         old = json.loads((work / SETTINGS_FILE).read_text())
-        diff = sorted(k for k in settings if old.get(k) != settings[k])
+        diff = sorted(k for k in set(settings) | set(old) if old.get(k) != settings.get(k))
         if diff:
             raise ValueError(f"{out} was built with other settings ({', '.join(diff)} differ): give another --out, "
                              "or delete the folder to rebuild")
@@ -528,7 +540,8 @@ def build_photo_set(
     summary = PhotoSetSummary(out=out, images=len(names))
     t_start = time.perf_counter()
     und_model = reconstruct(root, names, work, matcher=matcher, max_side=max_side, camera=camera, seed=seed,
-                            progress=progress, log=log, times=summary.times, reused=summary.reused)
+                            progress=progress, log=log, times=summary.times, reused=summary.reused,
+                            mapper_options=mapper_options)
     pycolmap = _pycolmap()
     rec = pycolmap.Reconstruction(str(und_model))
     views = _views(rec)

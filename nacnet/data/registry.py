@@ -9,7 +9,7 @@ mapper** and gets the same pairs and poses exactly:
     every scene: ``type`` (``"photos"``: a folder of ``../shared/data/photos``; ``"gt"``: a shared
     set with true GT, used as it is), ``folder`` (relative to the shared data root), ``kind``
     (:data:`KINDS`), ``role`` (``"training"`` / ``"validation"``), ``source``, ``licence``,
-    ``non_commercial``, the build settings (``camera``, ``matcher``, ``max_side``, ``seed``)
+    ``non_commercial`` / ``licence_class``, the build settings (``camera``, ``matcher``, ``max_side``, ``seed``)
     and, for ``"gt"`` sets, the SHA-256 of their ``pairs.txt`` (the fixed pair list).
 ``datasets/scenes/<name>/model/``
     the reconstruction in COLMAP text format (``cameras.txt``, ``images.txt``, ``rigs.txt``,
@@ -107,6 +107,7 @@ class Scene:
     settings: dict[str, Any]
     pairs_sha256: str | None = None
     notes: str = ""
+    licence_class: str = ""
 
     @staticmethod
     def from_dict(name: str, d: dict[str, Any]) -> "Scene":
@@ -125,7 +126,8 @@ class Scene:
             raise ValueError(f"{where}: non_commercial must be true or false")
         return Scene(name=name, type=d["type"], folder=d["folder"], kind=d["kind"], role=d["role"], source=d["source"],
                      licence=d["licence"], non_commercial=d["non_commercial"], settings=dict(d.get("settings") or {}),
-                     pairs_sha256=d.get("pairs_sha256"), notes=str(d.get("notes") or ""))
+                     pairs_sha256=d.get("pairs_sha256"), notes=str(d.get("notes") or ""),
+                     licence_class=str(d.get("licence_class") or ""))
 
 
 def load_registry(registry: str | os.PathLike | None = None) -> dict[str, Scene]:
@@ -236,7 +238,7 @@ def export_entry(set_dir: str | os.PathLike, registry: str | os.PathLike, name: 
     entry = {
         "version": _FORMAT_VERSION,
         "name": name,
-        "settings": {k: settings[k] for k in ("matcher", "max_side", "camera", "seed")},
+        "settings": {k: settings[k] for k in ("matcher", "max_side", "camera", "seed", "mapper") if k in settings},
         "images": len(settings["images"]),
         "registered": len(names),
         "unregistered": sorted(set(settings["images"]) - set(names)),
