@@ -48,9 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="SIFT keypoints per image (default: %(default)s, the lineage's SIFT-2000)")
     parser.add_argument("--min-covisibility", type=int, default=50,
                         help="--from colmap: minimum number of 3D points seen by both images (default: %(default)s)")
-    parser.add_argument("--max-pairs-per-image", type=int, default=20,
-                        help="--from colmap: at most this many pairs per image, most co-visible first; "
-                             "0 = no limit (default: %(default)s)")
+    parser.add_argument("--max-pairs-per-image", type=int, default=None,
+                        help="--from colmap / photos: at most this many pairs per image, most co-visible first; "
+                             "0 = no limit (default: 20 for --from colmap, no limit for --from photos)")
     parser.add_argument("--max-size", type=int, default=MAX_IMAGE_SIZE,
                         help="downscale images whose long side exceeds this for SIFT (default: %(default)s px)")
     parser.add_argument("--cache-dir", metavar="DIR", help="feature/match cache (default: $NACNET_CACHE or ~/.cache/nacnet)")
@@ -121,8 +121,10 @@ def _run_photos(args: argparse.Namespace) -> int:
         out = build_scene(entry.name, args.out, registry=entry.parent.parent, photo_folder=args.input)
         print(f"wrote {out} from the registry entry {entry} (no SfM)")
         return 0
+    if args.max_pairs_per_image is not None and args.max_pairs_per_image < 0:
+        raise ValueError(f"--max-pairs-per-image must be >= 0 (0 = no limit), got {args.max_pairs_per_image}")
     selection = PairSelection(max_rotation_deg=args.max_rotation, min_baseline=args.min_baseline,
-                              min_covisibility=args.min_covis)
+                              min_covisibility=args.min_covis, max_pairs_per_image=args.max_pairs_per_image or None)
     rule = CheckRule()
     if args.check_min_support is not None:
         rule = replace(rule, min_support_ratio=args.check_min_support)
@@ -186,10 +188,11 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--pairs-file is for --from pairs; --from colmap chooses pairs by co-visibility")
         if args.min_covisibility < 1:
             raise ValueError(f"--min-covisibility must be positive, got {args.min_covisibility}")
-        if args.max_pairs_per_image < 0:
-            raise ValueError(f"--max-pairs-per-image must be >= 0 (0 = no limit), got {args.max_pairs_per_image}")
+        per_image = 20 if args.max_pairs_per_image is None else args.max_pairs_per_image
+        if per_image < 0:
+            raise ValueError(f"--max-pairs-per-image must be >= 0 (0 = no limit), got {per_image}")
         summary = prepare_from_colmap(args.input, args.images, args.out, min_covisibility=args.min_covisibility,
-                                      max_pairs_per_image=args.max_pairs_per_image or None, **common)
+                                      max_pairs_per_image=per_image or None, **common)
     for line in summary.lines():
         print(line)
     return 0
