@@ -452,6 +452,55 @@ def select_candidates(views: dict[int, _View], sel: PairSelection) -> tuple[list
 # the set
 
 
+def clear_exif_orientation(path: str | os.PathLike) -> bool:
+    """Set the EXIF ``Orientation`` tag (0x0112) of a JPEG file to 1 (as stored), in place.
+
+    pycolmap reconstructs and undistorts the pixels as stored and copies the source's EXIF into
+    the undistorted JPEG, but ``cv2.imread`` (every nacnet reader) and image viewers apply the
+    tag: an image tagged 6 or 8 (a phone held upright) would be read rotated by 90 deg against
+    its K and pose. Only the two bytes of the tag's value change (the pixels and every other byte
+    stay), so a set rebuilt from the registry gets identical files. The write is atomic.
+
+    Returns:
+        True when the tag was changed; False when the file is not a JPEG, has no EXIF
+        Orientation tag in IFD0, or it is already 1.
+    """
+    path = Path(path)
+    data = bytearray(path.read_bytes())
+    if data[:2] != b"\xff\xd8":
+        return False
+    i = 2
+    while i + 4 <= len(data) and data[i] == 0xFF:
+        marker = data[i + 1]
+        if marker in (0xD9, 0xDA):  # end of image / start of scan: no more metadata segments
+            return False
+        seg_end = i + 2 + int.from_bytes(data[i + 2:i + 4], "big")
+        if marker == 0xE1 and data[i + 4:i + 10] == b"Exif\x00\x00":
+            t = i + 10  # TIFF header
+            order = {b"II": "little", b"MM": "big"}.get(bytes(data[t:t + 2]))
+            if order is None:
+                return False
+            ifd = t + int.from_bytes(data[t + 4:t + 8], order)
+            if ifd + 2 > seg_end:
+                return False
+            for k in range(int.from_bytes(data[ifd:ifd + 2], order)):
+                e = ifd + 2 + 12 * k
+                if e + 12 > seg_end:
+                    return False
+                if int.from_bytes(data[e:e + 2], order) != 0x0112:
+                    continue
+                if int.from_bytes(data[e + 2:e + 4], order) != 3 or int.from_bytes(data[e + 8:e + 10], order) == 1:
+                    return False  # not a SHORT (malformed), or already 1
+                data[e + 8:e + 10] = (1).to_bytes(2, order)
+                tmp = path.with_name(f".{path.name}.orient.tmp")
+                tmp.write_bytes(bytes(data))
+                os.replace(tmp, path)
+                return True
+            return False
+        i = seg_end
+    return False
+
+
 def _fmt(a: np.ndarray) -> str:
     return " ".join(repr(float(v)) for v in np.asarray(a, np.float64).reshape(-1))  # exact float64 round trip
 
@@ -558,6 +607,7 @@ def build_photo_set(
             dst.parent.mkdir(parents=True, exist_ok=True)
             tmp = dst.with_name(f".{dst.name}.tmp")
             shutil.copyfile(src, tmp)
+            clear_exif_orientation(tmp)  # the pixels as stored, as the model has them
             os.replace(tmp, dst)
 
     # pairs

@@ -381,6 +381,7 @@ def build_scene(name: str, out: str | os.PathLike, *, registry: str | os.PathLik
         dst = img_out / n
         dst.parent.mkdir(parents=True, exist_ok=True)
         os.replace(work / "undistorted" / "images" / n, dst)
+        photos.clear_exif_orientation(dst)  # as build_photo_set: the pixels as stored
     for k, p in enumerate(pairs):
         v0, v1 = views[p["image0"]], views[p["image1"]]
         R = v1.R @ v0.R.T

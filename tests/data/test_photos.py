@@ -240,3 +240,40 @@ def test_find_images_skips_the_output_set_inside_the_folder(tmp_path):
         (tmp_path / name).write_bytes(b"x")
     root, names = find_images(tmp_path, exclude=tmp_path / "set")
     assert root == tmp_path and names == ["a.jpg", "sub/b.PNG"]
+
+
+@pytest.mark.parametrize("orientation", [6, 8, 3])
+def test_clear_exif_orientation_keeps_pixels_and_other_bytes(tmp_path, orientation):
+    """pycolmap keeps the source's EXIF in the undistorted JPEG; an Orientation tag other than 1
+    would make cv2.imread rotate the image against its K and pose. Reference: PIL's EXIF reader
+    and OpenCV's decoder with the orientation ignored."""
+    from PIL import Image
+
+    from nacnet.data.photos import clear_exif_orientation
+
+    rng = np.random.default_rng(0)
+    img = Image.fromarray(rng.integers(0, 255, (48, 80, 3), dtype=np.uint8))
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    exif[0x010F] = "TestMake"  # another IFD0 tag that must survive
+    path = tmp_path / "a.jpg"
+    img.save(path, quality=92, exif=exif.tobytes())
+    before = path.read_bytes()
+    raw = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    assert cv2.imread(str(path)).shape[:2] == ((80, 48) if orientation in (6, 8) else (48, 80))
+
+    assert clear_exif_orientation(path) is True
+    after = path.read_bytes()
+    assert len(after) == len(before) and sum(a != b for a, b in zip(before, after)) == 1
+    with Image.open(path) as im:
+        assert im.getexif()[0x0112] == 1 and im.getexif()[0x010F] == "TestMake"
+    np.testing.assert_array_equal(cv2.imread(str(path)), raw)  # now read as stored
+    assert clear_exif_orientation(path) is False  # already 1: untouched
+
+    plain = tmp_path / "b.jpg"
+    img.save(plain, quality=92)  # no EXIF at all
+    data = plain.read_bytes()
+    assert clear_exif_orientation(plain) is False and plain.read_bytes() == data
+    png = tmp_path / "c.png"
+    img.save(png)
+    assert clear_exif_orientation(png) is False
