@@ -82,6 +82,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--mapper-option", action="append", default=[], metavar="KEY=VALUE",
                    help="override a pycolmap IncrementalMapperOptions field (repeatable), e.g. for driving "
                         "sequences init_min_tri_angle=4 init_max_forward_motion=1")
+    g.add_argument("--sfm-max-features", type=int, default=None, metavar="N",
+                   help="SIFT keypoints per image of the reconstruction (default: pycolmap's 8192); exhaustive "
+                        "matching costs about N^2 per pair")
     g.add_argument("--model", metavar="ENTRY",
                    help="reuse a committed registry entry (datasets/scenes/<name>): no SfM, the entry's poses and "
                         "pairs exactly (the selection and check options are then not used)")
@@ -142,7 +145,8 @@ def _run_photos(args: argparse.Namespace) -> int:
     summary = build_photo_set(args.input, args.out, matcher=args.matcher, max_side=args.max_side, camera=args.camera,
                               selection=selection, rule=rule, seed=args.seed, cache_dir=args.cache_dir,
                               progress=not args.no_progress, hdf5=args.format == "hdf5",
-                              max_keypoints=args.max_keypoints, mapper_options=mapper or None)
+                              max_keypoints=args.max_keypoints, mapper_options=mapper or None,
+                              sift_max_features=args.sfm_max_features)
     for line in summary.lines():
         print(line)
     if args.export_entry is not None:

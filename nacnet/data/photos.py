@@ -238,12 +238,14 @@ def reconstruct(
     root: Path, names: list[str], work: Path, *, matcher: Matcher = "exhaustive", max_side: int = DEFAULT_MAX_SIDE,
     camera: CameraMode = "shared", seed: int = 0, progress: bool = True, log: Callable[[str], None] = print,
     times: dict[str, float] | None = None, reused: list[str] | None = None,
-    mapper_options: dict[str, float] | None = None,
+    mapper_options: dict[str, float] | None = None, sift_max_features: int | None = None,
 ) -> Path:
     """Run (or resume) pycolmap SfM of ``names`` under ``root`` in ``work`` and undistort;
     returns the undistorted model folder (``work/undistorted/sparse``). ``mapper_options``:
     fields of ``pycolmap.IncrementalMapperOptions`` to override (e.g. driving sequences:
-    ``{"init_min_tri_angle": 4, "init_max_forward_motion": 1.0}``).
+    ``{"init_min_tri_angle": 4, "init_max_forward_motion": 1.0}``). ``sift_max_features``: SIFT
+    keypoints per image of the reconstruction (``SiftExtractionOptions.max_num_features``;
+    None: pycolmap's 8192). Exhaustive matching costs about the square of it per pair.
 
     Raises:
         ValueError: no model could be built (unrelated pictures, too little overlap or texture).
@@ -270,6 +272,8 @@ def reconstruct(
         reused.append("features")
     ext = pycolmap.FeatureExtractionOptions()
     ext.max_image_size = int(max_side)
+    if sift_max_features is not None:
+        ext.sift.max_num_features = int(sift_max_features)
     with tqdm(total=len(names), initial=len(names) - sum(len(g) for g, _ in todo), desc="SIFT features", unit="img",
               disable=not progress) as bar:
         for g, cam in todo:
@@ -533,6 +537,7 @@ def build_photo_set(
     hdf5: bool = False,
     max_keypoints: int = DEFAULT_MAX_KEYPOINTS,
     mapper_options: dict[str, float] | None = None,
+    sift_max_features: int | None = None,
 ) -> PhotoSetSummary:
     """Reconstruct a photo folder and write a checked image-pair set (see the module docstring).
 
@@ -551,6 +556,8 @@ def build_photo_set(
         max_keypoints: SIFT keypoints per image of that file (lineage: 2000).
         mapper_options: overrides of ``pycolmap.IncrementalMapperOptions`` (see
             :func:`reconstruct`); part of the reconstruction settings.
+        sift_max_features: SIFT keypoints per image of the reconstruction (None: pycolmap's
+            8192); part of the reconstruction settings.
     Returns:
         a :class:`PhotoSetSummary`.
     Raises:
@@ -577,6 +584,10 @@ def build_photo_set(
                 "camera": camera, "seed": int(seed)}
     if mapper_options:  # recorded only when given, so sets built before the option still resume
         settings["mapper"] = {str(k): float(v) for k, v in sorted(mapper_options.items())}
+    if sift_max_features is not None:
+        if isinstance(sift_max_features, bool) or int(sift_max_features) != sift_max_features or sift_max_features < 64:
+            raise ValueError(f"sift_max_features: expected an integer >= 64 or None, got {sift_max_features!r}")
+        settings["sift_max_features"] = int(sift_max_features)
     if (work / SETTINGS_FILE).is_file():
         old = json.loads((work / SETTINGS_FILE).read_text())
         diff = sorted(k for k in set(settings) | set(old) if old.get(k) != settings.get(k))
@@ -590,7 +601,7 @@ def build_photo_set(
     t_start = time.perf_counter()
     und_model = reconstruct(root, names, work, matcher=matcher, max_side=max_side, camera=camera, seed=seed,
                             progress=progress, log=log, times=summary.times, reused=summary.reused,
-                            mapper_options=mapper_options)
+                            mapper_options=mapper_options, sift_max_features=sift_max_features)
     pycolmap = _pycolmap()
     rec = pycolmap.Reconstruction(str(und_model))
     views = _views(rec)

@@ -238,7 +238,8 @@ def export_entry(set_dir: str | os.PathLike, registry: str | os.PathLike, name: 
     entry = {
         "version": _FORMAT_VERSION,
         "name": name,
-        "settings": {k: settings[k] for k in ("matcher", "max_side", "camera", "seed", "mapper") if k in settings},
+        "settings": {k: settings[k] for k in ("matcher", "max_side", "camera", "seed", "mapper", "sift_max_features")
+                     if k in settings},
         "images": len(settings["images"]),
         "registered": len(names),
         "unregistered": sorted(set(settings["images"]) - set(names)),
