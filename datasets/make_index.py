@@ -61,6 +61,15 @@ def write_validation(shared: Path) -> dict:
     return doc
 
 
+def _settings_text(st: dict) -> str:
+    """camera / matcher / long side px / SIFT keypoints of the SfM / pairs-per-image cap (+ mapper)."""
+    parts = [st["camera"], st["matcher"], f"{st['max_side']} px", f"SIFT {st.get('sift_max_features', 8192)}",
+             f"<= {st['max_pairs_per_image']} pairs/img" if st.get("max_pairs_per_image") else "no pair cap"]
+    if st.get("mapper"):
+        parts.append("mapper " + ", ".join(f"{k}={v:g}" for k, v in st["mapper"].items()))
+    return " / ".join(parts)
+
+
 def write_readme(shared: Path, val: dict) -> None:
     scenes = load_registry(HERE)
     raw = json.loads((HERE / "registry.json").read_text())["scenes"]
@@ -83,7 +92,7 @@ def write_readme(shared: Path, val: dict) -> None:
          "median agreement of the pseudo-GT with PoseLib's pose on SIFT ratio matches (rotation / translation "
          "direction, deg), null-test z (matches on the pseudo-GT epipolar lines vs 40 wrong poses per pair). "
          "GT scenes: pairs of the shared set and its own GT check (SIFT+RANSAC vs GT, median error; null-test z).", "",
-         "| scene | kind | role | type | cameras / matcher / max side (px) | registered | pairs kept / candidates | median err R / t (deg) | null z | licence class |",
+         "| scene | kind | role | type | build settings | registered | pairs kept / candidates | median err R / t (deg) | null z | licence class |",
          "|---|---|---|---|---|---|---|---|---|---|"]
     tot = Counter()
     for n, s in scenes.items():
@@ -98,7 +107,7 @@ def write_readme(shared: Path, val: dict) -> None:
             if wrong:
                 raise ValueError(f"{n}: registry.json settings disagree with the entry's build (entry, record): {wrong}")
             f = e["figures"]
-            row = [n, s.kind, s.role, "pseudo-GT", f"{s.settings['camera']} / {s.settings['matcher']} / {s.settings['max_side']}",
+            row = [n, s.kind, s.role, "pseudo-GT", _settings_text(s.settings),
                    f"{e['registered']} of {e['images']}", f"{f['kept']} / {f['candidates']}",
                    f"{f['median_err_R']:.2f} / {f['median_err_t']:.2f}", f"{f['null_test']['z']}"]
             tot[s.role] += f["kept"]

@@ -140,3 +140,47 @@ def test_committed_registry_acceptance():
             assert (reg / "scenes" / name / "entry.json").is_file(), name
     for gt in ("strecha_castlep30", "middlebury_dino", "sceaux_castle", "bundler_kermit"):
         assert scenes[gt].role == "validation"
+
+
+def test_committed_scene_rebuilds_without_sfm(tmp_path, monkeypatch):
+    """A committed entry (bundler_et, 9 images) rebuilt from ../shared with SfM disabled: the
+    entry's pairs in order, T_0to1 equal to pycolmap's own composition of the committed model's
+    poses (1e-9), K equal to pycolmap's undistorted camera, the rotation angles the entry
+    recorded at export, and images readable in the orientation of their K."""
+    import cv2
+    import pycolmap
+
+    from conftest import SHARED_DATA
+    from nacnet.data.pose_check import pose_angles
+    from nacnet.data.registry import read_entry
+
+    reg = default_registry()
+    if not (reg / "scenes" / "bundler_et" / "entry.json").is_file():
+        pytest.skip("no committed bundler_et entry")
+    shared = Path(os.path.abspath(SHARED_DATA))
+    if not (shared / "photos" / "bundler_et").is_dir():
+        pytest.skip(f"shared photos not found at {shared}")
+    _no_sfm(monkeypatch)
+    out = build_scene("bundler_et", tmp_path / "bundler_et", registry=reg, shared_data=shared)
+    entry, recs = read_entry(reg, "bundler_et")
+    got = read_pairs_file(out / "pairs.txt")
+    assert [(p.path0.name, p.path1.name) for p in got] == [(r["image0"], r["image1"]) for r in recs]
+
+    model = pycolmap.Reconstruction(str(reg / "scenes" / "bundler_et" / "model"))
+    by_name = {im.name: im for im in model.images.values()}
+    cams = {c["camera_id"]: c for c in entry["undistorted_cameras"]}
+    for p, r in zip(got, recs):
+        i0, i1 = by_name[p.path0.name], by_name[p.path1.name]
+        T_ref = (i1.cam_from_world() * i0.cam_from_world().inverse()).matrix()
+        np.testing.assert_allclose(p.T_0to1[:3, :4], T_ref, atol=1e-9, rtol=0)
+        rot = pose_angles(p.T_0to1[:3, :3], np.array([1.0, 0, 0]), np.eye(3), np.array([1.0, 0, 0]))[0]
+        assert abs(rot - r["gt_rot_deg"]) < 2e-3
+        for K, name in ((p.K0, p.path0.name), (p.K1, p.path1.name)):
+            c = cams[entry["image_cameras"][name]]
+            cam = pycolmap.Camera.create_from_model_name(1, c["model"], 1.0, c["width"], c["height"])
+            cam.params = c["params"]
+            K_ref = np.array(cam.calibration_matrix())
+            K_ref[:2, 2] -= 0.5
+            np.testing.assert_allclose(K, K_ref, atol=1e-9, rtol=0)
+            img = cv2.imread(str(out / "images" / name))
+            assert img.shape[:2] == (c["height"], c["width"]), name
