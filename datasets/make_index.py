@@ -119,6 +119,11 @@ def write_readme(shared: Path, val: dict) -> None:
     if failed:
         L += ["Photo folders that gave no scene (`registry.json`, `failed`):", ""] \
             + [f"- `{n}` ({d['settings']}): {d['reason']}" for n, d in failed.items()] + [""]
+    pending = json.loads((HERE / "registry.json").read_text()).get("pending", {})
+    if pending:
+        L += ["Photo folders not in the registry yet (`registry.json`, `pending`: records ready, no SfM build "
+              "committed; build and export them as `docs/data.md` says): "
+              + ", ".join(f"`{n}` ({d['kind']}, {d['role']})" for n, d in pending.items()) + ".", ""]
     L += ["Why each photo folder's cameras and matcher (`registry.json`, `notes`):", ""]
     L += [f"- `{n}`: {s.notes.removeprefix('cameras: ')}" for n, s in scenes.items() if s.type == "photos"]
     L += ["", "## Validation (fixed pairs)", "",
