@@ -124,6 +124,19 @@ def write_readme(shared: Path, val: dict) -> None:
         L += ["Photo folders not in the registry yet (`registry.json`, `pending`: records ready, no SfM build "
               "committed; build and export them as `docs/data.md` says): "
               + ", ".join(f"`{n}` ({d['kind']}, {d['role']})" for n, d in pending.items()) + ".", ""]
+    L += ["Build settings (the SfM builds of 2026-12-20, 2 shared CPU cores; `benchmarks/RESULTS.md`, *Scene "
+          "registry*): cameras `shared` where a folder is one camera (one EXIF device, else one image size), "
+          "`per-image` for internet photos and for `opensfm_lund` (no model with one shared camera); `sequential` "
+          "matching for video frames, exhaustive otherwise; the KITTI sequences with the mapper's initial "
+          "triangulation angle at 4 deg and forward motion allowed (driving straight ahead). The pose check costs "
+          "1.5-3 s a candidate pair on that machine, so folders of 19 or more images keep at most 3-6 pairs per "
+          "image (most co-visible first); exhaustive matching at pycolmap's 8192 SIFT keypoints took ~0.9 s a "
+          "pair (12 min for 40 images), so the folders of 32 or more images were reconstructed with 2000-3000 "
+          "keypoints, and the training ones among them at 800 or 640 px. Low-texture or wide captures registered "
+          "fewer images with these settings (`gsdata_room`, `vork_blowtorch`, `vork_statue_of_liberty`, "
+          "`opensfm_lund`); re-runs of `gsdata_room` and `vork_blowtorch` at 1024 px with 8192 keypoints "
+          "registered the same 8 and 10 of 40 images: the captures, not the keypoint budget. A rebuild with "
+          "other settings is a reviewed change of the entry.", ""]
     L += ["Why each photo folder's cameras and matcher (`registry.json`, `notes`):", ""]
     L += [f"- `{n}`: {s.notes.removeprefix('cameras: ')}" for n, s in scenes.items() if s.type == "photos"]
     L += ["", "## Validation (fixed pairs)", "",
