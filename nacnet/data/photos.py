@@ -238,9 +238,14 @@ def reconstruct(
     root: Path, names: list[str], work: Path, *, matcher: Matcher = "exhaustive", max_side: int = DEFAULT_MAX_SIDE,
     camera: CameraMode = "shared", seed: int = 0, progress: bool = True, log: Callable[[str], None] = print,
     times: dict[str, float] | None = None, reused: list[str] | None = None,
+    mapper_options: dict[str, float] | None = None, sift_max_features: int | None = None,
 ) -> Path:
     """Run (or resume) pycolmap SfM of ``names`` under ``root`` in ``work`` and undistort;
-    returns the undistorted model folder (``work/undistorted/sparse``).
+    returns the undistorted model folder (``work/undistorted/sparse``). ``mapper_options``:
+    fields of ``pycolmap.IncrementalMapperOptions`` to override (e.g. driving sequences:
+    ``{"init_min_tri_angle": 4, "init_max_forward_motion": 1.0}``). ``sift_max_features``: SIFT
+    keypoints per image of the reconstruction (``SiftExtractionOptions.max_num_features``;
+    None: pycolmap's 8192). Exhaustive matching costs about the square of it per pair.
 
     Raises:
         ValueError: no model could be built (unrelated pictures, too little overlap or texture).
@@ -267,6 +272,8 @@ def reconstruct(
         reused.append("features")
     ext = pycolmap.FeatureExtractionOptions()
     ext.max_image_size = int(max_side)
+    if sift_max_features is not None:
+        ext.sift.max_num_features = int(sift_max_features)
     with tqdm(total=len(names), initial=len(names) - sum(len(g) for g, _ in todo), desc="SIFT features", unit="img",
               disable=not progress) as bar:
         for g, cam in todo:
@@ -306,6 +313,10 @@ def reconstruct(
                              "reconstruction: are they photos of one scene, with overlap?")
         opts = pycolmap.IncrementalPipelineOptions()
         opts.random_seed = int(seed)
+        for key, value in (mapper_options or {}).items():
+            if not hasattr(opts.mapper, key) or key.startswith("_"):
+                raise ValueError(f"mapper option {key!r}: not a field of pycolmap.IncrementalMapperOptions")
+            setattr(opts.mapper, key, type(getattr(opts.mapper, key))(value))
         tmp = work / "sparse.partial"
         if tmp.exists():
             shutil.rmtree(tmp)
@@ -445,8 +456,57 @@ def select_candidates(views: dict[int, _View], sel: PairSelection) -> tuple[list
 # the set
 
 
+def clear_exif_orientation(path: str | os.PathLike) -> bool:
+    """Set the EXIF ``Orientation`` tag (0x0112) of a JPEG file to 1 (as stored), in place.
+
+    pycolmap reconstructs and undistorts the pixels as stored and copies the source's EXIF into
+    the undistorted JPEG, but ``cv2.imread`` (every nacnet reader) and image viewers apply the
+    tag: an image tagged 6 or 8 (a phone held upright) would be read rotated by 90 deg against
+    its K and pose. Only the two bytes of the tag's value change (the pixels and every other byte
+    stay), so a set rebuilt from the registry gets identical files. The write is atomic.
+
+    Returns:
+        True when the tag was changed; False when the file is not a JPEG, has no EXIF
+        Orientation tag in IFD0, or it is already 1.
+    """
+    path = Path(path)
+    data = bytearray(path.read_bytes())
+    if data[:2] != b"\xff\xd8":
+        return False
+    i = 2
+    while i + 4 <= len(data) and data[i] == 0xFF:
+        marker = data[i + 1]
+        if marker in (0xD9, 0xDA):  # end of image / start of scan: no more metadata segments
+            return False
+        seg_end = i + 2 + int.from_bytes(data[i + 2:i + 4], "big")
+        if marker == 0xE1 and data[i + 4:i + 10] == b"Exif\x00\x00":
+            t = i + 10  # TIFF header
+            order = {b"II": "little", b"MM": "big"}.get(bytes(data[t:t + 2]))
+            if order is None:
+                return False
+            ifd = t + int.from_bytes(data[t + 4:t + 8], order)
+            if ifd + 2 > seg_end:
+                return False
+            for k in range(int.from_bytes(data[ifd:ifd + 2], order)):
+                e = ifd + 2 + 12 * k
+                if e + 12 > seg_end:
+                    return False
+                if int.from_bytes(data[e:e + 2], order) != 0x0112:
+                    continue
+                if int.from_bytes(data[e + 2:e + 4], order) != 3 or int.from_bytes(data[e + 8:e + 10], order) == 1:
+                    return False  # not a SHORT (malformed), or already 1
+                data[e + 8:e + 10] = (1).to_bytes(2, order)
+                tmp = path.with_name(f".{path.name}.orient.tmp")
+                tmp.write_bytes(bytes(data))
+                os.replace(tmp, path)
+                return True
+            return False
+        i = seg_end
+    return False
+
+
 def _fmt(a: np.ndarray) -> str:
-    return " ".join(f"{float(v):.10g}" for v in np.asarray(a, np.float64).reshape(-1))
+    return " ".join(repr(float(v)) for v in np.asarray(a, np.float64).reshape(-1))  # exact float64 round trip
 
 
 def _check_out(out: Path, folder: Path) -> None:
@@ -476,6 +536,8 @@ def build_photo_set(
     log: Callable[[str], None] = print,
     hdf5: bool = False,
     max_keypoints: int = DEFAULT_MAX_KEYPOINTS,
+    mapper_options: dict[str, float] | None = None,
+    sift_max_features: int | None = None,
 ) -> PhotoSetSummary:
     """Reconstruct a photo folder and write a checked image-pair set (see the module docstring).
 
@@ -492,6 +554,10 @@ def build_photo_set(
         hdf5: also write ``out/<name>-sift-<max_keypoints>.hdf5``, the OANet layout of the kept
             pairs (:func:`nacnet.data.prepare.prepare_from_pairs`: SIFT nearest-neighbour matches).
         max_keypoints: SIFT keypoints per image of that file (lineage: 2000).
+        mapper_options: overrides of ``pycolmap.IncrementalMapperOptions`` (see
+            :func:`reconstruct`); part of the reconstruction settings.
+        sift_max_features: SIFT keypoints per image of the reconstruction (None: pycolmap's
+            8192); part of the reconstruction settings.
     Returns:
         a :class:`PhotoSetSummary`.
     Raises:
@@ -516,9 +582,15 @@ def build_photo_set(
     work = out / WORK_DIR
     settings = {"version": _SETTINGS_VERSION, "images": names, "matcher": matcher, "max_side": int(max_side),
                 "camera": camera, "seed": int(seed)}
+    if mapper_options:  # recorded only when given, so sets built before the option still resume
+        settings["mapper"] = {str(k): float(v) for k, v in sorted(mapper_options.items())}
+    if sift_max_features is not None:
+        if isinstance(sift_max_features, bool) or int(sift_max_features) != sift_max_features or sift_max_features < 64:
+            raise ValueError(f"sift_max_features: expected an integer >= 64 or None, got {sift_max_features!r}")
+        settings["sift_max_features"] = int(sift_max_features)
     if (work / SETTINGS_FILE).is_file():
         old = json.loads((work / SETTINGS_FILE).read_text())
-        diff = sorted(k for k in settings if old.get(k) != settings[k])
+        diff = sorted(k for k in set(settings) | set(old) if old.get(k) != settings.get(k))
         if diff:
             raise ValueError(f"{out} was built with other settings ({', '.join(diff)} differ): give another --out, "
                              "or delete the folder to rebuild")
@@ -528,7 +600,8 @@ def build_photo_set(
     summary = PhotoSetSummary(out=out, images=len(names))
     t_start = time.perf_counter()
     und_model = reconstruct(root, names, work, matcher=matcher, max_side=max_side, camera=camera, seed=seed,
-                            progress=progress, log=log, times=summary.times, reused=summary.reused)
+                            progress=progress, log=log, times=summary.times, reused=summary.reused,
+                            mapper_options=mapper_options, sift_max_features=sift_max_features)
     pycolmap = _pycolmap()
     rec = pycolmap.Reconstruction(str(und_model))
     views = _views(rec)
@@ -545,6 +618,7 @@ def build_photo_set(
             dst.parent.mkdir(parents=True, exist_ok=True)
             tmp = dst.with_name(f".{dst.name}.tmp")
             shutil.copyfile(src, tmp)
+            clear_exif_orientation(tmp)  # the pixels as stored, as the model has them
             os.replace(tmp, dst)
 
     # pairs
