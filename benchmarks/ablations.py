@@ -43,7 +43,6 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
-
 def _campaign_sets() -> tuple[str, str]:
     """The campaign's training and held-out scene lists, read from ``cpu-campaign`` (one place)."""
     from nacnet.config import config_path, read_yaml
@@ -61,10 +60,18 @@ REAL_SOURCES = ("heldout", "photos")
 
 
 def common_overrides(args: argparse.Namespace) -> list[str]:
-    ov = [f"data.train.sources.dev.sets={DEV_SETS}", "data.train.sources.dev.weight=0.5",
-          "data.train.sources.synthetic.weight=0.5", f"data.val.sources.heldout.sets={HELDOUT_SETS}",
-          "data.val.sources.synthetic.num_pairs=128", "data.prepare=true", "train.val_every=0",
-          "train.snapshots=false", "train.tensorboard=false", "train.init_from=null"]
+    ov = [
+        f"data.train.sources.dev.sets={DEV_SETS}",
+        "data.train.sources.dev.weight=0.5",
+        "data.train.sources.synthetic.weight=0.5",
+        f"data.val.sources.heldout.sets={HELDOUT_SETS}",
+        "data.val.sources.synthetic.num_pairs=128",
+        "data.prepare=true",
+        "train.val_every=0",
+        "train.snapshots=false",
+        "train.tensorboard=false",
+        "train.init_from=null",
+    ]
     root = Path(os.path.expanduser(args.photo_root))
     sets = [s for s in PHOTO_VAL_SETS if (root / s / "pairs.txt").is_file()]
     if sets:
@@ -84,13 +91,25 @@ def stages(variant: str, seed: int, args: argparse.Namespace) -> list[tuple[str,
     stage1 = (f"stage1-{tag}-seed{seed}", "cpu-stage1", model + sched1 + seed_ov)
     if variant == "one-stage":
         steps = s1 + s2
-        return [(f"one-stage-seed{seed}", "cpu-stage2",
-                 model + seed_ov + [f"train.steps={steps}", "train.lr=1.0e-3",
-                                    f"train.lr_milestones=[{int(0.75 * steps)}]"])]
+        return [
+            (
+                f"one-stage-seed{seed}",
+                "cpu-stage2",
+                model
+                + seed_ov
+                + [f"train.steps={steps}", "train.lr=1.0e-3", f"train.lr_milestones=[{int(0.75 * steps)}]"],
+            )
+        ]
     init = f"train.init_from={args.out}/{stage1[0]}/weights.pt"
     if variant == "no-noise-head":
-        return [stage1, (f"stage2-nonoise-seed{seed}", "cpu-stage2",
-                         model + sched2 + seed_ov + [init, "model.mute_noise=true", "loss.noise=false"])]
+        return [
+            stage1,
+            (
+                f"stage2-nonoise-seed{seed}",
+                "cpu-stage2",
+                model + sched2 + seed_ov + [init, "model.mute_noise=true", "loss.noise=false"],
+            ),
+        ]
     return [stage1, (f"stage2-{tag}-seed{seed}", "cpu-stage2", model + sched2 + seed_ov + [init])]
 
 
@@ -100,8 +119,18 @@ def run_stage(name: str, config: str, overrides: list[str], args: argparse.Names
     if summary.is_file():
         print(f"{name}: done before, reused", flush=True)
         return json.loads(summary.read_text())
-    cmd = [sys.executable, "-m", "nacnet", "train", "--config", config, *common_overrides(args), *overrides,
-           "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "nacnet",
+        "train",
+        "--config",
+        config,
+        *common_overrides(args),
+        *overrides,
+        "--out",
+        str(out),
+    ]
     if (out / "last.pt").is_file():
         cmd.append("--resume")
     print(f"{name}: {' '.join(cmd[3:])}", flush=True)
@@ -124,11 +153,20 @@ def row_of(variant: str, seed: int, summaries: list[dict]) -> dict:
     def pooled(key: str) -> float:
         return sum(final[f"{src}/{key}"] * k for src, k in real) / max(n, 1)
 
-    row = {"variant": variant, "seed": seed, "train_pairs": pairs, "wall_s": wall, "real_pairs": int(n),
-           "mAP@5": pooled("mAP@5"), "mAP@10": pooled("mAP@10"), "AUC@5": pooled("AUC@5"),
-           "outlier_confidence": pooled("outlier_confidence"), "f1": pooled("f1"),
-           "effective_matches": pooled("effective_matches"),
-           "synthetic/mAP@5": final.get("synthetic/mAP@5", float("nan"))}
+    row = {
+        "variant": variant,
+        "seed": seed,
+        "train_pairs": pairs,
+        "wall_s": wall,
+        "real_pairs": int(n),
+        "mAP@5": pooled("mAP@5"),
+        "mAP@10": pooled("mAP@10"),
+        "AUC@5": pooled("AUC@5"),
+        "outlier_confidence": pooled("outlier_confidence"),
+        "f1": pooled("f1"),
+        "effective_matches": pooled("effective_matches"),
+        "synthetic/mAP@5": final.get("synthetic/mAP@5", float("nan")),
+    }
     for src, _ in real:
         row[f"{src}/mAP@5"] = final[f"{src}/mAP@5"]
     return row
@@ -136,15 +174,20 @@ def row_of(variant: str, seed: int, summaries: list[dict]) -> dict:
 
 def markdown(rows: list[dict]) -> str:
     srcs = [s for s in REAL_SOURCES if any(f"{s}/mAP@5" in r for r in rows)]
-    head = ("| variant | seed | real mAP@5 / @10 | " + " | ".join(f"{s} mAP@5" for s in srcs) +
-            " | real AUC@5 | outlier weight mass | F1 | effective matches | synthetic mAP@5 | training pairs | wall (min) |")
+    head = (
+        "| variant | seed | real mAP@5 / @10 | "
+        + " | ".join(f"{s} mAP@5" for s in srcs)
+        + " | real AUC@5 | outlier weight mass | F1 | effective matches | synthetic mAP@5 | training pairs | wall (min) |"
+    )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         per = " | ".join(f"{100 * r.get(f'{s}/mAP@5', float('nan')):.1f}" for s in srcs)
-        lines.append(f"| {r['variant']} | {r['seed']} | {100 * r['mAP@5']:.1f} / {100 * r['mAP@10']:.1f} | {per} | "
-                     f"{100 * r['AUC@5']:.1f} | {100 * r['outlier_confidence']:.1f} % | {100 * r['f1']:.1f} | "
-                     f"{r['effective_matches']:.0f} | {100 * r['synthetic/mAP@5']:.1f} | {r['train_pairs']} | "
-                     f"{r['wall_s'] / 60:.1f} |")
+        lines.append(
+            f"| {r['variant']} | {r['seed']} | {100 * r['mAP@5']:.1f} / {100 * r['mAP@10']:.1f} | {per} | "
+            f"{100 * r['AUC@5']:.1f} | {100 * r['outlier_confidence']:.1f} % | {100 * r['f1']:.1f} | "
+            f"{r['effective_matches']:.0f} | {100 * r['synthetic/mAP@5']:.1f} | {r['train_pairs']} | "
+            f"{r['wall_s'] / 60:.1f} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -155,8 +198,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps2", type=int, default=200, help="stage-2 steps (default 200)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
-    p.add_argument("--photo-root", default="~/.cache/nacnet/photo_sets",
-                   help="folder of the photo sets (validation sets used where built)")
+    p.add_argument(
+        "--photo-root",
+        default="~/.cache/nacnet/photo_sets",
+        help="folder of the photo sets (validation sets used where built)",
+    )
     p.add_argument("--markdown", default=None, help="also write the table here")
     p.add_argument("overrides", nargs="*", help="config overrides key=value for every stage (after --)")
     args = p.parse_args(argv)
@@ -170,8 +216,11 @@ def main(argv: list[str] | None = None) -> int:
             summaries = [run_stage(name, cfg, ov, args) for name, cfg, ov in stages(v, seed, args)]
             rows.append(row_of(v, seed, summaries))
             tmp = Path(args.out) / ".ablations.json.tmp"
-            tmp.write_text(json.dumps({"steps1": args.steps1, "steps2": args.steps2, "overrides": args.overrides,
-                                       "rows": rows}, indent=1))
+            tmp.write_text(
+                json.dumps(
+                    {"steps1": args.steps1, "steps2": args.steps2, "overrides": args.overrides, "rows": rows}, indent=1
+                )
+            )
             os.replace(tmp, Path(args.out) / "ablations.json")
     table = markdown(rows)
     print("\n" + table)

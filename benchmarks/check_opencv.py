@@ -87,8 +87,9 @@ def ransac_errors(u0, u1, K0, K1, R_gt, t_gt):
     x0 = cv2.undistortPoints(u0.reshape(-1, 1, 2), K0, None).reshape(-1, 2)
     x1 = cv2.undistortPoints(u1.reshape(-1, 1, 2), K1, None).reshape(-1, 2)
     f = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
-    E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), method=cv2.RANSAC, prob=0.999,
-                                   threshold=THRESHOLD_PX / f, maxIters=1000)
+    E, mask = cv2.findEssentialMat(
+        x0, x1, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=THRESHOLD_PX / f, maxIters=1000
+    )
     if E is None or E.shape[0] < 3 or E.shape[1] != 3:
         return 180.0, 90.0
     _, R, t, _ = cv2.recoverPose(E[:3], x0, x1, np.eye(3), mask=mask)  # several solutions: the first
@@ -118,8 +119,13 @@ def run_set(set_dir, matches="own", shuffles=0):
         for k in range(shuffles):
             perm = np.random.default_rng(k).permutation(len(u0))
             shuffled[k].append(ransac_errors(u0[perm], u1[perm], K0, K1, R_gt, t_gt))
-    out = {"set": os.path.basename(os.path.normpath(set_dir)), "pairs": len(errors), "matches": matches,
-           **oanet_map(errors), "errors": [list(map(float, x)) for x in errors]}
+    out = {
+        "set": os.path.basename(os.path.normpath(set_dir)),
+        "pairs": len(errors),
+        "matches": matches,
+        **oanet_map(errors),
+        "errors": [list(map(float, x)) for x in errors],
+    }
     if shuffles:
         out["shuffled_mAP@5"] = [oanet_map(e)["mAP@5"] for e in shuffled]
     return out
@@ -129,8 +135,12 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("sets", nargs="+", help="set folders (or a folder of set folders)")
     ap.add_argument("--json", help="write the results here")
-    ap.add_argument("--matches", choices=("own", "nacnet"), default="own",
-                    help="own SIFT + BFMatcher (default) or the benchmark's cached nacnet matches")
+    ap.add_argument(
+        "--matches",
+        choices=("own", "nacnet"),
+        default="own",
+        help="own SIFT + BFMatcher (default) or the benchmark's cached nacnet matches",
+    )
     ap.add_argument("--shuffles", type=int, default=0, help="also run on K random match orders")
     args = ap.parse_args(argv)
     dirs = []
@@ -138,8 +148,7 @@ def main(argv=None):
         if os.path.isfile(os.path.join(d, "pairs.txt")):
             dirs.append(d)
         else:
-            dirs += sorted(os.path.join(d, s) for s in os.listdir(d)
-                           if os.path.isfile(os.path.join(d, s, "pairs.txt")))
+            dirs += sorted(os.path.join(d, s) for s in os.listdir(d) if os.path.isfile(os.path.join(d, s, "pairs.txt")))
     start = time.time()
     results = [run_set(d, args.matches, args.shuffles) for d in dirs]
     extra = f" mAP@5 over {args.shuffles} match orders: min / mean / max |" if args.shuffles else ""
@@ -154,8 +163,18 @@ def main(argv=None):
     print(f"({time.time() - start:.0f} s; OpenCV {cv2.__version__})", file=sys.stderr)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"opencv": cv2.__version__, "threshold_px": THRESHOLD_PX, "ratio": RATIO,
-                       "matches": args.matches, "shuffles": args.shuffles, "sets": results}, f, indent=1)
+            json.dump(
+                {
+                    "opencv": cv2.__version__,
+                    "threshold_px": THRESHOLD_PX,
+                    "ratio": RATIO,
+                    "matches": args.matches,
+                    "shuffles": args.shuffles,
+                    "sets": results,
+                },
+                f,
+                indent=1,
+            )
 
 
 if __name__ == "__main__":

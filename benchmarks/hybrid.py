@@ -59,40 +59,85 @@ def build_cache(data_root: Path, weights: str | None, cache_dir: Path | None) ->
         return out
     torch.set_num_threads(1)
     model = load_pretrained(path, "cpu")
-    rows: dict[str, list[Any]] = {k: [] for k in ("set", "name", "kpts0", "kpts1", "K0", "K1", "ratios", "mutual",
-                                                  "scores", "net_inliers", "R_net", "t_net", "net_success",
-                                                  "R_ref", "t_ref", "R_gt", "t_gt", "time_net_s",
-                                                  "time_refine_s")}
+    rows: dict[str, list[Any]] = {
+        k: []
+        for k in (
+            "set",
+            "name",
+            "kpts0",
+            "kpts1",
+            "K0",
+            "K1",
+            "ratios",
+            "mutual",
+            "scores",
+            "net_inliers",
+            "R_net",
+            "t_net",
+            "net_success",
+            "R_ref",
+            "t_ref",
+            "R_gt",
+            "t_gt",
+            "time_net_s",
+            "time_refine_s",
+        )
+    }
     # warm-up (first-call allocations), untimed
     g = torch.Generator().manual_seed(0)
-    estimate_from_normalized(torch.rand(1, 256, 4, generator=g) - 0.5, model, max_matches=None, checks=False,
-                             ratios=torch.rand(1, 256, generator=g), mutual=torch.rand(1, 256, generator=g) < 0.5)
+    estimate_from_normalized(
+        torch.rand(1, 256, 4, generator=g) - 0.5,
+        model,
+        max_matches=None,
+        checks=False,
+        ratios=torch.rand(1, 256, generator=g),
+        mutual=torch.rand(1, 256, generator=g) < 0.5,
+    )
     for s in VAL_SETS:
         ds = ImagePairDataset(data_root / s, max_keypoints=2000)
         for i in tqdm(range(len(ds)), desc=f"network {s}", unit="pair"):
             smp = ds[i]
             x = torch.as_tensor(np.asarray(smp["x"], dtype=np.float32))[None]
-            side = {"ratios": torch.as_tensor(np.asarray(smp["ratios"], np.float32))[None],
-                    "mutual": torch.as_tensor(np.asarray(smp["mutual"], bool))[None]}
+            side = {
+                "ratios": torch.as_tensor(np.asarray(smp["ratios"], np.float32))[None],
+                "mutual": torch.as_tensor(np.asarray(smp["mutual"], bool))[None],
+            }
             # the paper's output (refine=False): network + weighted eight-point + cheirality, timed
             t0 = time.perf_counter()
             o = estimate_from_normalized(x, model, max_matches=None, seed=0, checks=False, refine=False, **side)
             ok = bool(o["success"][0])
             dt = time.perf_counter() - t0
             # the API's default RANSAC-free pose (refine=True, nacnet.refine), timed as a whole
-            f = torch.tensor([0.25 * float(smp["K0"][0, 0] + smp["K0"][1, 1] + smp["K1"][0, 0] + smp["K1"][1, 1])],
-                             dtype=torch.float64)
+            f = torch.tensor(
+                [0.25 * float(smp["K0"][0, 0] + smp["K0"][1, 1] + smp["K1"][0, 0] + smp["K1"][1, 1])],
+                dtype=torch.float64,
+            )
             t0 = time.perf_counter()
             o2 = estimate_from_normalized(x, model, max_matches=None, seed=0, checks=False, focal=f, **side)
             ok2 = bool(o2["success"][0])
             dt2 = time.perf_counter() - t0
             assert ok2 == ok and torch.equal(o2["scores"], o["scores"])  # the same network outputs
-            for k, v in (("set", s), ("name", smp["name"]), ("kpts0", smp["kpts0"]), ("kpts1", smp["kpts1"]),
-                         ("K0", smp["K0"]), ("K1", smp["K1"]), ("ratios", smp["ratios"]), ("mutual", smp["mutual"]),
-                         ("scores", o["scores"][0]), ("net_inliers", o["inliers"][0]),
-                         ("R_net", o["R"][0]), ("t_net", o["t"][0]), ("net_success", ok),
-                         ("R_ref", o2["R"][0]), ("t_ref", o2["t"][0]),
-                         ("R_gt", smp["R"]), ("t_gt", smp["t"]), ("time_net_s", dt), ("time_refine_s", dt2 - dt)):
+            for k, v in (
+                ("set", s),
+                ("name", smp["name"]),
+                ("kpts0", smp["kpts0"]),
+                ("kpts1", smp["kpts1"]),
+                ("K0", smp["K0"]),
+                ("K1", smp["K1"]),
+                ("ratios", smp["ratios"]),
+                ("mutual", smp["mutual"]),
+                ("scores", o["scores"][0]),
+                ("net_inliers", o["inliers"][0]),
+                ("R_net", o["R"][0]),
+                ("t_net", o["t"][0]),
+                ("net_success", ok),
+                ("R_ref", o2["R"][0]),
+                ("t_ref", o2["t"][0]),
+                ("R_gt", smp["R"]),
+                ("t_gt", smp["t"]),
+                ("time_net_s", dt),
+                ("time_refine_s", dt2 - dt),
+            ):
                 rows[k].append(np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v))
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp.npz")
@@ -120,8 +165,12 @@ def _errors(R: Any, t: Any, R_gt: np.ndarray, t_gt: np.ndarray, success: bool) -
 
     if not success or R is None:
         return 180.0, 90.0
-    eR, et = pose_errors(torch.as_tensor(np.asarray(R, np.float64)), torch.as_tensor(np.asarray(t, np.float64)),
-                         torch.as_tensor(R_gt.astype(np.float64)), torch.as_tensor(t_gt.astype(np.float64).reshape(3)))
+    eR, et = pose_errors(
+        torch.as_tensor(np.asarray(R, np.float64)),
+        torch.as_tensor(np.asarray(t, np.float64)),
+        torch.as_tensor(R_gt.astype(np.float64)),
+        torch.as_tensor(t_gt.astype(np.float64).reshape(3)),
+    )
     return float(eR), float(et)
 
 
@@ -132,18 +181,32 @@ def run_variant(name: str, pairs: list[dict[str, Any]], fn) -> dict[str, Any]:
     for p in pairs:
         r = fn(p)
         eR, et = _errors(r["R"], r["t"], p["R_gt"], p["t_gt"], r["success"])
-        recs.append({"set": str(p["set"]), "err_R": eR, "err_t": et, "success": r["success"],
-                     "time_s": r.get("time_s", 0.0), "time_net_s": float(p["time_net_s"]) if r.get("net") else 0.0,
-                     "iters": r.get("iters"), "num_input": r.get("num_input")})
+        recs.append(
+            {
+                "set": str(p["set"]),
+                "err_R": eR,
+                "err_t": et,
+                "success": r["success"],
+                "time_s": r.get("time_s", 0.0),
+                "time_net_s": float(p["time_net_s"]) if r.get("net") else 0.0,
+                "iters": r.get("iters"),
+                "num_input": r.get("num_input"),
+            }
+        )
     summ = rep.summarize(recs)
     per_set = {s: rep.summarize([r for r in recs if r["set"] == s])["mAP@5"] for s in VAL_SETS}
     it = [r["iters"] for r in recs if r["iters"] is not None]
-    return {"name": name, "summary": summ, "per_set_mAP@5": per_set,
-            "ms_net": float(np.median([r["time_net_s"] for r in recs]) * 1e3),
-            "ms_solver": float(np.median([r["time_s"] for r in recs]) * 1e3),
-            "iters_median": float(np.median(it)) if it else None, "iters_mean": float(np.mean(it)) if it else None,
-            "mean_input": float(np.mean([r["num_input"] for r in recs if r["num_input"] is not None] or [0])),
-            "failures": summ["failures"]}
+    return {
+        "name": name,
+        "summary": summ,
+        "per_set_mAP@5": per_set,
+        "ms_net": float(np.median([r["time_net_s"] for r in recs]) * 1e3),
+        "ms_solver": float(np.median([r["time_s"] for r in recs]) * 1e3),
+        "iters_median": float(np.median(it)) if it else None,
+        "iters_mean": float(np.mean(it)) if it else None,
+        "mean_input": float(np.mean([r["num_input"] for r in recs if r["num_input"] is not None] or [0])),
+        "failures": summ["failures"],
+    }
 
 
 def variants(pairs: list[dict[str, Any]], quick: bool) -> list[tuple[str, Any]]:
@@ -151,48 +214,87 @@ def variants(pairs: list[dict[str, Any]], quick: bool) -> list[tuple[str, Any]]:
     from nacnet.hybrid import HybridOptions, estimate_from_scores
 
     def ransac_free(p):
-        return {"R": p["R_net"], "t": p["t_net"], "success": bool(p["net_success"]), "time_s": 0.0, "net": True,
-                "num_input": len(p["scores"])}
+        return {
+            "R": p["R_net"],
+            "t": p["t_net"],
+            "success": bool(p["net_success"]),
+            "time_s": 0.0,
+            "net": True,
+            "num_input": len(p["scores"]),
+        }
 
     def refined(p):  # the API's default mode "nacnet": time_s = the refinement's share
-        return {"R": p["R_ref"], "t": p["t_ref"], "success": bool(p["net_success"]),
-                "time_s": float(p["time_refine_s"]), "net": True, "num_input": len(p["scores"])}
+        return {
+            "R": p["R_ref"],
+            "t": p["t_ref"],
+            "success": bool(p["net_success"]),
+            "time_s": float(p["time_refine_s"]),
+            "net": True,
+            "num_input": len(p["scores"]),
+        }
 
     def classical(method, use_ratio, th):
         def f(p):
             keep = ratio_filter(p["ratios"]) if use_ratio else np.ones(len(p["ratios"]), bool)
             r = estimate(method, p["kpts0"][keep], p["kpts1"][keep], p["K0"], p["K1"], threshold_px=th, seed=0)
-            return {"R": r["R"], "t": r["t"], "success": r["success"], "time_s": r["time_s"],
-                    "iters": r["info"].get("iterations") if method == "poselib" else None,
-                    "num_input": int(keep.sum())}
+            return {
+                "R": r["R"],
+                "t": r["t"],
+                "success": r["success"],
+                "time_s": r["time_s"],
+                "iters": r["info"].get("iterations") if method == "poselib" else None,
+                "num_input": int(keep.sum()),
+            }
+
         return f
 
     def nac_ransac(p):
         keep = p["net_inliers"].astype(bool)
         r = estimate("opencv-ransac", p["kpts0"][keep], p["kpts1"][keep], p["K0"], p["K1"], threshold_px=0.5, seed=0)
-        return {"R": r["R"], "t": r["t"], "success": r["success"], "time_s": r["time_s"], "net": True,
-                "num_input": int(keep.sum())}
+        return {
+            "R": r["R"],
+            "t": r["t"],
+            "success": r["success"],
+            "time_s": r["time_s"],
+            "net": True,
+            "num_input": int(keep.sum()),
+        }
 
     def hybrid(opts):
         def f(p):
-            r = estimate_from_scores(p["kpts0"], p["kpts1"], p["K0"], p["K1"], p["scores"], ratios=p["ratios"],
-                                     options=opts, seed=0)
+            r = estimate_from_scores(
+                p["kpts0"], p["kpts1"], p["K0"], p["K1"], p["scores"], ratios=p["ratios"], options=opts, seed=0
+            )
             if not r["success"]:  # the API's fallback: the default RANSAC-free pose (refined)
-                return {**refined(p), "time_s": r["time_ransac_s"], "iters": r["ransac_iterations"],
-                        "num_input": r["num_selected"]}
-            return {"R": r["R"], "t": r["t"], "success": True, "time_s": r["time_ransac_s"], "net": True,
-                    "iters": r["ransac_iterations"], "num_input": r["num_selected"]}
+                return {
+                    **refined(p),
+                    "time_s": r["time_ransac_s"],
+                    "iters": r["ransac_iterations"],
+                    "num_input": r["num_selected"],
+                }
+            return {
+                "R": r["R"],
+                "t": r["t"],
+                "success": True,
+                "time_s": r["time_ransac_s"],
+                "net": True,
+                "iters": r["ransac_iterations"],
+                "num_input": r["num_selected"],
+            }
+
         return f
 
-    out: list[tuple[str, Any]] = [("nacnet (RANSAC-free, paper: linear pose)", ransac_free),
-                                  ("nacnet+refine (RANSAC-free, API default)", refined),
-                                  ("nacnet+ransac (OpenCV RANSAC 0.5 px on p>0.5)", nac_ransac)]
+    out: list[tuple[str, Any]] = [
+        ("nacnet (RANSAC-free, paper: linear pose)", ransac_free),
+        ("nacnet+refine (RANSAC-free, API default)", refined),
+        ("nacnet+ransac (OpenCV RANSAC 0.5 px on p>0.5)", nac_ransac),
+    ]
     for method, th_r, th_a in (("poselib", 0.5, 0.5), ("opencv-ransac", 0.5, 0.5), ("opencv-lo-ransac", 0.5, 1.0)):
         out.append((f"{method}, ratio<0.8, {th_r:g} px", classical(method, True, th_r)))
         out.append((f"{method}, all, {th_a:g} px", classical(method, False, th_a)))
     grid: list[HybridOptions] = []
     for prosac in (False, True):
-        for f in ((0.5,) if quick else (0.3, 0.5, 0.7)):
+        for f in (0.5,) if quick else (0.3, 0.5, 0.7):
             grid.append(HybridOptions(selection="top", fraction=f, prosac=prosac))
         grid.append(HybridOptions(selection="prob", min_prob=0.5, prosac=prosac))
         grid.append(HybridOptions(selection="union", min_prob=0.5, prosac=prosac))
@@ -213,15 +315,21 @@ def variants(pairs: list[dict[str, Any]], quick: bool) -> list[tuple[str, Any]]:
 
 
 def markdown(rows: list[dict[str, Any]], n_pairs: int) -> str:
-    head = ("| method | mAP@5 | mAP@10 | mAP@20 | AUC@5 | " + " | ".join(f"{s} mAP@5" for s in VAL_SETS)
-            + " | failures | matches in | ms network | ms solver | PoseLib iters (median / mean) |")
+    head = (
+        "| method | mAP@5 | mAP@10 | mAP@20 | AUC@5 | "
+        + " | ".join(f"{s} mAP@5" for s in VAL_SETS)
+        + " | failures | matches in | ms network | ms solver | PoseLib iters (median / mean) |"
+    )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         s = r["summary"]
         it = "" if r["iters_median"] is None else f"{r['iters_median']:.0f} / {r['iters_mean']:.0f}"
-        lines.append(f"| {r['name']} | {100 * s['mAP@5']:.1f} | {100 * s['mAP@10']:.1f} | {100 * s['mAP@20']:.1f} | "
-                     f"{100 * s['AUC@5']:.1f} | " + " | ".join(f"{100 * r['per_set_mAP@5'][k]:.1f}" for k in VAL_SETS)
-                     + f" | {r['failures']} | {r['mean_input']:.0f} | {r['ms_net']:.1f} | {r['ms_solver']:.1f} | {it} |")
+        lines.append(
+            f"| {r['name']} | {100 * s['mAP@5']:.1f} | {100 * s['mAP@10']:.1f} | {100 * s['mAP@20']:.1f} | "
+            f"{100 * s['AUC@5']:.1f} | "
+            + " | ".join(f"{100 * r['per_set_mAP@5'][k]:.1f}" for k in VAL_SETS)
+            + f" | {r['failures']} | {r['mean_input']:.0f} | {r['ms_net']:.1f} | {r['ms_solver']:.1f} | {it} |"
+        )
     return f"{n_pairs} validation pairs, pooled (each pair counts once)\n\n" + "\n".join(lines) + "\n"
 
 
@@ -232,8 +340,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--out", default=None, help="JSON of every row (written atomically)")
     ap.add_argument("--quick", action="store_true", help="a smaller grid")
-    ap.add_argument("--only", default=None, help="substrings separated by ';': run only the rows whose name "
-                    "contains one")
+    ap.add_argument(
+        "--only", default=None, help="substrings separated by ';': run only the rows whose name contains one"
+    )
     a = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     cache = build_cache(Path(a.data), a.weights, Path(a.cache_dir) if a.cache_dir else None)

@@ -109,8 +109,12 @@ def cpu_info() -> dict[str, Any]:
                     break
     except OSError:
         pass
-    return {"model": name, "logical_cores": os.cpu_count(), "flags": [f for f in CPU_FLAGS if f in flags],
-            "torch_cpu_capability": torch.backends.cpu.get_cpu_capability()}
+    return {
+        "model": name,
+        "logical_cores": os.cpu_count(),
+        "flags": [f for f in CPU_FLAGS if f in flags],
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+    }
 
 
 def uptime() -> str:
@@ -133,8 +137,12 @@ def load_pairs(data: Path, n: int, per_scene: int) -> list[dict[str, Any]]:
         ds = ImagePairDataset(data / scene, max_keypoints=n)
         for i in range(min(per_scene, len(ds))):
             s = ds[i]
-            out.append({k: (s[k].numpy() if torch.is_tensor(s[k]) else s[k])
-                        for k in ("name", "kpts0", "kpts1", "K0", "K1", "ratios", "mutual")})
+            out.append(
+                {
+                    k: (s[k].numpy() if torch.is_tensor(s[k]) else s[k])
+                    for k in ("name", "kpts0", "kpts1", "K0", "K1", "ratios", "mutual")
+                }
+            )
     return out
 
 
@@ -174,11 +182,18 @@ def _median(v: list[float]) -> float:
 
 
 def run_speed(args: argparse.Namespace) -> dict[str, Any]:
-    variants = [(m, p, c) for m in args.models for p in args.precisions for c in ([False, True] if args.compile else [False])]
+    variants = [
+        (m, p, c) for m in args.models for p in args.precisions for c in ([False, True] if args.compile else [False])
+    ]
     models = {f"{m} {p}{' compiled' if c else ''}": make_model(m, p, c) for m, p, c in variants}
     if "aten" in args.softplus:  # the same model objects, F.softplus patched in per call
-        models.update({f"{k} {ATEN_SUFFIX}": v for k, v in list(models.items())
-                       if "compiled" not in k and k.split()[0] in args.aten_models})
+        models.update(
+            {
+                f"{k} {ATEN_SUFFIX}": v
+                for k, v in list(models.items())
+                if "compiled" not in k and k.split()[0] in args.aten_models
+            }
+        )
         if "fast" not in args.softplus:
             models = {k: v for k, v in models.items() if k.endswith("[F.softplus]")}
     confs = {k: v.conf for k, v in models.items()}
@@ -188,20 +203,25 @@ def run_speed(args: argparse.Namespace) -> dict[str, Any]:
         n_mean = float(np.mean([len(p["kpts0"]) for p in pairs]))
         calls: dict[str, Callable[[dict[str, Any]], Any]] = {}
         for label, model in models.items():
+
             def nac(p, model=model, aten=label.endswith(ATEN_SUFFIX)):  # noqa: B008 (bound per label)
                 fast = nm.softplus
                 if aten:
                     nm.softplus = F.softplus
                 try:
-                    return estimate_relative_pose(p["kpts0"], p["kpts1"], p["K0"], p["K1"], model=model,
-                                                  ratios=p["ratios"], mutual=p["mutual"])
+                    return estimate_relative_pose(
+                        p["kpts0"], p["kpts1"], p["K0"], p["K1"], model=model, ratios=p["ratios"], mutual=p["mutual"]
+                    )
                 finally:
                     nm.softplus = fast
+
             calls[label] = nac
         for label, (method, filt) in CLASSICAL.items():
+
             def cv(p, method=method, filt=filt):
                 keep = ratio_filter(p["ratios"]) if filt else slice(None)
                 return classical(method, p["kpts0"][keep], p["kpts1"][keep], p["K0"], p["K1"])
+
             calls[label] = cv
         xn = {id(p): normalized(p) for p in pairs}
         calls[EIGHT_POINT] = lambda p, xn=xn: weighted_eight_point(xn[id(p)], torch.ones(len(xn[id(p)])))
@@ -242,10 +262,19 @@ def run_speed(args: argparse.Namespace) -> dict[str, Any]:
                             f()
                             best = min(best, time.perf_counter() - t0)
                         times[k].append(best * 1e3)
-                print(f"N={n} repeat {rep + 1}/{args.repeats}: " + ", ".join(
-                    f"{k} {_median(v):.1f}" for k, v in times.items() if k in calls), flush=True)
-        row: dict[str, Any] = {"n_mean": n_mean, "pairs": len(pairs), "ms": {k: _median(v) for k, v in times.items()},
-                               "calls": len(times[next(iter(calls))]), "stages": {}, "floor_ms": {}}
+                print(
+                    f"N={n} repeat {rep + 1}/{args.repeats}: "
+                    + ", ".join(f"{k} {_median(v):.1f}" for k, v in times.items() if k in calls),
+                    flush=True,
+                )
+        row: dict[str, Any] = {
+            "n_mean": n_mean,
+            "pairs": len(pairs),
+            "ms": {k: _median(v) for k, v in times.items()},
+            "calls": len(times[next(iter(calls))]),
+            "stages": {},
+            "floor_ms": {},
+        }
         for label, model in models.items():
             row["stages"][label] = {k: _median(v) for k, v in stages[label].items()}
             d = int(model.conf["dim"])
@@ -255,38 +284,63 @@ def run_speed(args: argparse.Namespace) -> dict[str, Any]:
                 row["floor_ms"].setdefault(label, {})[prec] = fl / (2.0 * n_mean * d * d / mm_ms)
             row.setdefault("gflop", {})[label] = fl / 1e9
         result["sizes"][n] = row
-    result["confs"] = {k: {kk: c[kk] for kk in ("dim", "num_res_blocks", "num_nac_blocks", "side_info")}
-                       for k, c in confs.items()}
+    result["confs"] = {
+        k: {kk: c[kk] for kk in ("dim", "num_res_blocks", "num_nac_blocks", "side_info")} for k, c in confs.items()
+    }
     return result
 
 
 def render(res: dict[str, Any], meta: dict[str, Any]) -> str:
     sizes = list(res["sizes"])
-    lines = [f"- Date: {meta['date']}; command: `{meta['command']}`",
-             (f"- Machine: {meta['cpu']['model']}, {meta['cpu']['logical_cores']} logical cores; flags: "
-             f"{', '.join(meta['cpu']['flags']) or 'none of ' + ', '.join(CPU_FLAGS)}; torch CPU capability "
-             f"{meta['cpu']['torch_cpu_capability']}; torch threads {meta['threads']}, OpenCV 1"),
-             f"- Versions: {meta['versions']}",
-             f"- Load: before `{meta['load_before']}`; after `{meta['load_after']}`",
-             f"- Matches: SIFT-N nearest neighbours of {res['sizes'][sizes[0]]['pairs']} validation pairs per N "
-             f"({meta['pairs']} per scene of {', '.join(VAL_SCENES)}); mean matches per pair: "
-             + ", ".join(f"N={n}: {res['sizes'][n]['n_mean']:.0f}" for n in sizes)
-             + f"; {res['sizes'][sizes[0]]['calls']} timed calls per cell (pairs x repeats), median.",
-             ""]
+    lines = [
+        f"- Date: {meta['date']}; command: `{meta['command']}`",
+        (
+            f"- Machine: {meta['cpu']['model']}, {meta['cpu']['logical_cores']} logical cores; flags: "
+            f"{', '.join(meta['cpu']['flags']) or 'none of ' + ', '.join(CPU_FLAGS)}; torch CPU capability "
+            f"{meta['cpu']['torch_cpu_capability']}; torch threads {meta['threads']}, OpenCV 1"
+        ),
+        f"- Versions: {meta['versions']}",
+        f"- Load: before `{meta['load_before']}`; after `{meta['load_after']}`",
+        f"- Matches: SIFT-N nearest neighbours of {res['sizes'][sizes[0]]['pairs']} validation pairs per N "
+        f"({meta['pairs']} per scene of {', '.join(VAL_SCENES)}); mean matches per pair: "
+        + ", ".join(f"N={n}: {res['sizes'][n]['n_mean']:.0f}" for n in sizes)
+        + f"; {res['sizes'][sizes[0]]['calls']} timed calls per cell (pairs x repeats), median.",
+        "",
+    ]
     if res["compile_s"]:
-        lines += ["- torch.compile: first call (compile) " + ", ".join(f"{k}: {v:.0f} s" for k, v in res["compile_s"].items()), ""]
-    lines += ["ms per pair, end to end (pixels in, result out), median; in brackets pairs per second (1000 / ms):", "",
-              "| method | " + " | ".join(f"N={n}" for n in sizes) + " |", "|---|" + "---|" * len(sizes)]
+        lines += [
+            "- torch.compile: first call (compile) "
+            + ", ".join(f"{k}: {v:.0f} s" for k, v in res["compile_s"].items()),
+            "",
+        ]
+    lines += [
+        "ms per pair, end to end (pixels in, result out), median; in brackets pairs per second (1000 / ms):",
+        "",
+        "| method | " + " | ".join(f"N={n}" for n in sizes) + " |",
+        "|---|" + "---|" * len(sizes),
+    ]
     labels = [k for k in res["sizes"][sizes[0]]["ms"] if not k.startswith(("fp32 ", "bf16 "))]
     for k in labels:
-        lines.append(f"| {k} | " + " | ".join(f"{res['sizes'][n]['ms'][k]:.1f} ({1e3 / res['sizes'][n]['ms'][k]:.0f})"
-                                           for n in sizes) + " |")
-    lines += ["", ("Network (stage `network`: the NAC blocks, without the eight-point) against the FLOP floor "
-              "(analytic network GFLOP / the rate of one `(N, d) @ (d, d)` product at that precision, measured in the "
-              "same loop): ms network / ms floor of its precision = ratio; last column: end to end over the best "
-              "precision's floor:"), "",
-              ("| model | N | GFLOP | network ms | floor fp32 ms | floor bf16 ms | network / own floor | "
-              "end to end / best floor |"), "|---|---|---|---|---|---|---|---|"]
+        lines.append(
+            f"| {k} | "
+            + " | ".join(f"{res['sizes'][n]['ms'][k]:.1f} ({1e3 / res['sizes'][n]['ms'][k]:.0f})" for n in sizes)
+            + " |"
+        )
+    lines += [
+        "",
+        (
+            "Network (stage `network`: the NAC blocks, without the eight-point) against the FLOP floor "
+            "(analytic network GFLOP / the rate of one `(N, d) @ (d, d)` product at that precision, measured in the "
+            "same loop): ms network / ms floor of its precision = ratio; last column: end to end over the best "
+            "precision's floor:"
+        ),
+        "",
+        (
+            "| model | N | GFLOP | network ms | floor fp32 ms | floor bf16 ms | network / own floor | "
+            "end to end / best floor |"
+        ),
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for n in sizes:
         r = res["sizes"][n]
         for k in r["stages"]:
@@ -294,13 +348,21 @@ def render(res: dict[str, Any], meta: dict[str, Any]) -> str:
             net = r["stages"][k].get("network", float("nan"))
             fl = r["floor_ms"][k]
             best = min(fl.values())
-            lines.append(f"| {k} | {n} | {r['gflop'][k]:.2f} | {net:.1f} | {fl['fp32']:.1f} | {fl['bf16']:.1f} | "
-                         f"{net / fl[prec]:.1f}x | {r['ms'][k] / best:.1f}x |")
+            lines.append(
+                f"| {k} | {n} | {r['gflop'][k]:.2f} | {net:.1f} | {fl['fp32']:.1f} | {fl['bf16']:.1f} | "
+                f"{net / fl[prec]:.1f}x | {r['ms'][k] / best:.1f}x |"
+            )
     for n in sizes:
         r = res["sizes"][n]
-        lines += ["", f"Matmul rate at N={n}: " + ", ".join(
-            f"{k}: {2 * r['n_mean'] * int(k.split()[1]) ** 2 / v / 1e6:.0f} GFLOP/s ({v:.3f} ms)"
-            for k, v in r["ms"].items() if k.startswith(("fp32 ", "bf16 ")))]
+        lines += [
+            "",
+            f"Matmul rate at N={n}: "
+            + ", ".join(
+                f"{k}: {2 * r['n_mean'] * int(k.split()[1]) ** 2 / v / 1e6:.0f} GFLOP/s ({v:.3f} ms)"
+                for k, v in r["ms"].items()
+                if k.startswith(("fp32 ", "bf16 "))
+            ),
+        ]
     n0 = 2000 if 2000 in res["sizes"] else sizes[-1]
     r = res["sizes"][n0]
     keys = list(r["stages"])
@@ -308,8 +370,13 @@ def render(res: dict[str, Any], meta: dict[str, Any]) -> str:
     for k in keys:
         names += [s for s in r["stages"][k] if s not in names]
     names = [s for s in names if s != "other"] + ["other"]
-    lines += ["", f"Per stage at N={n0}, ms (median over calls; `nacnet.timing`, exclusive times):", "",
-              "| stage | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+    lines += [
+        "",
+        f"Per stage at N={n0}, ms (median over calls; `nacnet.timing`, exclusive times):",
+        "",
+        "| stage | " + " | ".join(keys) + " |",
+        "|---|" + "---|" * len(keys),
+    ]
     for s in names:
         lines.append(f"| {s} | " + " | ".join(f"{r['stages'][k].get(s, 0.0):.2f}" for k in keys) + " |")
     lines.append("| **end to end** | " + " | ".join(f"**{r['ms'][k]:.1f}**" for k in keys) + " |")
@@ -362,8 +429,14 @@ def check_poses(args: argparse.Namespace) -> dict[str, Any]:
                 nm.softplus = fn
                 try:
                     res[arm] = estimate_relative_pose(
-                        s["kpts0"].numpy(), s["kpts1"].numpy(), s["K0"].numpy(), s["K1"].numpy(), model=model,
-                        ratios=s["ratios"].numpy(), mutual=s["mutual"].numpy())
+                        s["kpts0"].numpy(),
+                        s["kpts1"].numpy(),
+                        s["K0"].numpy(),
+                        s["K1"].numpy(),
+                        model=model,
+                        ratios=s["ratios"].numpy(),
+                        mutual=s["mutual"].numpy(),
+                    )
                 finally:
                     nm.softplus = fast
             for arm, found in diffs.items():
@@ -379,12 +452,17 @@ def check_poses(args: argparse.Namespace) -> dict[str, Any]:
             dr = np.array([d["dR_deg"] for d in ds_])
             worst = max(ds_, key=lambda d: d["dE"]) if ds_ else {}
             out[prec][f"{arm} vs F.softplus"] = {
-                "pairs": len(samples), "both_with_pose": len(ds_), "success_differs": flips[arm][0],
-                "inlier_flags_differ": flips[arm][1], "max_dE": float(de.max()) if len(de) else None,
+                "pairs": len(samples),
+                "both_with_pose": len(ds_),
+                "success_differs": flips[arm][0],
+                "inlier_flags_differ": flips[arm][1],
+                "max_dE": float(de.max()) if len(de) else None,
                 "median_dE": float(np.median(de)) if len(de) else None,
-                "pairs_dE_over_1e-6": int((de > 1e-6).sum()), "max_dR_deg": float(dr.max()) if len(dr) else None,
+                "pairs_dE_over_1e-6": int((de > 1e-6).sum()),
+                "max_dR_deg": float(dr.max()) if len(dr) else None,
                 "max_dt_deg": float(max(d["dt_deg"] for d in ds_)) if ds_ else None,
-                "worst_pair": worst.get("pair")}
+                "worst_pair": worst.get("pair"),
+            }
             print(prec, arm, json.dumps(out[prec][f"{arm} vs F.softplus"]), flush=True)
     return out
 
@@ -403,8 +481,11 @@ def op_profile(args: argparse.Namespace) -> dict[str, Any]:
     n = max(args.sizes)
     p = load_pairs(Path(args.data), n, 1)[0]
     x = normalized(p)[None]
-    data = {"x": x, "ratios": torch.as_tensor(p["ratios"])[None].float(),
-            "mutual": torch.as_tensor(p["mutual"])[None].bool()}
+    data = {
+        "x": x,
+        "ratios": torch.as_tensor(p["ratios"])[None].float(),
+        "mutual": torch.as_tensor(p["mutual"])[None].bool(),
+    }
     out: dict[str, Any] = {"n": len(x[0]), "pair": p["name"], "variants": {}}
     for prec in args.precisions:
         model = make_model("shipped", prec, False)
@@ -421,22 +502,36 @@ def op_profile(args: argparse.Namespace) -> dict[str, Any]:
                             model(data)
             finally:
                 nm.softplus = fast
-            rows = sorted(((e.key, e.self_cpu_time_total / 1e3 / args.repeats, e.count // args.repeats)
-                           for e in prof.key_averages()), key=lambda r: -r[1])
+            rows = sorted(
+                (
+                    (e.key, e.self_cpu_time_total / 1e3 / args.repeats, e.count // args.repeats)
+                    for e in prof.key_averages()
+                ),
+                key=lambda r: -r[1],
+            )
             total = sum(r[1] for r in rows)
             label = f"shipped {prec}" + ("" if sp == "fast" else f" {ATEN_SUFFIX}")
-            out["variants"][label] = {"total_ms": total, "ops": [
-                {"op": k, "ms": v, "share": v / total, "calls": c} for k, v, c in rows if v / total >= 0.005]}
+            out["variants"][label] = {
+                "total_ms": total,
+                "ops": [{"op": k, "ms": v, "share": v / total, "calls": c} for k, v, c in rows if v / total >= 0.005],
+            }
             print(label, f"{total:.1f} ms", ", ".join(f"{k} {v:.1f}" for k, v, _ in rows[:6]), flush=True)
     return out
 
 
 def render_ops(res: dict[str, Any], meta: dict[str, Any]) -> str:
-    lines = [f"- Date: {meta['date']}; command: `{meta['command']}`",
-             (f"- Machine: {meta['cpu']['model']}; flags: {', '.join(meta['cpu']['flags'])}; torch threads "
-             f"{meta['threads']}; load: before `{meta['load_before']}`; after `{meta['load_after']}`"),
-             (f"- One forward of the shipped model on {res['pair']} ({res['n']} matches), torch.profiler self CPU "
-             "time per operator, ms per forward (share of the profiled total; operators under 0.5 % left out):"), ""]
+    lines = [
+        f"- Date: {meta['date']}; command: `{meta['command']}`",
+        (
+            f"- Machine: {meta['cpu']['model']}; flags: {', '.join(meta['cpu']['flags'])}; torch threads "
+            f"{meta['threads']}; load: before `{meta['load_before']}`; after `{meta['load_after']}`"
+        ),
+        (
+            f"- One forward of the shipped model on {res['pair']} ({res['n']} matches), torch.profiler self CPU "
+            "time per operator, ms per forward (share of the profiled total; operators under 0.5 % left out):"
+        ),
+        "",
+    ]
     labels = list(res["variants"])
     ops: list[str] = []
     for k in labels:
@@ -454,22 +549,38 @@ def render_ops(res: dict[str, Any], meta: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", default="../shared/data", help="folder with the validation scenes (default ../shared/data)")
+    p.add_argument(
+        "--data", default="../shared/data", help="folder with the validation scenes (default ../shared/data)"
+    )
     p.add_argument("--sizes", type=int, nargs="+", default=[500, 1000, 2000, 4000], help="SIFT keypoint budgets N")
     p.add_argument("--pairs", type=int, default=4, help="pairs per validation scene (default 4)")
     p.add_argument("--repeats", type=int, default=5, help="timed passes over the pairs (default 5)")
     p.add_argument("--models", nargs="+", default=["shipped", "paper"], choices=["shipped", "paper"])
     p.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
-    p.add_argument("--softplus", nargs="+", default=["fast"], choices=["fast", "aten"],
-                   help="softplus of the nacnet rows: fast (nacnet.models.nacnet.softplus) and / or aten "
-                        "(F.softplus patched in: the code before issue 25)")
-    p.add_argument("--aten-models", nargs="+", default=["shipped", "paper"], choices=["shipped", "paper"],
-                   help="with --softplus aten: the models that get the F.softplus rows (default both)")
+    p.add_argument(
+        "--softplus",
+        nargs="+",
+        default=["fast"],
+        choices=["fast", "aten"],
+        help="softplus of the nacnet rows: fast (nacnet.models.nacnet.softplus) and / or aten "
+        "(F.softplus patched in: the code before issue 25)",
+    )
+    p.add_argument(
+        "--aten-models",
+        nargs="+",
+        default=["shipped", "paper"],
+        choices=["shipped", "paper"],
+        help="with --softplus aten: the models that get the F.softplus rows (default both)",
+    )
     p.add_argument("--compile", action="store_true", help="also each model and precision under torch.compile")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--check-poses", action="store_true", help="fast softplus vs F.softplus on every validation pair")
-    p.add_argument("--op-profile", action="store_true", help="torch.profiler table of the shipped model's "
-                   "forward per operator (--precisions, --softplus, at max(--sizes), --repeats forwards)")
+    p.add_argument(
+        "--op-profile",
+        action="store_true",
+        help="torch.profiler table of the shipped model's "
+        "forward per operator (--precisions, --softplus, at max(--sizes), --repeats forwards)",
+    )
     p.add_argument("--json", default=None, help="write the raw numbers here")
     p.add_argument("--md", default=None, help="write the Markdown tables here")
     args = p.parse_args(argv)
@@ -478,11 +589,16 @@ def main(argv: list[str] | None = None) -> int:
     import cv2
     import poselib  # noqa: F401
 
-    meta = {"date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-            "command": "python benchmarks/inference_speed.py " + " ".join(sys.argv[1:] if argv is None else argv),
-            "cpu": cpu_info(), "threads": args.threads, "pairs": args.pairs, "load_before": uptime(),
-            "versions": f"nacnet {nacnet.__version__}, torch {torch.__version__}, OpenCV {cv2.__version__}, "
-                        f"numpy {np.__version__}, Python {platform.python_version()}"}
+    meta = {
+        "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "command": "python benchmarks/inference_speed.py " + " ".join(sys.argv[1:] if argv is None else argv),
+        "cpu": cpu_info(),
+        "threads": args.threads,
+        "pairs": args.pairs,
+        "load_before": uptime(),
+        "versions": f"nacnet {nacnet.__version__}, torch {torch.__version__}, OpenCV {cv2.__version__}, "
+        f"numpy {np.__version__}, Python {platform.python_version()}",
+    }
     if args.check_poses:
         res = check_poses(args)
     else:

@@ -52,22 +52,33 @@ def compare(set_dir: Path, folder: Path) -> dict:
     w_src = int(m.group(1))
     w = Image.open(sorted((folder / "images").iterdir())[0]).size[0]
     s = w / w_src
-    return {"set": set_dir.name, "pairs": len(eR), "gt_rot_median": float(np.median(rot)),
-            "err_R_median": float(np.median(eR)), "err_R_max": float(np.max(eR)),
-            "err_t_median": float(np.median(et)), "err_t_max": float(np.max(et)),
-            "focal_set": float(K_set[0, 0]), "focal_kitti": float(P0[0, 0] * s)}
+    return {
+        "set": set_dir.name,
+        "pairs": len(eR),
+        "gt_rot_median": float(np.median(rot)),
+        "err_R_median": float(np.median(eR)),
+        "err_R_max": float(np.max(eR)),
+        "err_t_median": float(np.median(et)),
+        "err_t_max": float(np.max(et)),
+        "focal_set": float(K_set[0, 0]),
+        "focal_kitti": float(P0[0, 0] * s),
+    }
 
 
 def main(argv: list[str]) -> None:
     if len(argv) < 2 or len(argv) % 2:
         raise SystemExit(__doc__)
-    print("| set | pairs | median GT rotation (deg) | err R median / max (deg) | err t-direction median / max (deg) "
-          "| focal: set / KITTI (px) |")
+    print(
+        "| set | pairs | median GT rotation (deg) | err R median / max (deg) | err t-direction median / max (deg) "
+        "| focal: set / KITTI (px) |"
+    )
     print("|---|---|---|---|---|---|")
     for s, f in zip(argv[::2], argv[1::2]):
         r = compare(Path(s), Path(f))
-        print(f"| {r['set']} | {r['pairs']} | {r['gt_rot_median']:.2f} | {r['err_R_median']:.3f} / {r['err_R_max']:.3f} "
-              f"| {r['err_t_median']:.2f} / {r['err_t_max']:.2f} | {r['focal_set']:.1f} / {r['focal_kitti']:.1f} |")
+        print(
+            f"| {r['set']} | {r['pairs']} | {r['gt_rot_median']:.2f} | {r['err_R_median']:.3f} / {r['err_R_max']:.3f} "
+            f"| {r['err_t_median']:.2f} / {r['err_t_max']:.2f} | {r['focal_set']:.1f} / {r['focal_kitti']:.1f} |"
+        )
 
 
 if __name__ == "__main__":

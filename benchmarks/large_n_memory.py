@@ -51,13 +51,16 @@ def main() -> None:
     p.add_argument("--n", type=int, default=100_000)
     p.add_argument("--dim", type=int, default=128)
     args = p.parse_args()
-    print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {platform.processor() or platform.machine()}, "
-          f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}, "
-          f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}")
+    print(
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}, "
+        f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}"
+    )
     print("| max_matches | matches | peak RSS growth (MB) | wall (s) | result |\n|---|---|---|---|---|")
     for cap in ("8192", "none"):
-        proc = subprocess.run([sys.executable, "-c", CHILD, str(args.n), str(args.dim), cap], capture_output=True,
-                              text=True, check=True)
+        proc = subprocess.run(
+            [sys.executable, "-c", CHILD, str(args.n), str(args.dim), cap], capture_output=True, text=True, check=True
+        )
         out = json.loads(proc.stdout.strip().splitlines()[-1])
         res = "pose" if out["success"] else f"no pose: {out['reason']}..."
         print(f"| {cap} | {args.n} | {out['delta_mb']:.0f} | {out['time_s']:.2f} | {res} |")

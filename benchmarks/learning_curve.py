@@ -31,14 +31,16 @@ import argparse
 import json
 import re
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 
-def _snapshots(run: Path, every: int, steps: Sequence[int] | None = None,
-               sub: str = "snapshots") -> list[tuple[int, Path]]:
+def _snapshots(
+    run: Path, every: int, steps: Sequence[int] | None = None, sub: str = "snapshots"
+) -> list[tuple[int, Path]]:
     """(step, path) of the run's snapshots under ``sub``: the given ``steps`` only (each must
     exist), else every ``every``-th and the last."""
     snaps = []
@@ -50,8 +52,9 @@ def _snapshots(run: Path, every: int, steps: Sequence[int] | None = None,
         have = dict(snaps)
         missing = [s for s in steps if s not in have]
         if missing:
-            raise SystemExit(f"learning_curve.py: {run / sub} has no snapshot of step(s) {missing} "
-                             f"(it has {sorted(have)})")
+            raise SystemExit(
+                f"learning_curve.py: {run / sub} has no snapshot of step(s) {missing} (it has {sorted(have)})"
+            )
         return [(s, have[s]) for s in sorted(set(steps))]
     if every > 1 and snaps:
         last = snaps[-1]
@@ -69,7 +72,7 @@ def _batch_size(run: Path) -> int:
 
 
 def _pooled(result: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """"<label> [<input>]" -> {"all": summary over all pairs of all sets, <set>: summary}."""
+    """ "<label> [<input>]" -> {"all": summary over all pairs of all sets, <set>: summary}."""
     from nacnet.eval import report as rep
 
     out: dict[str, dict[str, Any]] = {}
@@ -97,7 +100,7 @@ def _outlier_mass(weights: Path, samples: list[dict[str, Any]], precision: str) 
     model = load_pretrained(weights, device="cpu", precision=precision)
     rows = []
     for j in range(0, len(samples), 8):
-        rows += predict_batches(model, [collate(samples[j:j + 8])], torch.device("cpu"))
+        rows += predict_batches(model, [collate(samples[j : j + 8])], torch.device("cpu"))
     out = {"all": float(np.mean([r["outlier_confidence"] for r in rows]))}
     for src in sorted({r["source"] for r in rows}):
         out[src] = float(np.mean([r["outlier_confidence"] for r in rows if r["source"] == src]))
@@ -131,13 +134,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--data", action="append", required=True, help="validation set (repeatable)")
     ap.add_argument("--out", required=True, help="output folder (cache of per-pair records, curve.*)")
     ap.add_argument("--every", type=int, default=1, help="evaluate every k-th snapshot (and the last)")
-    ap.add_argument("--steps", default=None,
-                    help="comma-separated steps: evaluate only these snapshots (e.g. pre-registered candidates)")
-    ap.add_argument("--ema", action="store_true",
-                    help="also evaluate the weight averages of runs trained with train.ema_decay "
-                         "(<run>/snapshots/ema/, as the series '<run>-ema')")
-    ap.add_argument("--offset-pairs", action="append", default=[],
-                    help="RUN_NAME=N: pairs the run's initial weights had already seen (log-x axis)")
+    ap.add_argument(
+        "--steps",
+        default=None,
+        help="comma-separated steps: evaluate only these snapshots (e.g. pre-registered candidates)",
+    )
+    ap.add_argument(
+        "--ema",
+        action="store_true",
+        help="also evaluate the weight averages of runs trained with train.ema_decay "
+        "(<run>/snapshots/ema/, as the series '<run>-ema')",
+    )
+    ap.add_argument(
+        "--offset-pairs",
+        action="append",
+        default=[],
+        help="RUN_NAME=N: pairs the run's initial weights had already seen (log-x axis)",
+    )
     ap.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
     ap.add_argument("--max-pairs", type=int, default=None, help="first N pairs of each set")
     args = ap.parse_args(argv)
@@ -153,8 +166,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     classical: dict[str, dict[str, Any]] = {}
     for inp in ("ratio", "all"):
         methods = ("opencv-ransac", "poselib") if inp == "ratio" else ("opencv-ransac",)
-        res = run_benchmark(args.data, BenchmarkConfig(methods=methods, classical_input=inp, **common),
-                            out_dir=out / f"classical-{inp}", command="learning_curve.py (classical)")
+        res = run_benchmark(
+            args.data,
+            BenchmarkConfig(methods=methods, classical_input=inp, **common),
+            out_dir=out / f"classical-{inp}",
+            command="learning_curve.py (classical)",
+        )
         classical.update(_pooled(res))
 
     samples = _val_samples(args.data, args.max_pairs)
@@ -179,17 +196,28 @@ def main(argv: Sequence[str] | None = None) -> int:
             if step in done:
                 rows.append(done[step])
                 continue
-            res = run_benchmark(args.data, BenchmarkConfig(methods=("nacnet", "nacnet+ransac"), weights=str(snap),
-                                                           precision=args.precision, **common),
-                                out_dir=out / "runs" / name / f"step-{step:07d}", command="learning_curve.py")
+            res = run_benchmark(
+                args.data,
+                BenchmarkConfig(
+                    methods=("nacnet", "nacnet+ransac"), weights=str(snap), precision=args.precision, **common
+                ),
+                out_dir=out / "runs" / name / f"step-{step:07d}",
+                command="learning_curve.py",
+            )
             pooled = _pooled(res)
-            row = {"step": step, "pairs_seen": step * bs + offsets.get(name, offsets.get(run.name, 0)),
-                   "outlier_mass": _outlier_mass(snap, samples, args.precision),
-                   **pooled}
+            row = {
+                "step": step,
+                "pairs_seen": step * bs + offsets.get(name, offsets.get(run.name, 0)),
+                "outlier_mass": _outlier_mass(snap, samples, args.precision),
+                **pooled,
+            }
             rows.append(row)
             nac = [k for k in pooled if k.startswith("nacnet") and "ransac" not in k][0]
-            print(f"{name} step {step}: mAP@5 {100 * pooled[nac]['all']['mAP@5']:.1f}, outlier mass "
-                  f"{100 * row['outlier_mass']['all']:.1f} %", file=sys.stderr)
+            print(
+                f"{name} step {step}: mAP@5 {100 * pooled[nac]['all']['mAP@5']:.1f}, outlier mass "
+                f"{100 * row['outlier_mass']['all']:.1f} %",
+                file=sys.stderr,
+            )
             curve["runs"][name] = {"batch_size": bs, "points": rows}
             atomic_write_text(out / "curve.json", json.dumps(curve, indent=1))
         curve["runs"][name] = {"batch_size": bs, "points": rows}
@@ -212,18 +240,26 @@ def render(curve: dict[str, Any]) -> str:
     lines = ["| method | mAP@5 | mAP@10 | mAP@20 | AUC@5 |", "|---|---|---|---|---|"]
     for label, s in curve["classical"].items():
         a = s["all"]
-        lines.append(f"| {label} | {100 * a['mAP@5']:.1f} | {100 * a['mAP@10']:.1f} | {100 * a['mAP@20']:.1f} "
-                     f"| {100 * a['AUC@5']:.1f} |")
+        lines.append(
+            f"| {label} | {100 * a['mAP@5']:.1f} | {100 * a['mAP@10']:.1f} | {100 * a['mAP@20']:.1f} "
+            f"| {100 * a['AUC@5']:.1f} |"
+        )
     for run, r in curve["runs"].items():
-        lines += ["", f"Run `{run}` (batch {r['batch_size']}):", "",
-                  "| step | pairs seen | nacnet mAP@5 / 10 / 20 | AUC@5 | outlier weight mass | nacnet+ransac mAP@5 |",
-                  "|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"Run `{run}` (batch {r['batch_size']}):",
+            "",
+            "| step | pairs seen | nacnet mAP@5 / 10 / 20 | AUC@5 | outlier weight mass | nacnet+ransac mAP@5 |",
+            "|---|---|---|---|---|---|",
+        ]
         for p in r["points"]:
             nac, both = _labels(p)
             a, b = p[nac]["all"], p[both]["all"]
-            lines.append(f"| {p['step']} | {p['pairs_seen']} | {100 * a['mAP@5']:.1f} / {100 * a['mAP@10']:.1f} / "
-                         f"{100 * a['mAP@20']:.1f} | {100 * a['AUC@5']:.1f} | {100 * p['outlier_mass']['all']:.2f} % "
-                         f"| {100 * b['mAP@5']:.1f} |")
+            lines.append(
+                f"| {p['step']} | {p['pairs_seen']} | {100 * a['mAP@5']:.1f} / {100 * a['mAP@10']:.1f} / "
+                f"{100 * a['mAP@20']:.1f} | {100 * a['AUC@5']:.1f} | {100 * p['outlier_mass']['all']:.2f} % "
+                f"| {100 * b['mAP@5']:.1f} |"
+            )
     return "\n".join(lines) + "\n"
 
 

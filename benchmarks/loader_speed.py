@@ -40,8 +40,7 @@ sys.path.insert(0, str(REPO))
 def time_stream(conf, batches: int, device: str = "cpu") -> tuple[float, float]:
     import torch
 
-    from nacnet.training.data import (DEFERRED, build_train_dataset, build_train_loader, complete_batch,
-                                      deferred_streams)
+    from nacnet.training.data import DEFERRED, build_train_dataset, build_train_loader, complete_batch, deferred_streams
 
     ds = build_train_dataset(conf)
     streams = deferred_streams(ds)
@@ -84,8 +83,9 @@ def time_generators(syn_conf, batch: int, batches: int, devices: list[str]) -> l
         for j in range(batches):
             generate_batch(batch, syn_conf, seed=0, index=j, device=dev)
         sync()
-        rows.append((f"torch (generate_batch, {batch} pairs per call, {dev})",
-                     batch * batches / (time.perf_counter() - t0)))
+        rows.append(
+            (f"torch (generate_batch, {batch} pairs per call, {dev})", batch * batches / (time.perf_counter() - t0))
+        )
     return rows
 
 
@@ -98,8 +98,11 @@ def main(argv=None) -> int:
     p.add_argument("--config", default="cpu-stage1")
     p.add_argument("--batches", type=int, default=20)
     p.add_argument("--batch", type=int, default=16)
-    p.add_argument("--device", default=None, help="device of the torch generator (default: cuda if available, "
-                   "else cpu; the CPU is always timed too)")
+    p.add_argument(
+        "--device",
+        default=None,
+        help="device of the torch generator (default: cuda if available, else cpu; the CPU is always timed too)",
+    )
     p.add_argument("--generators-only", action="store_true", help="time only the synthetic generators")
     p.add_argument("overrides", nargs="*")
     args = p.parse_args(argv)
@@ -109,23 +112,28 @@ def main(argv=None) -> int:
     load0 = os.getloadavg()
     rows = []
     if not args.generators_only:
-        rows.append(("mix (" + ", ".join(conf["data"]["train"]["sources"]) + ")",)
-                    + time_stream(conf, args.batches, device))
+        rows.append(
+            ("mix (" + ", ".join(conf["data"]["train"]["sources"]) + ")",) + time_stream(conf, args.batches, device)
+        )
         for name in conf["data"]["train"]["sources"]:
             c = copy.deepcopy(conf)
             for other, src in c["data"]["train"]["sources"].items():
                 src["weight"] = 1.0 if other == name else 0.0
-            rows.append((f"{name} alone ({c['data']['train']['sources'][name]['type']})",)
-                        + time_stream(c, args.batches, device))
+            rows.append(
+                (f"{name} alone ({c['data']['train']['sources'][name]['type']})",)
+                + time_stream(c, args.batches, device)
+            )
     from nacnet.data.synthetic import SyntheticConfig
 
     syn = [s for s in conf["data"]["train"]["sources"].values() if s["type"] == "synthetic"]
     syn_conf = SyntheticConfig.from_dict(syn[0]["config"] if syn else None)
     gen_rows = time_generators(syn_conf, args.batch, args.batches, sorted({"cpu", device}))
     load1 = os.getloadavg()
-    print(f"config {args.config}, batch {args.batch}, {args.batches} batches, max_matches "
-          f"{conf['data']['train']['max_matches']}, augment {conf['data']['train']['augment']}; "
-          f"load average before {tuple(round(v, 2) for v in load0)}, after {tuple(round(v, 2) for v in load1)}")
+    print(
+        f"config {args.config}, batch {args.batch}, {args.batches} batches, max_matches "
+        f"{conf['data']['train']['max_matches']}, augment {conf['data']['train']['augment']}; "
+        f"load average before {tuple(round(v, 2) for v in load0)}, after {tuple(round(v, 2) for v in load1)}"
+    )
     if rows:
         print("| stream | first pass pairs/s | cached pass pairs/s |\n|---|---|---|")
         for name, a, b in rows:

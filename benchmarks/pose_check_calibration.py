@@ -40,7 +40,11 @@ def measure(root: str, wrong: int, seed: int, cache_dir: str | None, max_pairs: 
         for p in tqdm(pairs, desc=folder.name):
             k0, k1 = ratio_matches(p.path0, p.path1, cache_dir=cache_dir)
             est = estimate_pose(k0, k1, p.K0, p.K1)
-            rec = {"set": folder.name, "pair": [p.path0.name, p.path1.name], "gt": compare(p.R, p.t, est, k0, k1, p.K0, p.K1)}
+            rec = {
+                "set": folder.name,
+                "pair": [p.path0.name, p.path1.name],
+                "gt": compare(p.R, p.t, est, k0, k1, p.K0, p.K1),
+            }
             for band, (rd, td) in BANDS.items():
                 rec[band] = [compare(*perturb(p.R, p.t, rng, rd, td), est, k0, k1, p.K0, p.K1) for _ in range(wrong)]
             records.append(rec)
@@ -48,8 +52,10 @@ def measure(root: str, wrong: int, seed: int, cache_dir: str | None, max_pairs: 
 
 
 def table(records: list[dict]) -> str:
-    lines = ["| rule | true GT kept | wrong kept (R 1-3, t 2-5 deg) | wrong kept (R 3-10, t 5-20 deg) |",
-             "|---|---|---|---|"]
+    lines = [
+        "| rule | true GT kept | wrong kept (R 1-3, t 2-5 deg) | wrong kept (R 3-10, t 5-20 deg) |",
+        "|---|---|---|---|",
+    ]
     for ratio in (0.5, 0.7, 0.8, 0.9, 0.95):
         for max_R in (1.0, 2.0, 3.0, 5.0, None):
             for max_t in (None, 10.0, 20.0):
@@ -64,8 +70,11 @@ def table(records: list[dict]) -> str:
 
 
 def per_set(records: list[dict], rule: CheckRule) -> str:
-    lines = ["| set | pairs | true GT kept | median err_R / err_t of PoseLib vs GT (deg) | median support ratio | "
-             "wrong kept (small) | wrong kept (null) |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| set | pairs | true GT kept | median err_R / err_t of PoseLib vs GT (deg) | median support ratio | "
+        "wrong kept (small) | wrong kept (null) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for name in sorted({r["set"] for r in records}):
         rs = [r for r in records if r["set"] == name]
         ok = [passes(r["gt"], rule)[0] for r in rs]
@@ -73,18 +82,24 @@ def per_set(records: list[dict], rule: CheckRule) -> str:
         et = [r["gt"]["err_t"] for r in rs if r["gt"]["err_t"] is not None]
         sr = [r["gt"]["support_ratio"] for r in rs if r["gt"]["support_ratio"] is not None]
         ws = {b: np.mean([passes(c, rule)[0] for r in rs for c in r[b]]) for b in BANDS}
-        lines.append(f"| {name} | {len(rs)} | {100 * np.mean(ok):.1f}% | {np.median(eR):.2f} / {np.median(et):.2f} | "
-                     f"{np.median(sr):.3f} | {100 * ws['small']:.2f}% | {100 * ws['null']:.2f}% |")
+        lines.append(
+            f"| {name} | {len(rs)} | {100 * np.mean(ok):.1f}% | {np.median(eR):.2f} / {np.median(et):.2f} | "
+            f"{np.median(sr):.3f} | {100 * ws['small']:.2f}% | {100 * ws['null']:.2f}% |"
+        )
     return "\n".join(lines)
 
 
 def support_quantiles(records: list[dict]) -> str:
     gt = np.array([r["gt"]["support_ratio"] for r in records if r["gt"]["support_ratio"] is not None])
-    out = [f"true GT support ratio: 1 / 5 / 10 / 50 % quantiles {np.round(np.percentile(gt, [1, 5, 10, 50]), 3).tolist()}"]
+    out = [
+        f"true GT support ratio: 1 / 5 / 10 / 50 % quantiles {np.round(np.percentile(gt, [1, 5, 10, 50]), 3).tolist()}"
+    ]
     for band in BANDS:
         w = np.array([c["support_ratio"] for r in records for c in r[band] if c["support_ratio"] is not None])
-        out.append(f"wrong poses ({band}, {len(w)}): support ratio median {np.median(w):.3f}, 99 % {np.percentile(w, 99):.3f}, "
-                   f"max {w.max():.3f}")
+        out.append(
+            f"wrong poses ({band}, {len(w)}): support ratio median {np.median(w):.3f}, 99 % {np.percentile(w, 99):.3f}, "
+            f"max {w.max():.3f}"
+        )
     return "\n".join(out)
 
 

@@ -58,10 +58,10 @@ def run_nacnet(model_name: str, variants: list[str], sizes: list[int], repeats: 
     """All ``variants`` of one model in this process, their calls interleaved (so a change of
     the machine's load hits every variant alike); per variant and N: median ms, first call s."""
     import torch
+    from speed import K, make_pairs, side_inputs, side_np
 
     from nacnet import NACNet, estimate_relative_pose, load_pretrained
     from nacnet.api import inference_threads
-    from speed import K, make_pairs, side_inputs, side_np
 
     models = {}
     for v in variants:
@@ -93,8 +93,9 @@ def run_nacnet(model_name: str, variants: list[str], sizes: list[int], repeats: 
 
 
 def run_classical(sizes: list[int], repeats: int) -> dict:
-    from nacnet.eval.baselines import estimate
     from speed import K, make_pairs
+
+    from nacnet.eval.baselines import estimate
 
     out = {}
     for n in sizes:
@@ -105,8 +106,11 @@ def run_classical(sizes: list[int], repeats: int) -> dict:
 
 def child_main(spec: str, sizes: list[int], repeats: int) -> None:
     kind, *rest = spec.split(":")
-    res = run_classical(sizes, repeats) if kind == "classical" else \
-        run_nacnet(rest[0], rest[1].split(","), sizes, repeats)
+    res = (
+        run_classical(sizes, repeats)
+        if kind == "classical"
+        else run_nacnet(rest[0], rest[1].split(","), sizes, repeats)
+    )
     print("RESULT " + json.dumps(res), flush=True)
 
 
@@ -117,8 +121,11 @@ def main(argv=None) -> int:
     p.add_argument("--variants", nargs="+", default=["fp32", "bf16", "bf16+compile"])
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--busy", action="store_true", help="keep one core busy with a spinning child process")
-    p.add_argument("--threads-compare", action="store_true",
-                   help="also fp32 / bf16 eager with torch's default threads, and with OMP_WAIT_POLICY=PASSIVE")
+    p.add_argument(
+        "--threads-compare",
+        action="store_true",
+        help="also fp32 / bf16 eager with torch's default threads, and with OMP_WAIT_POLICY=PASSIVE",
+    )
     p.add_argument("--json", default=None)
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -135,15 +142,28 @@ def main(argv=None) -> int:
         jobs.append((f"nacnet:{m}:{','.join(args.variants)}", m, {}))
         if args.threads_compare:
             jobs.append((f"nacnet:{m}:fp32,bf16", f"{m}, torch default threads", {"NACNET_THREADS": "0"}))
-            jobs.append((f"nacnet:{m}:fp32,bf16", f"{m}, torch default threads, OMP_WAIT_POLICY=PASSIVE",
-                         {"NACNET_THREADS": "0", "OMP_WAIT_POLICY": "PASSIVE"}))
+            jobs.append(
+                (
+                    f"nacnet:{m}:fp32,bf16",
+                    f"{m}, torch default threads, OMP_WAIT_POLICY=PASSIVE",
+                    {"NACNET_THREADS": "0", "OMP_WAIT_POLICY": "PASSIVE"},
+                )
+            )
     results = {}
     try:
         for spec, label, env in jobs:
             e = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "NACNET_THREADS")}
             e.update(env)
-            cmd = [sys.executable, __file__, "--child", spec, "--repeats", str(args.repeats), "--sizes",
-                   *map(str, args.sizes)]
+            cmd = [
+                sys.executable,
+                __file__,
+                "--child",
+                spec,
+                "--repeats",
+                str(args.repeats),
+                "--sizes",
+                *map(str, args.sizes),
+            ]
             r = subprocess.run(cmd, capture_output=True, text=True, env=e)
             line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
             if r.returncode or not line:
@@ -160,8 +180,10 @@ def main(argv=None) -> int:
         if spinner is not None:
             spinner.terminate()
     load1 = os.getloadavg()
-    print(f"\nload average before {tuple(round(v, 2) for v in load0)}, after {tuple(round(v, 2) for v in load1)}"
-          f"{'; one core kept busy by a spinning child process' if args.busy else ''}")
+    print(
+        f"\nload average before {tuple(round(v, 2) for v in load0)}, after {tuple(round(v, 2) for v in load1)}"
+        f"{'; one core kept busy by a spinning child process' if args.busy else ''}"
+    )
     head = "| model, variant | " + " | ".join(f"N={n}: ms (vs fp32 eager)" for n in args.sizes) + " | first call (s) |"
     print(head + "\n|" + "---|" * (len(args.sizes) + 2))
     for label, res in results.items():
@@ -176,8 +198,9 @@ def main(argv=None) -> int:
             cells.append(f"{res[n]['ms']:.1f}{ratio}")
         print(f"| {label} | " + " | ".join(cells) + f" | {res[args.sizes[0]]['first_s']:.1f} |")
     if args.json:
-        Path(args.json).write_text(json.dumps({"load_before": load0, "load_after": load1, "busy": args.busy,
-                                               "results": results}, indent=1))
+        Path(args.json).write_text(
+            json.dumps({"load_before": load0, "load_after": load1, "busy": args.busy, "results": results}, indent=1)
+        )
     return 0
 
 

@@ -16,6 +16,7 @@ validation scenes are only scored, never fitted on. Prints the constants for
 nacnet/quality.py and the validation report (shares, reliability table). ``--rows FILE``
 reuses the features of an earlier ``--out`` file.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,10 +50,25 @@ def pair_features(pair: dict[str, np.ndarray]) -> tuple[dict[str, float], float,
     ref = refine_poses(x, R[None], t[None], sel, torch.tensor([True]), m, f)
     Rr, tr = ref["R"], ref["t"]
     from nacnet.eval.protocol import pose_from_prediction
+
     n_ch = pose_from_prediction(torch.from_numpy(pair["E"])[None], x, inl[None], 5)["num_cheirality"]
-    feats = quality_features(x, m, m, inl[None].sum(1), n_ch, 1.0 - torch.from_numpy(pair["p"]).double()[None], conf,
-                             essential_from_pose(Rr, tr), torch.from_numpy(pair["E"])[None],
-                             torch.from_numpy(pair["Ep"])[None], R[None], t[None], Rr, tr, f)
+    feats = quality_features(
+        x,
+        m,
+        m,
+        inl[None].sum(1),
+        n_ch,
+        1.0 - torch.from_numpy(pair["p"]).double()[None],
+        conf,
+        essential_from_pose(Rr, tr),
+        torch.from_numpy(pair["E"])[None],
+        torch.from_numpy(pair["Ep"])[None],
+        R[None],
+        t[None],
+        Rr,
+        tr,
+        f,
+    )
     return {k: float(v[0]) for k, v in feats.items()}, err(Rr[0], tr[0], pair), err(R, t, pair), True
 
 
@@ -65,8 +81,9 @@ def collect(cache: Path, scenes) -> list[dict]:
     return rows
 
 
-def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-3, iters: int = 100,
-                 sample_weight: np.ndarray | None = None) -> np.ndarray:
+def fit_logistic(
+    X: np.ndarray, y: np.ndarray, l2: float = 1e-3, iters: int = 100, sample_weight: np.ndarray | None = None
+) -> np.ndarray:
     """Newton / IRLS for (weighted) logistic regression with an intercept column already in X."""
     w = np.zeros(X.shape[1])
     sw = np.ones(len(y)) if sample_weight is None else sample_weight
@@ -87,7 +104,9 @@ def report(rows: list[dict], q: np.ndarray, thr: float) -> dict:
     succ = has & (q >= thr)
     good, bad = e < 5, e > 20
     return {
-        "pairs": len(rows), "with_pose": int(has.sum()), "success": int(succ.sum()),
+        "pairs": len(rows),
+        "with_pose": int(has.sum()),
+        "success": int(succ.sum()),
         "success_share_gt20": float(bad[succ].mean()) if succ.any() else None,
         "success_share_lt5": float(good[succ].mean()) if succ.any() else None,
         "fail_share_lt5": float(good[~succ].mean()) if (~succ).any() else None,
@@ -135,8 +154,9 @@ def log_loss(rows: list[dict], q: np.ndarray) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--cache", default=str(Path(os.environ.get("NACNET_CACHE", "~/.cache/nacnet")).expanduser()
-                                           / "refine-v5"))
+    ap.add_argument(
+        "--cache", default=str(Path(os.environ.get("NACNET_CACHE", "~/.cache/nacnet")).expanduser() / "refine-v5")
+    )
     ap.add_argument("--out", default="/tmp/quality_fit.json")
     ap.add_argument("--rows", default=None, help="features json of an earlier run (skips the refinement)")
     args = ap.parse_args()
@@ -158,14 +178,24 @@ def main() -> None:
     etr = np.array([r["err"] for r in tr])
     grid = np.round(np.arange(0.05, 1.0, 0.05), 2)
     thr = float(max([c for c in grid if (qtr[etr < 5] >= c).mean() >= KEEP_GOOD], default=0.05))
-    out = {"features": list(FEATURES), "weights": W.tolist(), "bias": float(b), "threshold": thr, "l2": L2,
-           "keep_good": KEEP_GOOD, "train_log_loss": log_loss(tr, qtr),
-           "train": report(tr, qtr, thr), "val": report(va, qva, thr),
-           "val_log_loss": log_loss(va, qva),
-           "train_per_scene": {s: report([r for r in tr if r["scene"] == s],
-                                         qtr[[r["scene"] == s for r in tr]], thr) for s in TRAIN},
-           "val_per_scene": {s: report([r for r in va if r["scene"] == s],
-                                       qva[[r["scene"] == s for r in va]], thr) for s in VAL}}
+    out = {
+        "features": list(FEATURES),
+        "weights": W.tolist(),
+        "bias": float(b),
+        "threshold": thr,
+        "l2": L2,
+        "keep_good": KEEP_GOOD,
+        "train_log_loss": log_loss(tr, qtr),
+        "train": report(tr, qtr, thr),
+        "val": report(va, qva, thr),
+        "val_log_loss": log_loss(va, qva),
+        "train_per_scene": {
+            s: report([r for r in tr if r["scene"] == s], qtr[[r["scene"] == s for r in tr]], thr) for s in TRAIN
+        },
+        "val_per_scene": {
+            s: report([r for r in va if r["scene"] == s], qva[[r["scene"] == s for r in va]], thr) for s in VAL
+        },
+    }
     # reliability: validation pairs binned by quality
     bins = [0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0001]
     e = np.array([r["err"] for r in va])
@@ -173,11 +203,20 @@ def main() -> None:
     for lo, hi in zip(bins[:-1], bins[1:]):
         sel = (qva >= lo) & (qva < hi)
         if sel.any():
-            rel.append({"q": [lo, min(hi, 1.0)], "n": int(sel.sum()), "median_err": float(np.median(e[sel])),
-                        "share_lt5": float((e[sel] < 5).mean()), "share_gt20": float((e[sel] > 20).mean())})
+            rel.append(
+                {
+                    "q": [lo, min(hi, 1.0)],
+                    "n": int(sel.sum()),
+                    "median_err": float(np.median(e[sel])),
+                    "share_lt5": float((e[sel] < 5).mean()),
+                    "share_gt20": float((e[sel] > 20).mean()),
+                }
+            )
     out["val_reliability"] = rel
-    out["val_pairs"] = [{"scene": r["scene"], "i": r["i"], "err": r["err"], "err_linear": r["err_linear"],
-                         "quality": float(q)} for r, q in zip(va, qva)]
+    out["val_pairs"] = [
+        {"scene": r["scene"], "i": r["i"], "err": r["err"], "err_linear": r["err_linear"], "quality": float(q)}
+        for r, q in zip(va, qva)
+    ]
     out["train_rows"], out["val_rows"] = tr, va
     print(json.dumps({k: v for k, v in out.items() if k not in ("val_pairs", "train_rows", "val_rows")}, indent=1))
     print(f"nacnet/quality.py: WEIGHTS = ({', '.join(f'{v:.6g}' for v in W)})  BIAS = {b:.6g}  QUALITY_MIN = {thr:g}")

@@ -14,6 +14,7 @@ pair that passes the checks; ``success`` at the shipped operating point is then
 among ``success=False`` the share that was < 5 deg, mAP@5 / AUC@5 of the full set and of the
 trusted subset, and a reliability table (error against the quality score, 0.1 bins).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,12 +40,18 @@ def shares(err: np.ndarray, succ: np.ndarray) -> dict[str, float | int | None]:
     def frac(a: np.ndarray, sel: np.ndarray) -> float | None:
         return float(a[sel].mean()) if sel.any() else None
 
-    return {"pairs": int(len(err)), "success": int(succ.sum()),
-            "success_share_gt20": frac(bad, succ), "success_share_lt5": frac(good, succ),
-            "lt5_kept": frac(succ, good), "fail_share_lt5": frac(good, ~succ),
-            "mAP5": maps(err.tolist())[0], "AUC5": maps(err.tolist())[1],
-            "trusted_mAP5": maps(err[succ].tolist())[0] if succ.any() else None,
-            "trusted_AUC5": maps(err[succ].tolist())[1] if succ.any() else None}
+    return {
+        "pairs": int(len(err)),
+        "success": int(succ.sum()),
+        "success_share_gt20": frac(bad, succ),
+        "success_share_lt5": frac(good, succ),
+        "lt5_kept": frac(succ, good),
+        "fail_share_lt5": frac(good, ~succ),
+        "mAP5": maps(err.tolist())[0],
+        "AUC5": maps(err.tolist())[1],
+        "trusted_mAP5": maps(err[succ].tolist())[0] if succ.any() else None,
+        "trusted_AUC5": maps(err[succ].tolist())[1] if succ.any() else None,
+    }
 
 
 def reliability(err: np.ndarray, q: np.ndarray, has: np.ndarray) -> list[dict]:
@@ -52,8 +59,15 @@ def reliability(err: np.ndarray, q: np.ndarray, has: np.ndarray) -> list[dict]:
     for i, (lo, hi) in enumerate(zip(BINS[:-1], BINS[1:])):
         sel = has & (q >= lo) & ((q < hi) if i < len(BINS) - 2 else (q <= hi))
         if sel.any():
-            rows.append({"q": [lo, hi], "n": int(sel.sum()), "median_err": float(np.median(err[sel])),
-                         "share_lt5": float((err[sel] < 5).mean()), "share_gt20": float((err[sel] > 20).mean())})
+            rows.append(
+                {
+                    "q": [lo, hi],
+                    "n": int(sel.sum()),
+                    "median_err": float(np.median(err[sel])),
+                    "share_lt5": float((err[sel] < 5).mean()),
+                    "share_gt20": float((err[sel] > 20).mean()),
+                }
+            )
     return rows
 
 
@@ -81,31 +95,56 @@ def main() -> None:
             rec = {"scene": name, "i": i}
             for mode in ("refine", "linear"):
                 t0 = time.perf_counter()
-                res = estimate_relative_pose(s["kpts0"], s["kpts1"], s["K0"], s["K1"], model=model,
-                                             ratios=s["ratios"], mutual=s["mutual"], refine=mode == "refine",
-                                             min_quality=0)
+                res = estimate_relative_pose(
+                    s["kpts0"],
+                    s["kpts1"],
+                    s["K0"],
+                    s["K1"],
+                    model=model,
+                    ratios=s["ratios"],
+                    mutual=s["mutual"],
+                    refine=mode == "refine",
+                    min_quality=0,
+                )
                 t_mode[mode] += time.perf_counter() - t0
                 if res["success"]:
-                    eR, et = pose_errors(torch.from_numpy(res["R"]), torch.from_numpy(res["t"]), s["R"].double(),
-                                         s["t"].double())
+                    eR, et = pose_errors(
+                        torch.from_numpy(res["R"]), torch.from_numpy(res["t"]), s["R"].double(), s["t"].double()
+                    )
                     e = float(max(eR, et))
                 else:
                     e = 180.0
-                rec[mode] = {"has_pose": bool(res["success"]), "err": e, "quality": float(res["quality"]),
-                             "support": int(res["support"]), "refined": bool(res["refined"]),
-                             "reason": res["reason"][:80]}
+                rec[mode] = {
+                    "has_pose": bool(res["success"]),
+                    "err": e,
+                    "quality": float(res["quality"]),
+                    "support": int(res["support"]),
+                    "refined": bool(res["refined"]),
+                    "reason": res["reason"][:80],
+                }
             recs.append(rec)
-    out: dict = {"weights": args.weights, "sets": args.sets.split(","), "quality_min": QUALITY_MIN,
-                 "pairs": len(recs), "ms_per_pair": {k: 1000 * v / max(len(recs), 1) for k, v in t_mode.items()}}
+    out: dict = {
+        "weights": args.weights,
+        "sets": args.sets.split(","),
+        "quality_min": QUALITY_MIN,
+        "pairs": len(recs),
+        "ms_per_pair": {k: 1000 * v / max(len(recs), 1) for k, v in t_mode.items()},
+    }
     for mode in ("refine", "linear"):
         err = np.array([r[mode]["err"] for r in recs])
         q = np.array([r[mode]["quality"] for r in recs])
         has = np.array([r[mode]["has_pose"] for r in recs])
         succ = has & (q >= QUALITY_MIN)
-        out[mode] = {"all": shares(err, succ), "checks_only": shares(err, has),
-                     "per_scene": {s: shares(err[sel], succ[sel]) for s in out["sets"]
-                                   for sel in [np.array([r["scene"] == s for r in recs])]},
-                     "reliability": reliability(err, q, has)}
+        out[mode] = {
+            "all": shares(err, succ),
+            "checks_only": shares(err, has),
+            "per_scene": {
+                s: shares(err[sel], succ[sel])
+                for s in out["sets"]
+                for sel in [np.array([r["scene"] == s for r in recs])]
+            },
+            "reliability": reliability(err, q, has),
+        }
     out["pairs_detail"] = recs
     print(json.dumps({k: v for k, v in out.items() if k != "pairs_detail"}, indent=1))
     tmp = args.out + ".tmp"

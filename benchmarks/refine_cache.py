@@ -9,6 +9,7 @@ normalized matches, ``labels{i}`` (N,) GT inlier labels (SPEC OTM), ``p{i}`` out
 ``Ep{i}`` the block before's E, ``R{i}``, ``t{i}`` GT, ``f{i}`` mean focal (px). A set already
 written is skipped (resumable).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -20,16 +21,26 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-SETS = ("strecha_castlep30", "middlebury_dino", "sceaux_castle", "bundler_kermit",  # validation
-        "instantngp_fox", "lund_door", "strecha_herzjesusp25", "astrovision_vesta", "ethiopianhead")  # training
+SETS = (
+    "strecha_castlep30",
+    "middlebury_dino",
+    "sceaux_castle",
+    "bundler_kermit",  # validation
+    "instantngp_fox",
+    "lund_door",
+    "strecha_herzjesusp25",
+    "astrovision_vesta",
+    "ethiopianhead",
+)  # training
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
     ap.add_argument("--sets", default=",".join(SETS))
-    ap.add_argument("--out", default=str(Path(os.environ.get("NACNET_CACHE", "~/.cache/nacnet")).expanduser()
-                                         / "refine-v5"))
+    ap.add_argument(
+        "--out", default=str(Path(os.environ.get("NACNET_CACHE", "~/.cache/nacnet")).expanduser() / "refine-v5")
+    )
     args = ap.parse_args()
     from nacnet.data.image_pairs import ImagePairDataset
     from nacnet.pretrained import load_pretrained

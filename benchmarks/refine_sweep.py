@@ -11,6 +11,7 @@ original coordinates, :func:`nacnet.eval.protocol.pose_from_prediction`), then
 Reports mAP@5 / AUC@5 per scene and mean over scenes, and the refinement's time per pair.
 The selection rule is chosen on the validation split only.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -61,21 +62,37 @@ def refine_one(pair, R, t, ok, sel, loss, scale):
 
     x = torch.from_numpy(pair["x"])[None]
     n = x.shape[1]
-    out = refine_poses(x, R[None], t[None], sel[None], torch.tensor([ok]), torch.ones(1, n, dtype=torch.bool),
-                       torch.tensor([float(pair["f"])]), loss=loss, scale_px=scale)
+    out = refine_poses(
+        x,
+        R[None],
+        t[None],
+        sel[None],
+        torch.tensor([ok]),
+        torch.ones(1, n, dtype=torch.bool),
+        torch.tensor([float(pair["f"])]),
+        loss=loss,
+        scale_px=scale,
+    )
     return out["R"][0], out["t"][0], bool(out["refined"][0]), int(out["support"][0])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--cache", default=str(Path(os.environ.get("NACNET_CACHE", "~/.cache/nacnet")).expanduser()
-                                           / "refine-v5"))
+    ap.add_argument(
+        "--cache", default=str(Path(os.environ.get("NACNET_CACHE", "~/.cache/nacnet")).expanduser() / "refine-v5")
+    )
     ap.add_argument("--split", default="val")
     ap.add_argument("--out", default="/tmp/refine_sweep.json")
-    ap.add_argument("--quick", action="store_true", help="only the default option (nacnet.refine's constants), "
-                    "the linear pose and the ceiling")
-    ap.add_argument("--sels", default="top0.1,top0.2,top0.3,top0.4,top0.5,inliers,all",
-                    help="selections: topF (the fraction F of highest confidence), inliers, all")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="only the default option (nacnet.refine's constants), the linear pose and the ceiling",
+    )
+    ap.add_argument(
+        "--sels",
+        default="top0.1,top0.2,top0.3,top0.4,top0.5,inliers,all",
+        help="selections: topF (the fraction F of highest confidence), inliers, all",
+    )
     ap.add_argument("--losses", default="CAUCHY,HUBER,TRUNCATED")
     ap.add_argument("--scales", default="0.5,1,2,4", help="loss scales, pixels")
     args = ap.parse_args()
@@ -114,6 +131,7 @@ def main() -> None:
                 w = lab.double() / lab.sum()
                 Eg = weighted_eight_point(x[None], w[None])
                 from nacnet.eval.protocol import pose_from_prediction
+
                 o = pose_from_prediction(Eg, x[None], lab[None], 5)
                 okg = bool(o["success"][0])
                 Rg, tg = o["R"][0], o["t"][0]
@@ -131,14 +149,25 @@ def main() -> None:
         mean5 = float(np.mean([v[0] for v in sc.values()]))
         auc5 = float(np.mean([v[1] for v in sc.values()]))
         allp = maps(sum(per.values(), []))
-        rows.append({"option": key, "mean_scene_mAP5": mean5, "mean_scene_AUC5": auc5, "pooled_mAP5": allp[0],
-                     "pooled_AUC5": allp[1], "per_scene_mAP5": {s: v[0] for s, v in sc.items()},
-                     "ms_per_pair": 1000 * times.get(key, float("nan")) / npairs})
+        rows.append(
+            {
+                "option": key,
+                "mean_scene_mAP5": mean5,
+                "mean_scene_AUC5": auc5,
+                "pooled_mAP5": allp[0],
+                "pooled_AUC5": allp[1],
+                "per_scene_mAP5": {s: v[0] for s, v in sc.items()},
+                "ms_per_pair": 1000 * times.get(key, float("nan")) / npairs,
+            }
+        )
     rows.sort(key=lambda r: -r["mean_scene_mAP5"])
     for r in rows:
-        print(f"{r['option']:26s} mean-scene mAP@5 {r['mean_scene_mAP5']:5.1f} AUC@5 {r['mean_scene_AUC5']:5.1f} "
-              f"pooled {r['pooled_mAP5']:5.1f} | " + " ".join(f"{v:5.1f}" for v in r["per_scene_mAP5"].values())
-              + f" | {r['ms_per_pair']:.2f} ms")
+        print(
+            f"{r['option']:26s} mean-scene mAP@5 {r['mean_scene_mAP5']:5.1f} AUC@5 {r['mean_scene_AUC5']:5.1f} "
+            f"pooled {r['pooled_mAP5']:5.1f} | "
+            + " ".join(f"{v:5.1f}" for v in r["per_scene_mAP5"].values())
+            + f" | {r['ms_per_pair']:.2f} ms"
+        )
     tmp = args.out + ".tmp"
     with open(tmp, "w") as fh:
         json.dump({"split": args.split, "pairs": npairs, "rows": rows, "errors": res}, fh)

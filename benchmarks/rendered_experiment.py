@@ -50,21 +50,38 @@ def base_config(a) -> dict:
     raw["data"]["val"]["sources"] = {s: {"type": "image_pairs", "sets": [s]} for s in VAL_SETS}
     raw["data"]["val"]["batch_size"] = 4
     t = raw["train"]
-    t.update(steps=a.steps, batch_size=a.batch, lr=a.lr, lr_milestones=[], init_from=str(REPO / "nacnet/weights/nacnet-cpu-v5.pt"),
-             device="cpu", threads=1, precision="fp32", val_every=0, checkpoint_every=max(1, a.steps // 3),
-             snapshots=False, tensorboard=False, progress=False, select_metric="mAP@5")
+    t.update(
+        steps=a.steps,
+        batch_size=a.batch,
+        lr=a.lr,
+        lr_milestones=[],
+        init_from=str(REPO / "nacnet/weights/nacnet-cpu-v5.pt"),
+        device="cpu",
+        threads=1,
+        precision="fp32",
+        val_every=0,
+        checkpoint_every=max(1, a.steps // 3),
+        snapshots=False,
+        tensorboard=False,
+        progress=False,
+        select_metric="mAP@5",
+    )
     return raw
 
 
 def sources(a) -> dict[str, dict]:
-    dev = {"type": "image_pairs", "weight": 0.8,
-           "sets": ["instantngp_fox", "lund_door", "strecha_herzjesusp25", "astrovision_vesta", "ethiopianhead"]}
+    dev = {
+        "type": "image_pairs",
+        "weight": 0.8,
+        "sets": ["instantngp_fox", "lund_door", "strecha_herzjesusp25", "astrovision_vesta", "ethiopianhead"],
+    }
     coord = {"type": "synthetic", "weight": 0.2, "num_pairs": 4000, "seed": 1000}
-    ren = {"type": "rendered", "weight": 0.2, "num_pairs": a.rendered_pairs, "seed": 0,
-           "cache_dir": a.rendered_cache}
-    return {"real+coord": {"dev": dev, "synthetic": coord},
-            "real+rendered": {"dev": dev, "rendered": ren},
-            "rendered": {"rendered": dict(ren, weight=1.0)}}
+    ren = {"type": "rendered", "weight": 0.2, "num_pairs": a.rendered_pairs, "seed": 0, "cache_dir": a.rendered_cache}
+    return {
+        "real+coord": {"dev": dev, "synthetic": coord},
+        "real+rendered": {"dev": dev, "rendered": ren},
+        "rendered": {"rendered": dict(ren, weight=1.0)},
+    }
 
 
 def row(metrics: dict) -> dict:
@@ -97,8 +114,17 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     res_path = out / "results.json"
     results = json.loads(res_path.read_text()) if res_path.exists() else {}
-    results.setdefault("setup", {"steps": a.steps, "batch": a.batch, "lr": a.lr, "rendered_pairs": a.rendered_pairs,
-                                 "command": " ".join(sys.argv), "loadavg_start": os.getloadavg()})
+    results.setdefault(
+        "setup",
+        {
+            "steps": a.steps,
+            "batch": a.batch,
+            "lr": a.lr,
+            "rendered_pairs": a.rendered_pairs,
+            "command": " ".join(sys.argv),
+            "loadavg_start": os.getloadavg(),
+        },
+    )
     base = base_config(a)
     if "v5" not in results:
         t0 = time.time()
@@ -116,24 +142,33 @@ def main() -> int:
         raw["data"]["train"]["sources"] = copy.deepcopy(srcs)
         t0 = time.time()
         summary = train(resolve_config(raw), out_dir=out / name.replace("+", "_"))
-        results[name] = {"metrics": summary["final_val"], "wall_s": time.time() - t0,
-                         "pairs_per_s": summary.get("pairs_per_s")}
+        results[name] = {
+            "metrics": summary["final_val"],
+            "wall_s": time.time() - t0,
+            "pairs_per_s": summary.get("pairs_per_s"),
+        }
         res_path.write_text(json.dumps(results, indent=1))
         print(name, row(summary["final_val"]), flush=True)
     results["setup"].setdefault("loadavg_end", os.getloadavg())
     res_path.write_text(json.dumps(results, indent=1))
 
-    print("\n| model | mAP@5 (all) | AUC@5 | outlier weight mass | precision | recall | "
-          + " | ".join(f"{s} mAP@5" for s in VAL_SETS) + " |")
+    print(
+        "\n| model | mAP@5 (all) | AUC@5 | outlier weight mass | precision | recall | "
+        + " | ".join(f"{s} mAP@5" for s in VAL_SETS)
+        + " |"
+    )
     print("|---" * (6 + len(VAL_SETS)) + "|")
     for name in ["v5", "real+coord", "real+rendered", "rendered"]:
         if name not in results:
             continue
         m = results[name]["metrics"]
         r = row(m)
-        print(f"| {name} | {100 * r['mAP@5']:.1f} ({r['num_pairs']:.0f}) | {100 * r['AUC@5']:.1f} | "
-              f"{100 * r['outlier_confidence']:.2f} % | {r['precision']:.3f} | {r['recall']:.3f} | "
-              + " | ".join(f"{100 * m[f'{s}/mAP@5']:.1f}" for s in VAL_SETS) + " |")
+        print(
+            f"| {name} | {100 * r['mAP@5']:.1f} ({r['num_pairs']:.0f}) | {100 * r['AUC@5']:.1f} | "
+            f"{100 * r['outlier_confidence']:.2f} % | {r['precision']:.3f} | {r['recall']:.3f} | "
+            + " | ".join(f"{100 * m[f'{s}/mAP@5']:.1f}" for s in VAL_SETS)
+            + " |"
+        )
     return 0
 
 

@@ -46,22 +46,48 @@ def main() -> int:
     from nacnet.io import atomic_path
     from nacnet.viz import plot_pair
 
-    ds = rd.build_rendered_source({"root": a.root, "sets": [], "exclude": None, "config": {},
-                                   "num_pairs": max(a.items) + 1, "seed": a.seed, "cache": False,
-                                   "disk_cache": False}, a.root)
+    ds = rd.build_rendered_source(
+        {
+            "root": a.root,
+            "sets": [],
+            "exclude": None,
+            "config": {},
+            "num_pairs": max(a.items) + 1,
+            "seed": a.seed,
+            "cache": False,
+            "disk_cache": False,
+        },
+        a.root,
+    )
     rows = []
     for i in a.items:
         s = ds.render(i, keep_images=True)
         lab = s["labels"].numpy().astype(bool)
         name = Path(s["photo"]).parent.parent.name
         rng = np.random.default_rng(i)
-        show = np.sort(np.concatenate([rng.permutation(np.flatnonzero(lab))[:a.max_drawn],
-                                       rng.permutation(np.flatnonzero(~lab))[:a.max_drawn]]))
-        title = (f"{name}: rotation {s['rotation_deg']:.0f} deg, baseline/depth {s['baseline_over_depth']:.2f}, "
-                 f"inliers {int(lab.sum())}/{len(lab)} ({lab.mean():.0%}); {a.max_drawn}+{a.max_drawn} drawn")
-        fig = plot_pair(cv2.cvtColor(s["image0"], cv2.COLOR_BGR2RGB), cv2.cvtColor(s["image1"], cv2.COLOR_BGR2RGB),
-                        s["kpts0"].numpy()[show], s["kpts1"].numpy()[show], lab[show],
-                        max_size=a.max_size, max_outliers=a.max_drawn, num_epilines=0, seed=i)
+        show = np.sort(
+            np.concatenate(
+                [
+                    rng.permutation(np.flatnonzero(lab))[: a.max_drawn],
+                    rng.permutation(np.flatnonzero(~lab))[: a.max_drawn],
+                ]
+            )
+        )
+        title = (
+            f"{name}: rotation {s['rotation_deg']:.0f} deg, baseline/depth {s['baseline_over_depth']:.2f}, "
+            f"inliers {int(lab.sum())}/{len(lab)} ({lab.mean():.0%}); {a.max_drawn}+{a.max_drawn} drawn"
+        )
+        fig = plot_pair(
+            cv2.cvtColor(s["image0"], cv2.COLOR_BGR2RGB),
+            cv2.cvtColor(s["image1"], cv2.COLOR_BGR2RGB),
+            s["kpts0"].numpy()[show],
+            s["kpts1"].numpy()[show],
+            lab[show],
+            max_size=a.max_size,
+            max_outliers=a.max_drawn,
+            num_epilines=0,
+            seed=i,
+        )
         fig.canvas.draw()
         rows.append((title, np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()))
         print(title)
@@ -72,8 +98,9 @@ def main() -> int:
         ImageDraw.Draw(head).text((4, 3), title, fill="black", font=ImageFont.load_default())
         strips += [np.asarray(head), r]
     rows = [("", r) for r in strips]
-    canvas = np.concatenate([np.pad(r, ((0, 2), (0, width - r.shape[1]), (0, 0)), constant_values=255)
-                             for _, r in rows])
+    canvas = np.concatenate(
+        [np.pad(r, ((0, 2), (0, width - r.shape[1]), (0, 0)), constant_values=255) for _, r in rows]
+    )
     img = Image.fromarray(canvas).quantize(colors=192, method=Image.Quantize.MEDIANCUT)
     buf = io.BytesIO()
     img.save(buf, format="PNG", optimize=True)

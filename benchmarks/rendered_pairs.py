@@ -74,8 +74,9 @@ def stats(samples) -> dict:
         "ratio_median_inliers": float(np.median(ri)) if len(ri) else float("nan"),
         "ratio_median_outliers": float(np.median(ro)) if len(ro) else float("nan"),
         "mutual_share": float(np.concatenate(mutual).mean()),
-        "mutual_share_inliers": float(np.concatenate([m[s["labels"].numpy().astype(bool)]
-                                                      for m, s in zip(mutual, samples)]).mean()),
+        "mutual_share_inliers": float(
+            np.concatenate([m[s["labels"].numpy().astype(bool)] for m, s in zip(mutual, samples)]).mean()
+        ),
         "inlier_ratio_quantiles": dict(zip(map(str, q), np.percentile(ir, q).round(3).tolist())),
         "inlier_ratio_in_5_90": float(((ir >= 0.05) & (ir <= 0.9)).mean()),
         "spread_median": float(np.nanmedian(spr)),
@@ -103,11 +104,27 @@ def main() -> int:
     from nacnet.data.synthetic import SyntheticConfig, SyntheticPairs
 
     load0 = os.getloadavg()
-    ds = rd.build_rendered_source({"root": a.root, "sets": [], "exclude": None, "config": {}, "num_pairs": a.pairs,
-                                   "seed": a.seed, "cache_dir": a.cache_dir}, a.root)
-    out: dict = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": platform.processor()
-                 or platform.machine(), "cpus": os.cpu_count(), "photos": len(ds.photos), "pairs": a.pairs,
-                 "seed": a.seed, "command": " ".join(sys.argv)}
+    ds = rd.build_rendered_source(
+        {
+            "root": a.root,
+            "sets": [],
+            "exclude": None,
+            "config": {},
+            "num_pairs": a.pairs,
+            "seed": a.seed,
+            "cache_dir": a.cache_dir,
+        },
+        a.root,
+    )
+    out: dict = {
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "machine": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "photos": len(ds.photos),
+        "pairs": a.pairs,
+        "seed": a.seed,
+        "command": " ".join(sys.argv),
+    }
     if ds.folder.exists() and not a.keep_cache:
         shutil.rmtree(ds.folder)
     t0 = time.perf_counter()
@@ -119,17 +136,25 @@ def main() -> int:
     rot = np.array([s["rotation_deg"] for s in rendered])
     base = np.array([s["baseline_over_depth"] for s in rendered])
     if n:
-        out["throughput"] = {"rendered": n, "wall_s": round(wall, 1), "pairs_per_s_per_core": round(n / wall, 3),
-                             "draws_per_s_per_core": round(float(tries.sum()) / wall, 3)}
-    out["kept"] = {"items_kept": float(kept.mean()), "kept_share_of_draws": float(kept.sum() / tries.sum()),
-                   "draws_per_item_mean": float(tries.mean()),
-                   "rotation_deg_quantiles": np.percentile(rot, [10, 50, 90]).round(1).tolist(),
-                   "rotation_over_30_share": float((rot > 30).mean()),
-                   "baseline_over_depth_quantiles": np.percentile(base, [10, 50, 90]).round(3).tolist(),
-                   "true_inliers_median": float(np.median([s["true_inliers"] for s in rendered])),
-                   "spec_inliers_true_match_share": float(
-                       sum(int((s["labels"] & s["true_match"]).sum()) for s in rendered)
-                       / max(1, sum(int(s["labels"].sum()) for s in rendered)))}
+        out["throughput"] = {
+            "rendered": n,
+            "wall_s": round(wall, 1),
+            "pairs_per_s_per_core": round(n / wall, 3),
+            "draws_per_s_per_core": round(float(tries.sum()) / wall, 3),
+        }
+    out["kept"] = {
+        "items_kept": float(kept.mean()),
+        "kept_share_of_draws": float(kept.sum() / tries.sum()),
+        "draws_per_item_mean": float(tries.mean()),
+        "rotation_deg_quantiles": np.percentile(rot, [10, 50, 90]).round(1).tolist(),
+        "rotation_over_30_share": float((rot > 30).mean()),
+        "baseline_over_depth_quantiles": np.percentile(base, [10, 50, 90]).round(3).tolist(),
+        "true_inliers_median": float(np.median([s["true_inliers"] for s in rendered])),
+        "spec_inliers_true_match_share": float(
+            sum(int((s["labels"] & s["true_match"]).sum()) for s in rendered)
+            / max(1, sum(int(s["labels"].sum()) for s in rendered))
+        ),
+    }
 
     rng = np.random.default_rng(a.seed)
     real = []
@@ -138,17 +163,26 @@ def main() -> int:
         idx = rng.choice(len(part), size=min(a.real_per_set, len(part)), replace=False)
         real += [part[int(i)] for i in sorted(idx)]
     syn = SyntheticPairs(SyntheticConfig(), num_pairs=a.pairs, seed=a.seed + 1000)
-    out["stats"] = {"rendered": stats(rendered), "real": stats(real),
-                    "synthetic": stats([syn[i] for i in range(a.pairs)])}
+    out["stats"] = {
+        "rendered": stats(rendered),
+        "real": stats(real),
+        "synthetic": stats([syn[i] for i in range(a.pairs)]),
+    }
     out["loadavg_before"], out["loadavg_after"] = load0, os.getloadavg()
 
     print(json.dumps(out, indent=1))
     st = out["stats"]
-    rows = [("pairs", "pairs", "{:.0f}"), ("matches per pair (median)", "matches_median", "{:.0f}"),
-            ("Lowe ratio q10 / q50 / q90", None, None), ("share of ratio < 0.8", "ratio_below_0.8", "{:.1%}"),
-            ("ratio median, inliers / outliers", None, None), ("mutual share (all / inliers)", None, None),
-            ("inlier ratio q10 / q50 / q90", None, None), ("pairs with 5-90 % inliers", "inlier_ratio_in_5_90", "{:.0%}"),
-            ("inlier spread (8x8 cells with an inlier, median)", "spread_median", "{:.2f}")]
+    rows = [
+        ("pairs", "pairs", "{:.0f}"),
+        ("matches per pair (median)", "matches_median", "{:.0f}"),
+        ("Lowe ratio q10 / q50 / q90", None, None),
+        ("share of ratio < 0.8", "ratio_below_0.8", "{:.1%}"),
+        ("ratio median, inliers / outliers", None, None),
+        ("mutual share (all / inliers)", None, None),
+        ("inlier ratio q10 / q50 / q90", None, None),
+        ("pairs with 5-90 % inliers", "inlier_ratio_in_5_90", "{:.0%}"),
+        ("inlier spread (8x8 cells with an inlier, median)", "spread_median", "{:.2f}"),
+    ]
     print("\n| statistic | rendered | real | coordinate synthetic |\n|---|---|---|---|")
     for label, key, fmt in rows:
         cells = []

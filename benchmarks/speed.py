@@ -46,8 +46,9 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -75,8 +76,10 @@ def shipped_model(device: torch.device, precision: str = "auto", compile: bool =
     from nacnet.pretrained import DEFAULT_WEIGHTS, WEIGHTS_DIR, load_pretrained
 
     if (WEIGHTS_DIR / f"{DEFAULT_WEIGHTS}.pt").exists():
-        return (load_pretrained(device=device, precision=precision, compile=compile).eval(),
-                f"shipped weights {DEFAULT_WEIGHTS} (trained)")
+        return (
+            load_pretrained(device=device, precision=precision, compile=compile).eval(),
+            f"shipped weights {DEFAULT_WEIGHTS} (trained)",
+        )
     conf, src = shipped_config()
     m = NACNet(**conf).eval().to(device).set_compile(compile)
     return m.set_precision(resolve_precision(precision, device, m.conf["dim"], m.compiled)), src + ", random init"
@@ -176,8 +179,10 @@ def side_inputs(model: NACNet, b: int, n: int, device: torch.device) -> dict[str
     if not names:
         return {}
     g = torch.Generator().manual_seed(11)
-    side = {"ratios": (0.5 + 0.5 * torch.rand(b, n, generator=g)).to(device),
-            "mutual": (torch.rand(b, n, generator=g) < 0.33).to(device)}
+    side = {
+        "ratios": (0.5 + 0.5 * torch.rand(b, n, generator=g)).to(device),
+        "mutual": (torch.rand(b, n, generator=g) < 0.33).to(device),
+    }
     from nacnet.models.nacnet import SIDE_INFO_KEYS
 
     return {SIDE_INFO_KEYS[k]: side[SIDE_INFO_KEYS[k]] for k in names}
@@ -211,8 +216,11 @@ def counted_flops(model: NACNet, n: int) -> dict[str, float]:
 def matmul_gflops(device: torch.device, budget_s: float) -> dict[str, float]:
     """float32 torch.mm throughput: a large square product and the network's shape."""
     out = {}
-    for name, (m, k, n) in {"square 2048": (2048, 2048, 2048), "N x d @ d x d (4000 x 128 x 128)": (4000, 128, 128),
-                            "N x d @ d x d (4000 x 512 x 512)": (4000, 512, 512)}.items():
+    for name, (m, k, n) in {
+        "square 2048": (2048, 2048, 2048),
+        "N x d @ d x d (4000 x 128 x 128)": (4000, 128, 128),
+        "N x d @ d x d (4000 x 512 x 512)": (4000, 512, 512),
+    }.items():
         a = torch.randn(m, k, device=device)
         b = torch.randn(k, n, device=device)
         t, _ = timeit(lambda: torch.mm(a, b), device, 20, budget_s)
@@ -239,9 +247,13 @@ def machine_info(device: torch.device) -> dict[str, str]:
         "cpu": f"{cpu}, {os.cpu_count()} logical cores",
         "threads": f"torch {torch.get_num_threads()} (default), OpenCV 1 (baselines protocol)",
         "versions": f"Python {platform.python_version()}, torch {torch.__version__}, OpenCV {cv2.__version__}, "
-                    f"numpy {np.__version__}",
-        "env": ", ".join(f"{k}={os.environ[k]}" for k in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "OMP_NUM_THREADS",
-                                                           "MKL_NUM_THREADS") if k in os.environ) or "none set",
+        f"numpy {np.__version__}",
+        "env": ", ".join(
+            f"{k}={os.environ[k]}"
+            for k in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+            if k in os.environ
+        )
+        or "none set",
     }
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
@@ -266,12 +278,17 @@ def run(args: argparse.Namespace) -> str:
     smodel, ssrc = shipped_model(device, args.precision, args.compile)
     sconf = smodel.conf
     models = {
-        f"shipped model (dim {sconf['dim']}, {sconf['num_res_blocks']} res, {sconf['num_nac_blocks']} NAC)":
-            smodel,
-        "paper size (dim 512, 6 res, 3 NAC)": NACNet().eval().to(device).set_compile(args.compile).set_precision(
-            resolve_precision(args.precision, device, 512, args.compile)),
+        f"shipped model (dim {sconf['dim']}, {sconf['num_res_blocks']} res, {sconf['num_nac_blocks']} NAC)": smodel,
+        "paper size (dim 512, 6 res, 3 NAC)": NACNet()
+        .eval()
+        .to(device)
+        .set_compile(args.compile)
+        .set_precision(resolve_precision(args.precision, device, 512, args.compile)),
     }
-    confs = {name: {k: m.conf[k] for k in ("dim", "num_res_blocks", "num_nac_blocks", "side_info")} for name, m in models.items()}
+    confs = {
+        name: {k: m.conf[k] for k in ("dim", "num_res_blocks", "num_nac_blocks", "side_info")}
+        for name, m in models.items()
+    }
     data = {n: make_pairs(n, args.batch, seed=n) for n in args.sizes}
 
     tables = []
@@ -292,8 +309,13 @@ def run(args: argparse.Namespace) -> str:
                 s1 = side_inputs(model, 1, n, device)
                 sB = side_inputs(model, xb.shape[0], n, device)
                 fl = analytic_flops(confs[name], n)
-                row: dict[str, Any] = {"model": name, "N": n, "flops": fl["network"] + fl["dlt"],
-                                       "net_flops": fl["network"], "skipped": []}
+                row: dict[str, Any] = {
+                    "model": name,
+                    "N": n,
+                    "flops": fl["network"] + fl["dlt"],
+                    "net_flops": fl["network"],
+                    "skipped": [],
+                }
                 # predicted single-pair seconds from the previous N (linear in N): skip cells that
                 # would exceed --max-call (the shared machine can be very slow)
                 prev = last_single.get(name)
@@ -304,8 +326,10 @@ def run(args: argparse.Namespace) -> str:
                     # nacnet.api.CPU_CHUNK_MATCHES matches (cache-sized), one call elsewhere
                     step = x.shape[0] if device.type != "cpu" else max(1, api.CPU_CHUNK_MATCHES // x.shape[1])
                     with torch.inference_mode():
-                        return [wrap(x[i:i + step], *[v[i:i + step] for v in side.values()])
-                                for i in range(0, x.shape[0], step)]
+                        return [
+                            wrap(x[i : i + step], *[v[i : i + step] for v in side.values()])
+                            for i in range(0, x.shape[0], step)
+                        ]
 
                 def fwd(x, side):
                     with torch.inference_mode():
@@ -314,8 +338,10 @@ def run(args: argparse.Namespace) -> str:
                 cells = {
                     "net1": (lambda: net(x1, s1), pred1),
                     "fwd1": (lambda: fwd(x1, s1), pred1),
-                    "e2e1": (lambda: estimate_relative_pose(pairs[0][0], pairs[0][1], K, K, model=model,
-                                                            **side_np(s1, 0)), pred1),
+                    "e2e1": (
+                        lambda: estimate_relative_pose(pairs[0][0], pairs[0][1], K, K, model=model, **side_np(s1, 0)),
+                        pred1,
+                    ),
                     "netB": (lambda: net(xb, sB), None),
                     "e2eB": (lambda: estimate_relative_pose_batch(k0b, k1b, K, K, model=model, **side_np(sB)), None),
                 }
@@ -336,17 +362,20 @@ def run(args: argparse.Namespace) -> str:
                 row["per_pair_e2eB"] = row["e2eB"] / args.batch
                 row["repeats"] = min(reps) if reps else 0
                 rows.append(row)
-                print(f"[{threads}] N={n} {name}: " + ", ".join(
-                    f"{k} {v:.1f}" for k, v in row.items() if isinstance(v, float) and "flops" not in k), flush=True)
+                print(
+                    f"[{threads}] N={n} {name}: "
+                    + ", ".join(f"{k} {v:.1f}" for k, v in row.items() if isinstance(v, float) and "flops" not in k),
+                    flush=True,
+                )
             if threads == (args.threads or [default_threads])[0]:
                 for method in ("opencv-ransac", "opencv-magsac"):
                     for iters in args.cv_iters:
+
                         def cv():
                             return estimate(method, pairs[0][0], pairs[0][1], K, K, max_iters=iters)
 
                         t, reps_cv = timeit(cv, torch.device("cpu"), args.repeats, args.cell_budget)
-                        rows.append({"model": f"{method} ({iters} iters)", "N": n, "cv": t * 1e3,
-                                     "repeats": reps_cv})
+                        rows.append({"model": f"{method} ({iters} iters)", "N": n, "cv": t * 1e3, "repeats": reps_cv})
                         print(f"N={n} {method} {iters}: {t * 1e3:.1f} ms", flush=True)
         tables.append((threads, gf, rows))
     torch.set_num_threads(default_threads)
@@ -373,8 +402,7 @@ def _ms(v: float) -> str:
 def report(args, device, started, load_before, load_after, ssrc, confs, tables, flop_check, default_threads) -> str:
     info = machine_info(device)
     lines = [
-        "Speed of nacnet vs OpenCV RANSAC / MAGSAC++ (same matches, same run), written by "
-        "`benchmarks/speed.py`.",
+        "Speed of nacnet vs OpenCV RANSAC / MAGSAC++ (same matches, same run), written by `benchmarks/speed.py`.",
         "",
         f"Date: {started}. Command: `python benchmarks/speed.py {' '.join(sys.argv[1:])}`".rstrip() + ".",
         f"Machine: {info['cpu']}; device {device}" + (f" ({info['gpu']})" if "gpu" in info else "") + ".",
@@ -406,10 +434,14 @@ def report(args, device, started, load_before, load_after, ssrc, confs, tables, 
     ]
     mm_key = {128: "N x d @ d x d (4000 x 128 x 128)", 512: "N x d @ d x d (4000 x 512 x 512)"}
     for threads, gf, rows in tables:
-        lines += ["", f"### torch threads: {threads}", "",
-                  "| method | N | GFLOP/pair | net, 1 pair | net+DLT, 1 pair | end to end, 1 pair | net, batched | "
-                  "end to end, batched | % of matmul, GFLOP/s (net 1 pair / batched) | repeats |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"### torch threads: {threads}",
+            "",
+            "| method | N | GFLOP/pair | net, 1 pair | net+DLT, 1 pair | end to end, 1 pair | net, batched | "
+            "end to end, batched | % of matmul, GFLOP/s (net 1 pair / batched) | repeats |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for r in rows:
             if "cv" in r:
                 lines.append(f"| {r['model']} | {r['N']} | - | - | - | {r['cv']:.1f} | - | - | - | {r['repeats']} |")
@@ -426,38 +458,70 @@ def report(args, device, started, load_before, load_after, ssrc, confs, tables, 
             frac = " / ".join(fracs)
             lines.append(
                 f"| nacnet, {r['model']} | {r['N']} | {r['flops'] / 1e9:.2f} | {_ms(r['net1'])} | {_ms(r['fwd1'])} | "
-                f"{_ms(r['e2e1'])} | {_ms(r['per_pair_netB'])} | {_ms(r['per_pair_e2eB'])} | {frac} | {r['repeats']} |")
-        lines += ["", f"Measured float32 matmul throughput ({threads} thread(s), torch.mm): "
-                  + "; ".join(f"{k}: {v:.1f} GFLOP/s" for k, v in gf.items()) + "."]
+                f"{_ms(r['e2e1'])} | {_ms(r['per_pair_netB'])} | {_ms(r['per_pair_e2eB'])} | {frac} | {r['repeats']} |"
+            )
+        lines += [
+            "",
+            f"Measured float32 matmul throughput ({threads} thread(s), torch.mm): "
+            + "; ".join(f"{k}: {v:.1f} GFLOP/s" for k, v in gf.items())
+            + ".",
+        ]
     lines += ["", f"FLOP check at N = {args.flop_n} (analytic vs `torch.utils.flop_counter.FlopCounterMode`):", ""]
     for name, (fl, counted) in flop_check.items():
-        lines.append(f"- {name}: network {fl['network'] / 1e9:.4f} GFLOP analytic vs {counted['network'] / 1e9:.4f} "
-                     f"counted; forward with DLT {(fl['network'] + fl['dlt']) / 1e9:.4f} vs "
-                     f"{counted['forward'] / 1e9:.4f} counted.")
-    lines += ["", "Paper (RTX 2080 Ti, YFCC SIFT, N <= 2000, dim 512): 11.12 ms per pair; CPU baselines at 100K "
-              "iterations: GC-RANSAC 217 ms, MAGSAC++ 295 ms.", ""]
+        lines.append(
+            f"- {name}: network {fl['network'] / 1e9:.4f} GFLOP analytic vs {counted['network'] / 1e9:.4f} "
+            f"counted; forward with DLT {(fl['network'] + fl['dlt']) / 1e9:.4f} vs "
+            f"{counted['forward'] / 1e9:.4f} counted."
+        )
+    lines += [
+        "",
+        "Paper (RTX 2080 Ti, YFCC SIFT, N <= 2000, dim 512): 11.12 ms per pair; CPU baselines at 100K "
+        "iterations: GC-RANSAC 217 ms, MAGSAC++ 295 ms.",
+        "",
+    ]
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    p.add_argument("--out", default=str(REPO / "benchmarks" / "RESULTS.md"),
-                   help="Markdown record whose '## Speed' section is (re)written (default benchmarks/RESULTS.md)")
+    p.add_argument(
+        "--out",
+        default=str(REPO / "benchmarks" / "RESULTS.md"),
+        help="Markdown record whose '## Speed' section is (re)written (default benchmarks/RESULTS.md)",
+    )
     p.add_argument("--sizes", type=int, nargs="+", default=list(SIZES), help="numbers of matches N")
     p.add_argument("--batch", type=int, default=16, help="pairs per batch (default 16)")
     p.add_argument("--repeats", type=int, default=5, help="timed calls per cell at most (default 5)")
     p.add_argument("--cell-budget", type=float, default=8.0, help="seconds per cell, roughly (default 8)")
-    p.add_argument("--max-call", type=float, default=120.0,
-                   help="skip cells predicted to take longer than this per call, in s (default 120)")
+    p.add_argument(
+        "--max-call",
+        type=float,
+        default=120.0,
+        help="skip cells predicted to take longer than this per call, in s (default 120)",
+    )
     p.add_argument("--flop-n", type=int, default=1000, help="N of the FlopCounterMode cross-check (default 1000)")
-    p.add_argument("--cv-iters", type=int, nargs="+", default=[1000, 100_000],
-                   help="OpenCV max iterations to time (default 1000 100000)")
-    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
-                   help="network precision of both models (default auto: bf16 where supported)")
+    p.add_argument(
+        "--cv-iters",
+        type=int,
+        nargs="+",
+        default=[1000, 100_000],
+        help="OpenCV max iterations to time (default 1000 100000)",
+    )
+    p.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "bf16"),
+        default="auto",
+        help="network precision of both models (default auto: bf16 where supported)",
+    )
     p.add_argument("--compile", action="store_true", help="torch.compile the NAC blocks (compile in the warm-up)")
-    p.add_argument("--threads", type=int, nargs="+", default=None,
-                   help="torch thread counts to run, one table each (default: torch's default)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        nargs="+",
+        default=None,
+        help="torch thread counts to run, one table each (default: torch's default)",
+    )
     args = p.parse_args(argv)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         print("speed.py: error: --device cuda but CUDA is not available", file=sys.stderr)
@@ -491,7 +555,7 @@ def merge_section(old: str, report_text: str) -> str:
     section = f"## Speed\n\n{block}\n\n"
     k = old.find("\n## History")
     if k >= 0:
-        return old[:k + 1] + section + old[k + 1:]
+        return old[: k + 1] + section + old[k + 1 :]
     return (old.rstrip() + "\n\n" if old.strip() else "") + section
 
 

@@ -58,9 +58,9 @@ def child(dim: int, n: int, batch: int, variant: str, steps: int, threads: int) 
     opt = torch.optim.Adam(model.parameters(), 1e-4)
     global_batch, batch = batch, batch // world
     g = torch.Generator().manual_seed(1 + rank)
-    x = (torch.rand(batch, n, 4, generator=g) - 0.5)
+    x = torch.rand(batch, n, 4, generator=g) - 0.5
     mask = torch.ones(batch, n, dtype=torch.bool)
-    mask[1::2, int(0.8 * n):] = False  # half the pairs padded (20 %)
+    mask[1::2, int(0.8 * n) :] = False  # half the pairs padded (20 %)
     labels = torch.rand(batch, n, generator=g) < 0.3
     E = torch.randn(batch, 3, 3, generator=g)
     E = E / E.flatten(1).norm(dim=1)[:, None, None]
@@ -89,9 +89,20 @@ def child(dim: int, n: int, batch: int, variant: str, steps: int, threads: int) 
     if world > 1:
         dist.all_reduce(rss)  # the processes' peaks, summed
         dist.destroy_process_group()
-    return {"dim": dim, "matches": n, "batch": global_batch, "variant": variant, "threads": threads,
-            "procs": world, "s_per_step": s, "pairs_per_s": global_batch / s, "first_step_s": first,
-            "times": times, "compiled": net.compiled, "peak_rss_mib": float(rss[0])}
+    return {
+        "dim": dim,
+        "matches": n,
+        "batch": global_batch,
+        "variant": variant,
+        "threads": threads,
+        "procs": world,
+        "s_per_step": s,
+        "pairs_per_s": global_batch / s,
+        "first_step_s": first,
+        "times": times,
+        "compiled": net.compiled,
+        "peak_rss_mib": float(rss[0]),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -100,8 +111,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--matches", type=int, nargs="+", default=[512, 1000])
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--variants", nargs="+", default=["fp32", "bf16", "bf16+compile"])
-    p.add_argument("--procs", type=int, nargs="+", default=[1], choices=[1, 2],
-                   help="processes per cell: 1, and/or 2 DDP processes on the same global batch")
+    p.add_argument(
+        "--procs",
+        type=int,
+        nargs="+",
+        default=[1],
+        choices=[1, 2],
+        help="processes per cell: 1, and/or 2 DDP processes on the same global batch",
+    )
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", default=None, help="also write the rows as JSON")
@@ -122,23 +139,38 @@ def main(argv: list[str] | None = None) -> int:
                     row = _run_cell(d, n, v, procs, args)
                     if row is None:
                         continue
-                    base = next((x for x in rows if x["dim"] == d and x["matches"] == n and x["variant"] == "fp32"
-                                 and x["procs"] == 1), None)
+                    base = next(
+                        (
+                            x
+                            for x in rows
+                            if x["dim"] == d and x["matches"] == n and x["variant"] == "fp32" and x["procs"] == 1
+                        ),
+                        None,
+                    )
                     row["ratio_vs_fp32_eager"] = base["s_per_step"] / row["s_per_step"] if base else None
                     rows.append(row)
-                    print(f"d={d} N={n} {v} x{procs} proc: {row['s_per_step']:.3f} s/step, {row['pairs_per_s']:.2f} "
-                          f"pairs/s, x{row['ratio_vs_fp32_eager'] or 1:.2f} vs fp32 eager 1 proc, first step "
-                          f"{row['first_step_s']:.1f} s, peak RSS {row['peak_rss_mib']:.0f} MiB", flush=True)
+                    print(
+                        f"d={d} N={n} {v} x{procs} proc: {row['s_per_step']:.3f} s/step, {row['pairs_per_s']:.2f} "
+                        f"pairs/s, x{row['ratio_vs_fp32_eager'] or 1:.2f} vs fp32 eager 1 proc, first step "
+                        f"{row['first_step_s']:.1f} s, peak RSS {row['peak_rss_mib']:.0f} MiB",
+                        flush=True,
+                    )
     load_after = os.getloadavg()
-    print(f"\nload average before {load_before}, after {load_after}; threads per process {args.threads}; "
-          f"global batch {args.batch}")
-    print("| dim | matches | variant | processes | s/step | pairs/s | vs fp32 eager, 1 process | first step (s) "
-          "| peak RSS (MiB) |")
+    print(
+        f"\nload average before {load_before}, after {load_after}; threads per process {args.threads}; "
+        f"global batch {args.batch}"
+    )
+    print(
+        "| dim | matches | variant | processes | s/step | pairs/s | vs fp32 eager, 1 process | first step (s) "
+        "| peak RSS (MiB) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['dim']} | {r['matches']} | {r['variant']} | {r['procs']} | {r['s_per_step']:.3f} | "
-              f"{r['pairs_per_s']:.2f} | {r['ratio_vs_fp32_eager'] or 1:.2f}x | {r['first_step_s']:.1f} | "
-              f"{r['peak_rss_mib']:.0f} |")
+        print(
+            f"| {r['dim']} | {r['matches']} | {r['variant']} | {r['procs']} | {r['s_per_step']:.3f} | "
+            f"{r['pairs_per_s']:.2f} | {r['ratio_vs_fp32_eager'] or 1:.2f}x | {r['first_step_s']:.1f} | "
+            f"{r['peak_rss_mib']:.0f} |"
+        )
     if args.json:
         tmp = Path(args.json).with_suffix(".tmp")
         tmp.write_text(json.dumps({"load_before": load_before, "load_after": load_after, "rows": rows}, indent=1))
@@ -150,8 +182,18 @@ def _run_cell(d: int, n: int, v: str, procs: int, args: argparse.Namespace) -> d
     """One cell in ``procs`` child processes (a DDP group when 2); rank 0's result, or None."""
     import socket
 
-    cmd = [sys.executable, __file__, "--child", f"{d},{n},{v}", "--batch", str(args.batch),
-           "--steps", str(args.steps), "--threads", str(args.threads)]
+    cmd = [
+        sys.executable,
+        __file__,
+        "--child",
+        f"{d},{n},{v}",
+        "--batch",
+        str(args.batch),
+        "--steps",
+        str(args.steps),
+        "--threads",
+        str(args.threads),
+    ]
     with socket.socket() as s:  # a free port for the rendezvous
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -159,8 +201,13 @@ def _run_cell(d: int, n: int, v: str, procs: int, args: argparse.Namespace) -> d
     for rank in range(procs):
         env = dict(os.environ)
         if procs > 1:
-            env.update(RANK=str(rank), WORLD_SIZE=str(procs), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
-                       MASTER_PORT=str(port))
+            env.update(
+                RANK=str(rank),
+                WORLD_SIZE=str(procs),
+                LOCAL_RANK=str(rank),
+                MASTER_ADDR="127.0.0.1",
+                MASTER_PORT=str(port),
+            )
         children.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env))
     outs = [c.communicate() for c in children]
     line = [ln for ln in outs[0][0].splitlines() if ln.startswith("RESULT ")]

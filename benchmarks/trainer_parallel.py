@@ -35,14 +35,36 @@ REPO = Path(__file__).resolve().parents[1]
 def _run(setup: str, wait: str, args: argparse.Namespace) -> dict | None:
     procs, threads = (int(v) for v in setup.split("x"))
     out = Path(tempfile.mkdtemp(prefix=f"nacnet-par-{setup}-"))
-    overrides = [f"train.steps={args.steps}", "train.log_every=5", "train.val_every=0",
-                 "train.checkpoint_every=100000", f"train.threads={threads}", "train.device=cpu",
-                 "train.tensorboard=false", "train.snapshots=false", "data.val.sources={}", *args.overrides]
+    overrides = [
+        f"train.steps={args.steps}",
+        "train.log_every=5",
+        "train.val_every=0",
+        "train.checkpoint_every=100000",
+        f"train.threads={threads}",
+        "train.device=cpu",
+        "train.tensorboard=false",
+        "train.snapshots=false",
+        "data.val.sources={}",
+        *args.overrides,
+    ]
     if procs == 1:
         cmd = [sys.executable, "-m", "nacnet", "train", "--config", args.config, *overrides, "--out", str(out)]
     else:
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={procs}",
-               "-m", "nacnet", "train", "--config", args.config, *overrides, "--out", str(out)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            f"--nproc_per_node={procs}",
+            "-m",
+            "nacnet",
+            "train",
+            "--config",
+            args.config,
+            *overrides,
+            "--out",
+            str(out),
+        ]
     env = dict(os.environ)
     env.pop("OMP_WAIT_POLICY", None)
     if wait == "passive":
@@ -68,9 +90,20 @@ def _run(setup: str, wait: str, args: argparse.Namespace) -> dict | None:
     # summed RSS of the whole process tree (launcher and every rank), sampled every 0.2 s: a
     # lower bound of the true peak by at most one sampling interval's growth
     rss = peak_tree_mb
-    return {"setup": setup, "processes": procs, "threads": threads, "wait": wait, "pairs_per_s": rate,
-            "wall_s": wall, "peak_rss_mb_total": rss, "steps": args.steps, "world_size": summary["world_size"],
-            "batch_size": summary["batch_size"], "precision": summary["precision"], "compiled": summary["compiled"]}
+    return {
+        "setup": setup,
+        "processes": procs,
+        "threads": threads,
+        "wait": wait,
+        "pairs_per_s": rate,
+        "wall_s": wall,
+        "peak_rss_mb_total": rss,
+        "steps": args.steps,
+        "world_size": summary["world_size"],
+        "batch_size": summary["batch_size"],
+        "precision": summary["precision"],
+        "compiled": summary["compiled"],
+    }
 
 
 def _tree_rss_mb(root: int) -> float:
@@ -115,10 +148,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", default="cpu-campaign", help="training config (default cpu-campaign)")
     p.add_argument("--steps", type=int, default=60, help="steps per run (default 60)")
     p.add_argument("--skip", type=int, default=20, help="steps not counted, warm-up (default 20)")
-    p.add_argument("--setups", nargs="+", default=["1x1", "1x2", "2x1"],
-                   help="PROCESSESxTHREADS per run (default 1x1 1x2 2x1)")
-    p.add_argument("--wait", nargs="+", default=["passive", "default"], choices=["passive", "default"],
-                   help="OMP_WAIT_POLICY=PASSIVE, or unset (OpenMP's default spin-wait)")
+    p.add_argument(
+        "--setups", nargs="+", default=["1x1", "1x2", "2x1"], help="PROCESSESxTHREADS per run (default 1x1 1x2 2x1)"
+    )
+    p.add_argument(
+        "--wait",
+        nargs="+",
+        default=["passive", "default"],
+        choices=["passive", "default"],
+        help="OMP_WAIT_POLICY=PASSIVE, or unset (OpenMP's default spin-wait)",
+    )
     p.add_argument("--json", default=None, help="also write the rows as JSON")
     p.add_argument("overrides", nargs="*", help="config overrides key=value for every run")
     args = p.parse_args(argv)
@@ -138,20 +177,37 @@ def main(argv: list[str] | None = None) -> int:
             base = next((r for r in rows if r["setup"] == "1x1" and r["wait"] == wait), None)
             row["ratio_vs_1x1"] = row["pairs_per_s"] / base["pairs_per_s"] if base else None
             rows.append(row)
-            print(f"{setup} wait={wait}: {row['pairs_per_s']:.2f} pairs/s, x{row['ratio_vs_1x1'] or 1:.2f} vs 1x1, "
-                  f"wall {row['wall_s']:.0f} s, peak RSS {row['peak_rss_mb_total']:.0f} MB", flush=True)
+            print(
+                f"{setup} wait={wait}: {row['pairs_per_s']:.2f} pairs/s, x{row['ratio_vs_1x1'] or 1:.2f} vs 1x1, "
+                f"wall {row['wall_s']:.0f} s, peak RSS {row['peak_rss_mb_total']:.0f} MB",
+                flush=True,
+            )
     load_after = os.getloadavg()
-    print(f"\nconfig {args.config} {' '.join(args.overrides)}; {args.steps} steps, first {args.skip} not counted; "
-          f"load average before {load_before}, after {load_after}")
+    print(
+        f"\nconfig {args.config} {' '.join(args.overrides)}; {args.steps} steps, first {args.skip} not counted; "
+        f"load average before {load_before}, after {load_after}"
+    )
     print("| processes x threads | OMP_WAIT_POLICY | pairs/s | vs 1x1 | wall (s) | peak RSS, all processes (MB) |")
     print("|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['processes']} x {r['threads']} | {r['wait']} | {r['pairs_per_s']:.2f} | "
-              f"{r['ratio_vs_1x1'] or 1:.2f}x | {r['wall_s']:.0f} | {r['peak_rss_mb_total']:.0f} |")
+        print(
+            f"| {r['processes']} x {r['threads']} | {r['wait']} | {r['pairs_per_s']:.2f} | "
+            f"{r['ratio_vs_1x1'] or 1:.2f}x | {r['wall_s']:.0f} | {r['peak_rss_mb_total']:.0f} |"
+        )
     if args.json:
         tmp = Path(args.json).with_suffix(".tmp")
-        tmp.write_text(json.dumps({"load_before": load_before, "load_after": load_after, "config": args.config,
-                                   "overrides": args.overrides, "rows": rows}, indent=1))
+        tmp.write_text(
+            json.dumps(
+                {
+                    "load_before": load_before,
+                    "load_after": load_after,
+                    "config": args.config,
+                    "overrides": args.overrides,
+                    "rows": rows,
+                },
+                indent=1,
+            )
+        )
         os.replace(tmp, args.json)
     return 0
 

@@ -8,11 +8,13 @@ Stages (each a ``nacnet.eval.benchmark.run_benchmark`` over every validation set
 per pair):
 ``ratio``: OpenCV RANSAC / LO-RANSAC / MAGSAC++ and PoseLib on ratio-test (0.8) matches (their
 default thresholds); ``nacnet``: the shipped default weights on all SIFT-2000 nearest-neighbour
-matches (no RANSAC, the lineage's protocol); ``all``: the three OpenCV methods on all matches
+matches (no RANSAC, the lineage's protocol: the weighted eight-point's linear pose); ``modes``: the
+same network with the API's default refinement (``nacnet+refine``, issue 28) and the hybrid mode
+(``nacnet+poselib``, issue 24); ``all``: the three OpenCV methods on all matches
 (PoseLib on all matches is left out: at its default 100,000 iterations it took 15 s a pair on the
 loaded 2-core machine, more than every other stage together); ``table``: the per-kind table
 (mAP@5 / AUC@5 over the pairs of each kind, from the per-pair records of the runs),
-wide-baseline group separately. Without ``--stage``: ratio, nacnet, all, table. ``--partial``
+wide-baseline group separately. Without ``--stage``: ratio, nacnet, modes, all, table. ``--partial``
 skips validation sets not built yet (for a run started while the registry is still being built;
 the final run goes without it, so that a missing set is an error).
 
@@ -35,7 +37,9 @@ CLASSICAL = ("opencv-ransac", "opencv-lo-ransac", "opencv-magsac", "poselib")
 ALL_MATCHES = ("opencv-ransac", "opencv-lo-ransac", "opencv-magsac")
 
 
-def validation_sets(registry: Path, sets_root: Path, shared: Path, partial: bool = False) -> list[tuple[str, str, Path]]:
+def validation_sets(
+    registry: Path, sets_root: Path, shared: Path, partial: bool = False
+) -> list[tuple[str, str, Path]]:
     """``(kind, scene, set folder)`` of every validation scene, then the wide-baseline set
     (``partial``: leave out the sets not built yet instead of raising)."""
     scenes = load_registry(registry)
@@ -48,8 +52,10 @@ def validation_sets(registry: Path, sets_root: Path, shared: Path, partial: bool
                 if partial:
                     print(f"not built yet, left out: {folder}")
                     continue
-                raise FileNotFoundError(f"{folder}/pairs.txt: build the registry sets first "
-                                        "(nacnet prepare --from registry datasets --out ...)")
+                raise FileNotFoundError(
+                    f"{folder}/pairs.txt: build the registry sets first "
+                    "(nacnet prepare --from registry datasets --out ...)"
+                )
             out.append((g["kind"], n, folder))
     if (sets_root / WIDE_SET / "pairs.txt").is_file() or not partial:
         out.append(("wide baseline (true GT)", WIDE_SET, sets_root / WIDE_SET))
@@ -59,9 +65,12 @@ def validation_sets(registry: Path, sets_root: Path, shared: Path, partial: bool
 def run_stage(stage: str, sets: list[tuple[str, str, Path]], out: Path) -> None:
     from nacnet.eval.benchmark import BenchmarkConfig, run_benchmark
 
-    cfg = {"ratio": BenchmarkConfig(methods=CLASSICAL),
-           "all": BenchmarkConfig(methods=ALL_MATCHES, classical_input="all"),
-           "nacnet": BenchmarkConfig(methods=("nacnet",))}[stage]
+    cfg = {
+        "ratio": BenchmarkConfig(methods=CLASSICAL),
+        "all": BenchmarkConfig(methods=ALL_MATCHES, classical_input="all"),
+        "nacnet": BenchmarkConfig(methods=("nacnet",)),
+        "modes": BenchmarkConfig(methods=("nacnet+refine", "nacnet+poselib")),
+    }[stage]
     cmd = " ".join([Path(sys.argv[0]).name] + sys.argv[1:]) + f"  (stage {stage})"
     run_benchmark([str(p) for _, _, p in sets], cfg, out_dir=out / stage, command=cmd)
 
@@ -75,7 +84,7 @@ def _map_auc(errs: np.ndarray) -> tuple[float, float]:
 def table(sets: list[tuple[str, str, Path]], out: Path) -> str:
     kind_of = {p.name: k for k, _, p in sets}
     errs: dict[tuple[str, str], list[float]] = {}
-    for stage in ("ratio", "all", "nacnet"):
+    for stage in ("ratio", "all", "nacnet", "modes"):
         f = out / stage / "results.json"
         if not f.is_file():
             continue
@@ -87,16 +96,22 @@ def table(sets: list[tuple[str, str, Path]], out: Path) -> str:
             for v in s["variants"]:
                 if not v.get("default", True):
                     continue
-                label = v["method"] + ("" if v["method"] == "nacnet" else f" ({'ratio' if stage == 'ratio' else 'all'})")
+                label = v["method"] + (
+                    "" if v["method"] == "nacnet" else f" ({'ratio' if stage == 'ratio' else 'all'})"
+                )
                 for r in v["pairs"]:
                     errs.setdefault((label, kind), []).append(max(float(r["err_R"]), float(r["err_t"])))
     kinds = list(dict.fromkeys(k for k, _, _ in sets))
     labels = list(dict.fromkeys(lab for lab, _ in errs))
     n_of = {k: max((len(errs.get((lab, k), [])) for lab in labels), default=0) for k in kinds}
     main_kinds = [k for k in kinds if not k.startswith("wide")]
-    head = "| method | " + " | ".join(f"{k} ({n_of[k]})" for k in main_kinds) + \
-        f" | all kinds ({sum(n_of[k] for k in main_kinds)}) | " + " | ".join(f"{k} ({n_of[k]})" for k in kinds
-                                                                           if k.startswith("wide")) + " |"
+    head = (
+        "| method | "
+        + " | ".join(f"{k} ({n_of[k]})" for k in main_kinds)
+        + f" | all kinds ({sum(n_of[k] for k in main_kinds)}) | "
+        + " | ".join(f"{k} ({n_of[k]})" for k in kinds if k.startswith("wide"))
+        + " |"
+    )
     lines = [head, "|" + "---|" * (len(kinds) + 2)]
     for lab in labels:
         cells = []
@@ -121,12 +136,13 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--registry", type=Path, default=None)
     ap.add_argument("--shared-data", type=Path, default=None)
-    ap.add_argument("--stage", choices=("ratio", "all", "nacnet", "table"), default=None)
+    ap.add_argument("--stage", choices=("ratio", "all", "nacnet", "modes", "table"), default=None)
     ap.add_argument("--partial", action="store_true", help="leave out validation sets not built yet")
     a = ap.parse_args()
-    sets = validation_sets(a.registry or default_registry(), a.sets.expanduser(), a.shared_data or default_shared_data(),
-                           partial=a.partial)
-    stages = [a.stage] if a.stage else ["ratio", "nacnet", "all", "table"]
+    sets = validation_sets(
+        a.registry or default_registry(), a.sets.expanduser(), a.shared_data or default_shared_data(), partial=a.partial
+    )
+    stages = [a.stage] if a.stage else ["ratio", "nacnet", "modes", "all", "table"]
     for st in stages:
         if st == "table":
             print(table(sets, a.out))

@@ -51,8 +51,9 @@ NOISE_SIGMA = 0.02  # inlier noise (isotropic Gaussian), in units of the [-1, 1]
 # data
 
 
-def sample_sets(rng: np.random.Generator, batch: int, n_in: int = NUM_INLIERS, n_out: int = NUM_OUTLIERS,
-                sigma: float = NOISE_SIGMA) -> dict[str, np.ndarray]:
+def sample_sets(
+    rng: np.random.Generator, batch: int, n_in: int = NUM_INLIERS, n_out: int = NUM_OUTLIERS, sigma: float = NOISE_SIGMA
+) -> dict[str, np.ndarray]:
     """``batch`` sets of ``n_in`` noisy points on a random line plus ``n_out`` outliers.
 
     A line is ``n . p = rho`` with unit normal ``n = (cos phi, sin phi)``, ``phi ~ U[0, pi)``,
@@ -85,8 +86,13 @@ def sample_sets(rng: np.random.Generator, batch: int, n_in: int = NUM_INLIERS, n
     inl = np.concatenate([np.ones((batch, n_in), bool), np.zeros((batch, n_out), bool)], 1)
     perm = np.argsort(rng.random((batch, n_in + n_out)), axis=1)
     take = lambda v: np.take_along_axis(v, perm[..., None] if v.ndim == 3 else perm, axis=1)  # noqa: E731
-    return {"x": take(x).astype(np.float32), "inlier": take(inl), "clean": take(clean).astype(np.float32),
-            "normal": nrm, "rho": rho}
+    return {
+        "x": take(x).astype(np.float32),
+        "inlier": take(inl),
+        "clean": take(clean).astype(np.float32),
+        "normal": nrm,
+        "rho": rho,
+    }
 
 
 def line_residual(x: np.ndarray, normal: np.ndarray, rho: np.ndarray) -> np.ndarray:
@@ -140,8 +146,9 @@ class NACBlock2D(nn.Module):
         self.noise = nn.Sequential(nn.Linear(dim, dim), nn.LeakyReLU(0.1), nn.Linear(dim, 2))
         self.noise_scale = noise_scale
 
-    def forward(self, x: torch.Tensor, w: torch.Tensor, prev: torch.Tensor | None
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(
+        self, x: torch.Tensor, w: torch.Tensor, prev: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         h = self.inp(10.0 * self.kernel(x, w), None, None)
         if prev is not None:
             h = h + prev
@@ -158,8 +165,9 @@ class LineNAC(nn.Module):
     (as NACNet's confidences weight its DLT); block 1 pools uniformly. ``forward(x (B, N, 2))``
     returns per block ``(inlier logit (B, N), x_hat (B, N, 2))``."""
 
-    def __init__(self, dim: int = 64, num_res: int = 1, num_blocks: int = 3, noise_scale: float = 0.05,
-                 num_freq: int = 96):
+    def __init__(
+        self, dim: int = 64, num_res: int = 1, num_blocks: int = 3, noise_scale: float = 0.05, num_freq: int = 96
+    ):
         super().__init__()
         self.blocks = nn.ModuleList(NACBlock2D(dim, num_res, noise_scale, num_freq) for _ in range(num_blocks))
 
@@ -173,8 +181,9 @@ class LineNAC(nn.Module):
         return outs
 
 
-def loss_fn(outs: list[tuple[torch.Tensor, torch.Tensor]], inlier: torch.Tensor, clean: torch.Tensor,
-            w_noise: float) -> torch.Tensor:
+def loss_fn(
+    outs: list[tuple[torch.Tensor, torch.Tensor]], inlier: torch.Tensor, clean: torch.Tensor, w_noise: float
+) -> torch.Tensor:
     """Sum over blocks of class-balanced BCE + ``w_noise`` x mean L2 distance of the denoised
     inliers to their noise-free positions."""
     y = inlier.float()
@@ -225,9 +234,17 @@ def evaluate(model: LineNAC, data: dict[str, np.ndarray]) -> dict[str, float | n
     prec = tp / np.maximum(pred.sum(1), 1)
     rec = tp / inl.sum(1)
     f1 = np.where(prec + rec > 0, 2 * prec * rec / np.maximum(prec + rec, 1e-12), 0.0)
-    return {"before": float(before.mean()), "after": float(after.mean()), "median_before": float(np.median(before)),
-            "median_after": float(np.median(after)), "precision": float(prec.mean()),
-            "recall": float(rec.mean()), "f1": float(f1.mean()), "x_hat": x_hat, "pred": pred}
+    return {
+        "before": float(before.mean()),
+        "after": float(after.mean()),
+        "median_before": float(np.median(before)),
+        "median_after": float(np.median(after)),
+        "precision": float(prec.mean()),
+        "recall": float(rec.mean()),
+        "f1": float(f1.mean()),
+        "x_hat": x_hat,
+        "pred": pred,
+    }
 
 
 def save_figure(path: Path, data: dict[str, np.ndarray], x_hat: np.ndarray, pred: np.ndarray, index: int = 0) -> None:
@@ -255,8 +272,10 @@ def save_figure(path: Path, data: dict[str, np.ndarray], x_hat: np.ndarray, pred
         ax.set_ylim(-1.05, 1.05)
         ax.set_aspect("equal")
         ax.legend(loc="lower left", fontsize=7)
-    fig.suptitle(f"Deep Sets line fitting: {inl.sum()} inliers + {(~inl).sum()} outliers "
-                 f"(sigma = {NOISE_SIGMA}); predicted inliers in this set: {int(pred[index].sum())}")
+    fig.suptitle(
+        f"Deep Sets line fitting: {inl.sum()} inliers + {(~inl).sum()} outliers "
+        f"(sigma = {NOISE_SIGMA}); predicted inliers in this set: {int(pred[index].sum())}"
+    )
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.png")
@@ -271,12 +290,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=None, help="training steps (default: 1100, --quick: 150)")
     p.add_argument("--batch", type=int, default=8, help="sets per step (default: %(default)s)")
     p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (default: %(default)s)")
-    p.add_argument("--noise-weight", type=float, default=20.0,
-                   help="weight of the denoising loss (default: %(default)s)")
+    p.add_argument(
+        "--noise-weight", type=float, default=20.0, help="weight of the denoising loss (default: %(default)s)"
+    )
     p.add_argument("--eval-sets", type=int, default=50, help="held-out sets for the numbers (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seed of weights, training and test sets")
-    p.add_argument("--threads", type=int, default=1,
-                   help="torch CPU threads (default: %(default)s; small matrices gain little from more)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch CPU threads (default: %(default)s; small matrices gain little from more)",
+    )
     p.add_argument("--out", type=Path, default=Path("line_fitting.png"), help="figure path (default: %(default)s)")
     args = p.parse_args(argv)
     steps = args.steps if args.steps is not None else (150 if args.quick else 1100)
@@ -287,17 +311,22 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     model = LineNAC()
-    print(f"LineNAC: {sum(p.numel() for p in model.parameters()) / 1e3:.0f}k parameters, {steps} steps of "
-          f"{args.batch} sets ({NUM_INLIERS} inliers + {NUM_OUTLIERS} outliers, sigma {NOISE_SIGMA})", flush=True)
+    print(
+        f"LineNAC: {sum(p.numel() for p in model.parameters()) / 1e3:.0f}k parameters, {steps} steps of "
+        f"{args.batch} sets ({NUM_INLIERS} inliers + {NUM_OUTLIERS} outliers, sigma {NOISE_SIGMA})",
+        flush=True,
+    )
     t0, c0 = time.time(), time.process_time()
     train(model, steps, args.batch, args.seed, args.lr, args.noise_weight, log_every=max(steps // 10, 1))
     test = sample_sets(np.random.default_rng([args.seed, 1]), args.eval_sets)
     r = evaluate(model, test)
     save_figure(args.out, test, r["x_hat"], r["pred"])
     print(f"trained and evaluated in {time.time() - t0:.0f} s wall, {time.process_time() - c0:.0f} s CPU")
-    print(f"inlier residual to the true line (mean |distance|, {args.eval_sets} held-out sets): "
-          f"before {r['before']:.5f}  after {r['after']:.5f}  ({r['before'] / max(r['after'], 1e-12):.1f}x lower); "
-          f"median before {r['median_before']:.5f}  after {r['median_after']:.5f}")
+    print(
+        f"inlier residual to the true line (mean |distance|, {args.eval_sets} held-out sets): "
+        f"before {r['before']:.5f}  after {r['after']:.5f}  ({r['before'] / max(r['after'], 1e-12):.1f}x lower); "
+        f"median before {r['median_before']:.5f}  after {r['median_after']:.5f}"
+    )
     print(f"inlier classification: precision {r['precision']:.3f}  recall {r['recall']:.3f}  F1 {r['f1']:.3f}")
     print(f"figure: {args.out}")
     return 0

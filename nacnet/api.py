@@ -130,7 +130,8 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -175,9 +176,27 @@ FEW_INLIERS = 30  # warn below this many inliers: an eight-point fit to so few c
 RATIO_TOL = 1e-6  # Lowe ratios in (1, 1 + RATIO_TOL] are float rounding of d1 / d2 <= 1: taken as 1
 
 RESULT_KEYS = (
-    "E", "R", "t", "E_raw", "inliers", "scores", "confidence", "kpts0_denoised", "kpts1_denoised",
-    "num_matches", "num_inliers", "num_cheirality", "success", "reason", "warning",
-    "E_linear", "R_linear", "t_linear", "refined", "support", "quality",
+    "E",
+    "R",
+    "t",
+    "E_raw",
+    "inliers",
+    "scores",
+    "confidence",
+    "kpts0_denoised",
+    "kpts1_denoised",
+    "num_matches",
+    "num_inliers",
+    "num_cheirality",
+    "success",
+    "reason",
+    "warning",
+    "E_linear",
+    "R_linear",
+    "t_linear",
+    "refined",
+    "support",
+    "quality",
 )
 
 _MODEL_CACHE: dict[str, NACNet] = {}
@@ -207,12 +226,17 @@ def inference_threads() -> int:
         try:
             n = int(env)
         except ValueError:
-            raise ValueError(f"NACNET_THREADS: expected a number of threads (0 = torch's setting), got {env!r}") from None
+            raise ValueError(
+                f"NACNET_THREADS: expected a number of threads (0 = torch's setting), got {env!r}"
+            ) from None
         if n < 0:
             raise ValueError(f"NACNET_THREADS: expected >= 0, got {n}")
         return n
-    if torch.get_num_threads() != _STARTUP_THREADS or os.environ.get("OMP_NUM_THREADS") or \
-            os.environ.get("MKL_NUM_THREADS"):
+    if (
+        torch.get_num_threads() != _STARTUP_THREADS
+        or os.environ.get("OMP_NUM_THREADS")
+        or os.environ.get("MKL_NUM_THREADS")
+    ):
         return 0
     return 1
 
@@ -260,7 +284,8 @@ def get_default_model(device: str | torch.device | None = None) -> NACNet:
             raise FileNotFoundError(
                 f"model=None needs the shipped weights {DEFAULT_WEIGHTS!r}, which are not installed in "
                 f"this build ({WEIGHTS_DIR} holds: {avail}); pass model=nacnet.load_pretrained(PATH) "
-                "(CLI: --weights PATH)")
+                "(CLI: --weights PATH)"
+            )
         _MODEL_CACHE[key] = load_pretrained(DEFAULT_WEIGHTS, dev)
     return _MODEL_CACHE[key]
 
@@ -269,8 +294,9 @@ def _parse_device(device: str | torch.device) -> torch.device:
     try:
         return torch.device(device)
     except (RuntimeError, TypeError, ValueError) as exc:
-        raise ValueError(f"device: expected e.g. 'cpu', 'cuda' or 'cuda:1', got {device!r} "
-                         f"({str(exc).splitlines()[0][:80]})") from None
+        raise ValueError(
+            f"device: expected e.g. 'cpu', 'cuda' or 'cuda:1', got {device!r} ({str(exc).splitlines()[0][:80]})"
+        ) from None
 
 
 def _model_device(model: NACNet) -> torch.device:
@@ -280,8 +306,9 @@ def _model_device(model: NACNet) -> torch.device:
         return torch.device("cpu")
 
 
-def _resolve_model(model: NACNet | None, device: str | torch.device | None,
-                   precision: str | None = None) -> tuple[NACNet, torch.device]:
+def _resolve_model(
+    model: NACNet | None, device: str | torch.device | None, precision: str | None = None
+) -> tuple[NACNet, torch.device]:
     """The model to run (``precision`` given: a shallow copy in that precision, sharing the
     weights; the caller's model is not changed) and its device."""
     if model is None:
@@ -294,8 +321,10 @@ def _resolve_model(model: NACNet | None, device: str | torch.device | None,
     if device is not None:
         dev = _parse_device(device)
         if dev.type != mdev.type or (dev.index is not None and mdev.index is not None and dev.index != mdev.index):
-            raise ValueError(f"device={str(dev)!r} but the model is on {str(mdev)!r}; move the model "
-                             "(model.to(device)) or leave device=None")
+            raise ValueError(
+                f"device={str(dev)!r} but the model is on {str(mdev)!r}; move the model "
+                "(model.to(device)) or leave device=None"
+            )
     return with_precision(model, precision), mdev
 
 
@@ -313,12 +342,15 @@ def _as_tensor(a: Any, name: str, device: torch.device | None = None) -> torch.T
         try:
             arr = np.asarray(a)
         except (TypeError, ValueError) as exc:  # ragged nested lists, unconvertible objects
-            raise ValueError(f"{name}: expected a numeric array, got {type(a).__name__} that numpy cannot "
-                             f"convert to one ({str(exc).splitlines()[0][:120]})") from None
+            raise ValueError(
+                f"{name}: expected a numeric array, got {type(a).__name__} that numpy cannot "
+                f"convert to one ({str(exc).splitlines()[0][:120]})"
+            ) from None
         if arr.dtype.kind not in "iuf":
-            raise ValueError(f"{name}: expected real numbers (float or int), got dtype {arr.dtype}"
-                             + (" (object arrays are not accepted; convert with .astype(float))"
-                                if arr.dtype == object else ""))
+            raise ValueError(
+                f"{name}: expected real numbers (float or int), got dtype {arr.dtype}"
+                + (" (object arrays are not accepted; convert with .astype(float))" if arr.dtype == object else "")
+            )
         t = torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float64))  # any int / float width
     t = t.to(device=device if device is not None else t.device, dtype=torch.float64)
     return t
@@ -347,12 +379,15 @@ def check_keypoints(kpts0: Any, kpts1: Any, device: torch.device | None = None) 
         bad = ~torch.isfinite(t).all(1)
         if bool(bad.any()):
             idx = torch.nonzero(bad).flatten()
-            raise ValueError(f"{name}: {idx.numel()} keypoint(s) with NaN or inf (first at index {int(idx[0])}); "
-                             "remove those matches from both arrays")
+            raise ValueError(
+                f"{name}: {idx.numel()} keypoint(s) with NaN or inf (first at index {int(idx[0])}); "
+                "remove those matches from both arrays"
+            )
         out.append(t)
     if out[0].shape[0] != out[1].shape[0]:
-        raise ValueError(f"kpts0 and kpts1 must hold the same number of matches, got {out[0].shape[0]} and "
-                         f"{out[1].shape[0]}")
+        raise ValueError(
+            f"kpts0 and kpts1 must hold the same number of matches, got {out[0].shape[0]} and {out[1].shape[0]}"
+        )
     return out[0], out[1]
 
 
@@ -364,22 +399,29 @@ def check_intrinsics(K: Any, name: str, device: torch.device | None = None) -> t
     """
     t = _as_tensor(K, name, device)
     if t.dim() < 2 or tuple(t.shape[-2:]) != (3, 3):
-        raise ValueError(f"{name}: expected a (3, 3) intrinsic matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] "
-                         f"in pixels, got shape {tuple(t.shape)}")
+        raise ValueError(
+            f"{name}: expected a (3, 3) intrinsic matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] "
+            f"in pixels, got shape {tuple(t.shape)}"
+        )
     if not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name}: intrinsics contain NaN or inf")
     if bool((t.abs() > MAX_INTRINSIC).any()):
-        raise ValueError(f"{name}: entries up to {t.abs().max().item():.3g}; expected pixel intrinsics with "
-                         f"|K| <= {MAX_INTRINSIC:g}")
+        raise ValueError(
+            f"{name}: entries up to {t.abs().max().item():.3g}; expected pixel intrinsics with |K| <= {MAX_INTRINSIC:g}"
+        )
     last = torch.tensor([0.0, 0.0, 1.0], dtype=t.dtype, device=t.device)
     if bool(((t[..., 2, :] - last).abs() > 1e-9).any()) or bool((t[..., 1, 0].abs() > 1e-9).any()):
-        raise ValueError(f"{name}: expected an upper-triangular pinhole matrix with last row (0, 0, 1), got "
-                         f"{t.reshape(-1, 3, 3)[0].tolist()}")
+        raise ValueError(
+            f"{name}: expected an upper-triangular pinhole matrix with last row (0, 0, 1), got "
+            f"{t.reshape(-1, 3, 3)[0].tolist()}"
+        )
     fx, fy = t[..., 0, 0], t[..., 1, 1]
     if bool(((fx <= 0) | (fy <= 0)).any()):
         i = int(torch.nonzero(((fx <= 0) | (fy <= 0)).flatten())[0])
-        raise ValueError(f"{name}: focal lengths must be positive (a singular or mirrored K is not a camera), "
-                         f"got fx={fx.flatten()[i].item()}, fy={fy.flatten()[i].item()}")
+        raise ValueError(
+            f"{name}: focal lengths must be positive (a singular or mirrored K is not a camera), "
+            f"got fx={fx.flatten()[i].item()}, fy={fy.flatten()[i].item()}"
+        )
     return t
 
 
@@ -393,8 +435,10 @@ def _as_flags(a: Any, name: str, device: torch.device | None = None) -> torch.Te
         try:
             arr = np.asarray(a)
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"{name}: expected an array of bool flags, got {type(a).__name__} that numpy cannot "
-                             f"convert to one ({str(exc).splitlines()[0][:120]})") from None
+            raise ValueError(
+                f"{name}: expected an array of bool flags, got {type(a).__name__} that numpy cannot "
+                f"convert to one ({str(exc).splitlines()[0][:120]})"
+            ) from None
         if arr.dtype.kind not in "biuf":
             raise ValueError(f"{name}: expected bool flags (True / False or 0 / 1), got dtype {arr.dtype}")
         t = torch.from_numpy(np.ascontiguousarray(arr))
@@ -402,8 +446,9 @@ def _as_flags(a: Any, name: str, device: torch.device | None = None) -> torch.Te
         bad = ~((t == 0) | (t == 1))
         if bool(bad.any()):
             i = int(torch.nonzero(bad.flatten())[0])
-            raise ValueError(f"{name}: expected bool flags (True / False or 0 / 1), got {t.flatten()[i].item()!r} "
-                             f"at index {i}")
+            raise ValueError(
+                f"{name}: expected bool flags (True / False or 0 / 1), got {t.flatten()[i].item()!r} at index {i}"
+            )
         t = t != 0
     return t.to(device if device is not None else t.device)
 
@@ -412,20 +457,26 @@ def _check_ratio_values(r: torch.Tensor, real: torch.Tensor | None, name: str) -
     """``r`` (float64) with the values of the module docstring's policy at the ``real`` entries
     (None: all), clamped to ``[0, 1]``; ValueError naming the first bad entry otherwise."""
     v = r if real is None else torch.where(real, r, torch.ones_like(r))
-    for bad, what in ((~torch.isfinite(v), "NaN or inf"), (v < 0, "a negative value"),
-                      (v > 1.0 + RATIO_TOL, "a value above 1")):
+    for bad, what in (
+        (~torch.isfinite(v), "NaN or inf"),
+        (v < 0, "a negative value"),
+        (v > 1.0 + RATIO_TOL, "a value above 1"),
+    ):
         if bool(bad.any()):
             idx = torch.nonzero(bad)[0].tolist()
             at = f"index {idx[0]}" if len(idx) == 1 else f"pair {idx[0]}, match {idx[1]}"
-            raise ValueError(f"{name}: {int(bad.sum())} Lowe ratio(s) with {what} (first at {at}: "
-                             f"{v[tuple(idx)].item()!r}); expected d1 / d2 of the nearest and second-nearest "
-                             "descriptor distances, finite, in [0, 1]"
-                             + (" (is it d2 / d1, or raw distances?)" if what == "a value above 1" else ""))
+            raise ValueError(
+                f"{name}: {int(bad.sum())} Lowe ratio(s) with {what} (first at {at}: "
+                f"{v[tuple(idx)].item()!r}); expected d1 / d2 of the nearest and second-nearest "
+                "descriptor distances, finite, in [0, 1]"
+                + (" (is it d2 / d1, or raw distances?)" if what == "a value above 1" else "")
+            )
     return v.clamp(0.0, 1.0)
 
 
-def check_side_info(ratios: Any, mutual: Any, n: int, device: torch.device | None = None
-                    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+def check_side_info(
+    ratios: Any, mutual: Any, n: int, device: torch.device | None = None
+) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """Validate one pair's side information (module docstring): ``ratios (N,)`` Lowe ratios ->
     float64 in ``[0, 1]``, ``mutual (N,)`` flags -> bool; ``None`` stays ``None``. ``n`` is the
     pair's number of matches (``len(kpts0)``).
@@ -438,13 +489,17 @@ def check_side_info(ratios: Any, mutual: Any, n: int, device: torch.device | Non
     if ratios is not None:
         r = _as_tensor(ratios, "ratios", device)
         if r.dim() != 1 or r.shape[0] != n:
-            raise ValueError(f"ratios: expected ({n},) Lowe ratios, one per match like kpts0, got shape {tuple(r.shape)}")
+            raise ValueError(
+                f"ratios: expected ({n},) Lowe ratios, one per match like kpts0, got shape {tuple(r.shape)}"
+            )
         r = _check_ratio_values(r, None, "ratios")
     if mutual is not None:
         m = _as_flags(mutual, "mutual", device)
         if m.dim() != 1 or m.shape[0] != n:
-            raise ValueError(f"mutual: expected ({n},) bool mutual-nearest-neighbour flags, one per match like "
-                             f"kpts0, got shape {tuple(m.shape)}")
+            raise ValueError(
+                f"mutual: expected ({n},) bool mutual-nearest-neighbour flags, one per match like "
+                f"kpts0, got shape {tuple(m.shape)}"
+            )
     return r, m
 
 
@@ -457,25 +512,33 @@ def _side_info_needed(model: NACNet, ratios: Any, mutual: Any, shape: str = "(N,
     given = {"ratios": ratios, "mutual": mutual}
     missing = [SIDE_INFO_KEYS[k] for k in names if given.get(SIDE_INFO_KEYS[k]) is None]
     if missing:
-        what = {"ratios": f"ratios= {shape} Lowe ratios d1 / d2 (nearest / second-nearest descriptor distance) "
-                          "of the matches",
-                "mutual": f"mutual= {shape} bool mutual-nearest-neighbour flags of the matches"}
-        raise ValueError(f"this model reads side information {names} (it was built with side_info={names}) and "
-                         f"needs {' and '.join(what[k] for k in missing)}; nacnet.match_images returns them: "
-                         "m['ratios'], m['mutual'] (pass ratios=m['ratios'], mutual=m['mutual'])")
+        what = {
+            "ratios": f"ratios= {shape} Lowe ratios d1 / d2 (nearest / second-nearest descriptor distance) "
+            "of the matches",
+            "mutual": f"mutual= {shape} bool mutual-nearest-neighbour flags of the matches",
+        }
+        raise ValueError(
+            f"this model reads side information {names} (it was built with side_info={names}) and "
+            f"needs {' and '.join(what[k] for k in missing)}; nacnet.match_images returns them: "
+            "m['ratios'], m['mutual'] (pass ratios=m['ratios'], mutual=m['mutual'])"
+        )
 
 
 def _check_refine(refine: Any, min_quality: Any) -> None:
     if not isinstance(refine, (bool, np.bool_)):
         raise ValueError(f"refine: expected True or False, got {refine!r}")
-    if min_quality is not None and (isinstance(min_quality, bool) or not isinstance(min_quality, (int, float, np.floating))
-                                    or not 0.0 <= float(min_quality) <= 1.0):
+    if min_quality is not None and (
+        isinstance(min_quality, bool)
+        or not isinstance(min_quality, (int, float, np.floating))
+        or not 0.0 <= float(min_quality) <= 1.0
+    ):
         raise ValueError(f"min_quality: expected a number in [0, 1] or None, got {min_quality!r}")
 
 
 def _check_options(max_matches: Any, seed: Any, min_inliers: Any) -> None:
-    if max_matches is not None and (isinstance(max_matches, bool) or not isinstance(max_matches, (int, np.integer))
-                                    or max_matches < MIN_MATCHES):
+    if max_matches is not None and (
+        isinstance(max_matches, bool) or not isinstance(max_matches, (int, np.integer)) or max_matches < MIN_MATCHES
+    ):
         raise ValueError(f"max_matches: expected an integer >= {MIN_MATCHES} or None, got {max_matches!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
         raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
@@ -514,16 +577,18 @@ def _compact(x: torch.Tensor, keep: torch.Tensor) -> tuple[torch.Tensor, torch.T
     n_keep = keep.sum(1)
     M = max(int(n_keep.max()) if keep.numel() else 0, 1)
     order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :M]
-    return torch.gather(x, 1, order[..., None].expand(-1, -1, x.shape[-1])), \
-        torch.arange(M, device=x.device)[None] < n_keep[:, None]
+    return torch.gather(x, 1, order[..., None].expand(-1, -1, x.shape[-1])), torch.arange(M, device=x.device)[
+        None
+    ] < n_keep[:, None]
 
 
 CPU_CHUNK_MATCHES = 4096  # CPU: pairs per network call so that B x N stays about this (cache-sized)
 _PRED_KEYS = ("E", "prob_outlier", "confidence", "x_denoised", "E_prev")
 
 
-def _forward_chunked(model: NACNet, x: torch.Tensor, mask: torch.Tensor,
-                     side: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+def _forward_chunked(
+    model: NACNet, x: torch.Tensor, mask: torch.Tensor, side: dict[str, torch.Tensor] | None = None
+) -> dict[str, torch.Tensor]:
     """The model on ``x (B, N, 4)`` with ``mask (B, N)`` (and the side-information tensors
     ``side``: batch-dict key -> ``(B, N)``, for a model that reads them), in chunks of pairs on the CPU.
 
@@ -564,8 +629,9 @@ def _forward_chunked(model: NACNet, x: torch.Tensor, mask: torch.Tensor,
     return {k: torch.cat(v, 0) if len(v) > 1 else v[0] for k, v in outs.items()}
 
 
-def _side_batch(model: NACNet, ratios: Any, mutual: Any, mask: torch.Tensor, dtype: torch.dtype
-                ) -> dict[str, torch.Tensor]:
+def _side_batch(
+    model: NACNet, ratios: Any, mutual: Any, mask: torch.Tensor, dtype: torch.dtype
+) -> dict[str, torch.Tensor]:
     """The side-information tensors the model reads, as its batch-dict entries ``(B, N)`` on the
     mask's device (``ratios`` in ``dtype``, padding 1; ``mutual`` bool, padding False); given
     channels are validated (shape ``(B, N)``, values at real matches) even when not read."""
@@ -578,14 +644,16 @@ def _side_batch(model: NACNet, ratios: Any, mutual: Any, mask: torch.Tensor, dty
     if ratios is not None:
         r = _as_tensor(ratios, "ratios", dev)
         if tuple(r.shape) != (B, N):
-            raise ValueError(f"ratios: expected (B, N) = {(B, N)} Lowe ratios like x's first two axes, got "
-                             f"shape {tuple(r.shape)}")
+            raise ValueError(
+                f"ratios: expected (B, N) = {(B, N)} Lowe ratios like x's first two axes, got shape {tuple(r.shape)}"
+            )
         out["ratios"] = torch.where(mask, _check_ratio_values(r, mask, "ratios"), torch.ones_like(r)).to(dtype)
     if mutual is not None:
         m = _as_flags(mutual, "mutual", dev)
         if tuple(m.shape) != (B, N):
-            raise ValueError(f"mutual: expected (B, N) = {(B, N)} bool flags like x's first two axes, got "
-                             f"shape {tuple(m.shape)}")
+            raise ValueError(
+                f"mutual: expected (B, N) = {(B, N)} bool flags like x's first two axes, got shape {tuple(m.shape)}"
+            )
         out["mutual"] = m & mask
     read = {SIDE_INFO_KEYS[k] for k in model.conf.get("side_info", [])}
     return {k: v for k, v in out.items() if k in read}
@@ -598,9 +666,11 @@ def _check_magnitude(x: torch.Tensor, mask: torch.Tensor, what: str) -> None:
     if mag is not None and bool((mag > MAX_NORMALIZED).any()):
         b = int(torch.argmax(mag))
         where = f" (pair {b})" if x.shape[0] > 1 else ""
-        raise ValueError(f"{what} reach {mag[b].item():.3g} in magnitude{where}; expected at most "
-                         f"{MAX_NORMALIZED:g} (order 1 for a real camera): are the keypoints and K in pixels of "
-                         "the same image?")
+        raise ValueError(
+            f"{what} reach {mag[b].item():.3g} in magnitude{where}; expected at most "
+            f"{MAX_NORMALIZED:g} (order 1 for a real camera): are the keypoints and K in pixels of "
+            "the same image?"
+        )
 
 
 def _masked_median(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
@@ -733,8 +803,10 @@ def estimate_from_normalized(
     if not isinstance(model, NACNet):
         raise ValueError(f"model: expected a nacnet.NACNet, got {type(model).__name__}")
     if not torch.is_tensor(x) or x.dim() != 3 or x.shape[-1] != 4 or not x.is_floating_point():
-        raise ValueError(f"x: expected a floating (B, N, 4) tensor of normalized matches, got "
-                         f"{tuple(x.shape) if torch.is_tensor(x) else type(x).__name__}")
+        raise ValueError(
+            f"x: expected a floating (B, N, 4) tensor of normalized matches, got "
+            f"{tuple(x.shape) if torch.is_tensor(x) else type(x).__name__}"
+        )
     _check_options(max_matches, seed, min_inliers)
     dev = _model_device(model)
     pdtype = next(model.parameters()).dtype
@@ -744,8 +816,10 @@ def estimate_from_normalized(
         mask = torch.ones(B, N, dtype=torch.bool, device=dev)
     else:
         if not torch.is_tensor(mask) or tuple(mask.shape) != (B, N):
-            raise ValueError(f"mask: expected a (B, N) = {(B, N)} bool tensor, got "
-                             f"{tuple(mask.shape) if torch.is_tensor(mask) else type(mask).__name__}")
+            raise ValueError(
+                f"mask: expected a (B, N) = {(B, N)} bool tensor, got "
+                f"{tuple(mask.shape) if torch.is_tensor(mask) else type(mask).__name__}"
+            )
         mask = mask.to(dev).bool()
     if not bool(torch.isfinite(torch.where(mask[..., None], x, torch.zeros_like(x))).all()):
         raise ValueError("x: normalized matches contain NaN or inf")
@@ -823,43 +897,61 @@ def estimate_from_normalized(
         elif not fin_l[b]:
             reason = "the solver returned a non-finite E"
         elif n_in_l[b] < min_inliers:
-            reason = (f"only {n_in_l[b]} predicted inlier(s) (outlier probability < {OUTLIER_PROB_THRESHOLD}); "
-                      f"need at least {min_inliers}")
+            reason = (
+                f"only {n_in_l[b]} predicted inlier(s) (outlier probability < {OUTLIER_PROB_THRESHOLD}); "
+                f"need at least {min_inliers}"
+            )
         elif st is not None:
             sp = min(st["spread0"][b], st["spread1"][b])
             if sp < MIN_SPREAD:
                 view = 0 if st["spread0"][b] <= st["spread1"][b] else 1
-                reason = (f"degenerate: the {n_in_l[b]} inliers are collinear or coincide in view {view} "
-                          f"(spread across their best-fit line {_fmt(sp, f)})")
+                reason = (
+                    f"degenerate: the {n_in_l[b]} inliers are collinear or coincide in view {view} "
+                    f"(spread across their best-fit line {_fmt(sp, f)})"
+                )
             elif not st["sampson"][b] <= INCONSISTENT_MIN:
-                reason = (f"E does not fit its own inliers (median Sampson distance {_fmt(st['sampson'][b], f)}); "
-                          "the matches look like noise")
+                reason = (
+                    f"E does not fit its own inliers (median Sampson distance {_fmt(st['sampson'][b], f)}); "
+                    "the matches look like noise"
+                )
             elif st["rotation"][b] <= DEGENERATE_RATIO * st["sampson"][b] + DEGENERATE_ABS:
-                reason = (f"degenerate: pure rotation (zero baseline): one rotation explains the inliers about as "
-                          f"well as E (median residual {_fmt(st['rotation'][b], f)} vs "
-                          f"{_fmt(st['sampson'][b], f)}); the translation is not observable")
+                reason = (
+                    f"degenerate: pure rotation (zero baseline): one rotation explains the inliers about as "
+                    f"well as E (median residual {_fmt(st['rotation'][b], f)} vs "
+                    f"{_fmt(st['sampson'][b], f)}); the translation is not observable"
+                )
             elif st["homography"][b] <= DEGENERATE_RATIO * st["sampson"][b] + DEGENERATE_ABS:
-                reason = (f"degenerate: planar scene: one homography explains the inliers about as well as E "
-                          f"(median transfer error {_fmt(st['homography'][b], f)} vs {_fmt(st['sampson'][b], f)}); "
-                          "the eight-point solver cannot determine E from a plane")
+                reason = (
+                    f"degenerate: planar scene: one homography explains the inliers about as well as E "
+                    f"(median transfer error {_fmt(st['homography'][b], f)} vs {_fmt(st['sampson'][b], f)}); "
+                    "the eight-point solver cannot determine E from a plane"
+                )
             elif st["rank_ratio"][b] < RANK_RTOL:
-                reason = ("degenerate: the inliers give fewer than 8 independent epipolar constraints "
-                          "(duplicated or too few distinct matches); E is not determined")
+                reason = (
+                    "degenerate: the inliers give fewer than 8 independent epipolar constraints "
+                    "(duplicated or too few distinct matches); E is not determined"
+                )
             elif n_good_l[b] < min_inliers:
                 reason = f"only {n_good_l[b]} inlier(s) in front of both cameras; need at least {min_inliers}"
         if not reason and not succ_l[b]:
             reason = "no inlier in front of both cameras (cheirality test)"
         if not reason:
             if n_good_l[b] < WEAK_CHEIRALITY * n_in_l[b]:
-                warn = (f"only {n_good_l[b]} of {n_in_l[b]} inliers are in front of both cameras; "
-                        "the pose may be unreliable")
+                warn = (
+                    f"only {n_good_l[b]} of {n_in_l[b]} inliers are in front of both cameras; "
+                    "the pose may be unreliable"
+                )
             if n_in_l[b] < FEW_INLIERS:
-                few = (f"only {n_in_l[b]} inliers: too few to tell a geometry from noise (an E can fit "
-                       f"up to ~{FEW_INLIERS} random matches); verify the pose")
+                few = (
+                    f"only {n_in_l[b]} inliers: too few to tell a geometry from noise (an E can fit "
+                    f"up to ~{FEW_INLIERS} random matches); verify the pose"
+                )
                 warn = f"{warn}; {few}" if warn else few
         if order is not None and max_matches is not None and n > max_matches:
-            note = (f"the network ran on a random subset of {max_matches} of the {n} matches (seed {seed}); "
-                    "the others are scored by their Sampson distance to its E")
+            note = (
+                f"the network ran on a random subset of {max_matches} of the {n} matches (seed {seed}); "
+                "the others are scored by their Sampson distance to its E"
+            )
             warn = f"{warn}; {note}" if warn else note
         reasons.append(reason)
         warns.append(warn)
@@ -871,8 +963,16 @@ def estimate_from_normalized(
     x64 = x.double()
     if refine:  # beyond the paper: nacnet.refine, on the matches the network trusts
         sel = select_trusted(conf, inliers, sampled)
-        ref = refine_poses(x64, torch.where(ok[:, None, None], R_lin, eye), torch.where(ok[:, None], t_lin, 1.0),
-                           sel, ok, mask, focal, min_support=min_inliers)
+        ref = refine_poses(
+            x64,
+            torch.where(ok[:, None, None], R_lin, eye),
+            torch.where(ok[:, None], t_lin, 1.0),
+            sel,
+            ok,
+            mask,
+            focal,
+            min_support=min_inliers,
+        )
         R = torch.where(ok[:, None, None], ref["R"], nan)
         t = torch.where(ok[:, None], ref["t"], torch.full_like(t_lin, math.nan))
         refined = ref["refined"] & ok
@@ -883,38 +983,76 @@ def estimate_from_normalized(
         R, t, refined = R_lin, t_lin, torch.zeros(B, dtype=torch.bool, device=dev)
 
     def _E(Rm: torch.Tensor, tv: torch.Tensor) -> torch.Tensor:
-        Em = essential_from_pose(torch.where(ok[:, None, None], Rm, eye), torch.where(ok[:, None], tv, torch.ones_like(tv)))
+        Em = essential_from_pose(
+            torch.where(ok[:, None, None], Rm, eye), torch.where(ok[:, None], tv, torch.ones_like(tv))
+        )
         return torch.where(ok[:, None, None], Em, nan)
 
     E, E_lin = _E(R, t), _E(R_lin, t_lin)
     n_chei = torch.where(ok, n_good, 0)
-    feats = quality_features(x64, mask, sampled, inliers.sum(1), n_chei, scores, conf, E,
-                             E_raw, pred["E_prev"].double(), R_lin, t_lin, R, t, focal)
+    feats = quality_features(
+        x64,
+        mask,
+        sampled,
+        inliers.sum(1),
+        n_chei,
+        scores,
+        conf,
+        E,
+        E_raw,
+        pred["E_prev"].double(),
+        R_lin,
+        t_lin,
+        R,
+        t,
+        focal,
+    )
     quality = quality_score(feats, ok)
     support = torch.where(ok, torch.expm1(feats["log_support"]).round().long(), 0)
     if checks and min_quality > 0:
         q_l = quality.tolist()
         low = [b for b in range(B) if not reasons[b] and q_l[b] < min_quality]
         for b in low:
-            reasons[b] = (f"untrusted: quality {q_l[b]:.2f} < {min_quality:g} (support {int(support[b])} of "
-                          f"{int(n_in_s[b])} predicted inliers within 1 px, nacnet.quality); the pose is likely "
-                          "wrong (min_quality=0 returns it anyway)")
+            reasons[b] = (
+                f"untrusted: quality {q_l[b]:.2f} < {min_quality:g} (support {int(support[b])} of "
+                f"{int(n_in_s[b])} predicted inliers within 1 px, nacnet.quality); the pose is likely "
+                "wrong (min_quality=0 returns it anyway)"
+            )
         if low:
             gone = torch.zeros(B, dtype=torch.bool, device=dev)
             gone[low] = True
             ok = ok & ~gone
-            R, t, E = (torch.where(gone.view(-1, *[1] * (v.dim() - 1)), torch.full_like(v, math.nan), v)
-                       for v in (R, t, E))
-            R_lin, t_lin, E_lin = (torch.where(gone.view(-1, *[1] * (v.dim() - 1)), torch.full_like(v, math.nan), v)
-                                   for v in (R_lin, t_lin, E_lin))
+            R, t, E = (
+                torch.where(gone.view(-1, *[1] * (v.dim() - 1)), torch.full_like(v, math.nan), v) for v in (R, t, E)
+            )
+            R_lin, t_lin, E_lin = (
+                torch.where(gone.view(-1, *[1] * (v.dim() - 1)), torch.full_like(v, math.nan), v)
+                for v in (R_lin, t_lin, E_lin)
+            )
             refined = refined & ok
     return {
-        "E": E, "R": R, "t": t, "E_raw": E_raw,
-        "E_linear": E_lin, "R_linear": R_lin, "t_linear": t_lin, "refined": refined,
-        "support": support, "quality": quality, "quality_features": feats,
-        "inliers": inliers, "scores": scores, "confidence": conf, "x_denoised": xd, "sampled": sampled,
-        "num_matches": count, "num_inliers": inliers.sum(1), "num_cheirality": torch.where(ok, n_good, 0),
-        "success": ok, "reason": reasons, "warning": warns,
+        "E": E,
+        "R": R,
+        "t": t,
+        "E_raw": E_raw,
+        "E_linear": E_lin,
+        "R_linear": R_lin,
+        "t_linear": t_lin,
+        "refined": refined,
+        "support": support,
+        "quality": quality,
+        "quality_features": feats,
+        "inliers": inliers,
+        "scores": scores,
+        "confidence": conf,
+        "x_denoised": xd,
+        "sampled": sampled,
+        "num_matches": count,
+        "num_inliers": inliers.sum(1),
+        "num_cheirality": torch.where(ok, n_good, 0),
+        "success": ok,
+        "reason": reasons,
+        "warning": warns,
     }
 
 
@@ -930,7 +1068,10 @@ def _warn_subsampled(counts: Sequence[int], max_matches: int | None, seed: int) 
         warnings.warn(
             f"{len(big)} pair(s) have more than max_matches={max_matches} matches (up to {max(big)}): the network "
             f"runs on a random subset of {max_matches} per pair (seed {seed}); the other matches are scored by "
-            "their Sampson distance to the estimated E", UserWarning, stacklevel=3)
+            "their Sampson distance to the estimated E",
+            UserWarning,
+            stacklevel=3,
+        )
 
 
 def _to_result(core: dict[str, Any], b: int, n: int | None, host: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -964,18 +1105,40 @@ def _to_result(core: dict[str, Any], b: int, n: int | None, host: dict[str, np.n
     }
 
 
-def _run(k0: torch.Tensor, k1: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor, mask: torch.Tensor,
-         model: NACNet, max_matches: int | None, seed: int, min_inliers: int, checks: bool,
-         ratios: torch.Tensor | None = None, mutual: torch.Tensor | None = None,
-         refine: bool = True, min_quality: float | None = None,
-         ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+def _run(
+    k0: torch.Tensor,
+    k1: torch.Tensor,
+    K0: torch.Tensor,
+    K1: torch.Tensor,
+    mask: torch.Tensor,
+    model: NACNet,
+    max_matches: int | None,
+    seed: int,
+    min_inliers: int,
+    checks: bool,
+    ratios: torch.Tensor | None = None,
+    mutual: torch.Tensor | None = None,
+    refine: bool = True,
+    min_quality: float | None = None,
+) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Normalize once, run the core, map the denoised matches back to pixels, copy to the host."""
     x = torch.cat([to_normalized(k0, K0), to_normalized(k1, K1)], -1)  # (B, N, 4) float64
     _check_magnitude(x, mask, "kpts / K: the normalized keypoints K^-1 [u, v, 1]")
     focal = 0.25 * (K0[:, 0, 0] + K0[:, 1, 1] + K1[:, 0, 0] + K1[:, 1, 1])
-    core = estimate_from_normalized(x, model, mask, max_matches=max_matches, seed=seed,
-                                    min_inliers=min_inliers, checks=checks, focal=focal,
-                                    ratios=ratios, mutual=mutual, refine=refine, min_quality=min_quality)
+    core = estimate_from_normalized(
+        x,
+        model,
+        mask,
+        max_matches=max_matches,
+        seed=seed,
+        min_inliers=min_inliers,
+        checks=checks,
+        focal=focal,
+        ratios=ratios,
+        mutual=mutual,
+        refine=refine,
+        min_quality=min_quality,
+    )
     xd = core["x_denoised"].double()
     d0 = to_pixels(xd[..., :2], K0)
     d1 = to_pixels(xd[..., 2:], K1)
@@ -987,12 +1150,25 @@ def _run(k0: torch.Tensor, k1: torch.Tensor, K0: torch.Tensor, K1: torch.Tensor,
     conf = torch.where(keep, torch.zeros_like(core["confidence"]), core["confidence"])
     inl = core["inliers"] & ~keep
     host = {
-        "E": core["E"], "R": core["R"], "t": core["t"], "E_raw": core["E_raw"], "inliers": inl,
-        "scores": scores, "confidence": conf, "kpts0_denoised": d0.float(), "kpts1_denoised": d1.float(),
-        "num_matches": core["num_matches"], "num_inliers": inl.sum(1), "num_cheirality": core["num_cheirality"],
+        "E": core["E"],
+        "R": core["R"],
+        "t": core["t"],
+        "E_raw": core["E_raw"],
+        "inliers": inl,
+        "scores": scores,
+        "confidence": conf,
+        "kpts0_denoised": d0.float(),
+        "kpts1_denoised": d1.float(),
+        "num_matches": core["num_matches"],
+        "num_inliers": inl.sum(1),
+        "num_cheirality": core["num_cheirality"],
         "success": core["success"],
-        "E_linear": core["E_linear"], "R_linear": core["R_linear"], "t_linear": core["t_linear"],
-        "refined": core["refined"], "support": core["support"], "quality": core["quality"],
+        "E_linear": core["E_linear"],
+        "R_linear": core["R_linear"],
+        "t_linear": core["t_linear"],
+        "refined": core["refined"],
+        "support": core["support"],
+        "quality": core["quality"],
     }
     host = {k: v.detach().cpu().numpy() for k, v in host.items()}
     return core, host
@@ -1082,21 +1258,38 @@ def estimate_relative_pose(
     K0t = check_intrinsics(K0, "K0", dev)
     K1t = check_intrinsics(K1, "K1", dev)
     if K0t.dim() != 2 or K1t.dim() != 2:
-        raise ValueError("K0, K1: expected (3, 3) matrices for a single pair "
-                         "(use estimate_relative_pose_batch for stacks)")
+        raise ValueError(
+            "K0, K1: expected (3, 3) matrices for a single pair (use estimate_relative_pose_batch for stacks)"
+        )
     n = k0.shape[0]
     if n < MIN_MATCHES:  # nothing to run the network on (but the same magnitude rule as below)
         if n:
             x = torch.cat([to_normalized(k0.double(), K0t.double()), to_normalized(k1.double(), K1t.double())], -1)
-            _check_magnitude(x[None], torch.ones(1, n, dtype=torch.bool, device=dev),
-                             "kpts / K: the normalized keypoints K^-1 [u, v, 1]")
+            _check_magnitude(
+                x[None],
+                torch.ones(1, n, dtype=torch.bool, device=dev),
+                "kpts / K: the normalized keypoints K^-1 [u, v, 1]",
+            )
         res = _too_few(k0, k1)
     else:
         _warn_subsampled([n], max_matches, seed)
         mask = torch.ones(1, n, dtype=torch.bool, device=dev)
-        core, host = _run(k0[None], k1[None], K0t[None], K1t[None], mask, model, max_matches, seed, min_inliers,
-                          checks, None if r is None else r[None], None if mu is None else mu[None], refine,
-                          min_quality)
+        core, host = _run(
+            k0[None],
+            k1[None],
+            K0t[None],
+            K1t[None],
+            mask,
+            model,
+            max_matches,
+            seed,
+            min_inliers,
+            checks,
+            None if r is None else r[None],
+            None if mu is None else mu[None],
+            refine,
+            min_quality,
+        )
         res = _to_result(core, 0, None, host)
     if hopts is not None:  # mode="hybrid": the network's ranking feeds PoseLib (nacnet.hybrid)
         from nacnet.hybrid import apply_hybrid
@@ -1117,8 +1310,10 @@ def _check_mode(mode: Any, hybrid: Any, ratios: Any) -> Any:
         return None
     opts = resolve_options(hybrid)
     if opts.selection == "union" and ratios is None:
-        raise ValueError("ratios: the hybrid selection 'union' adds the matches that pass the Lowe ratio test and "
-                         "needs ratios= (nacnet.match_images returns them: m['ratios'])")
+        raise ValueError(
+            "ratios: the hybrid selection 'union' adds the matches that pass the Lowe ratio test and "
+            "needs ratios= (nacnet.match_images returns them: m['ratios'])"
+        )
     if opts.solver == "poselib":
         from nacnet.eval.baselines import _import_poselib
 
@@ -1129,13 +1324,27 @@ def _check_mode(mode: Any, hybrid: Any, ratios: Any) -> Any:
 def _too_few(k0: torch.Tensor, k1: torch.Tensor) -> dict[str, Any]:
     n = k0.shape[0]
     return {
-        "E": None, "R": None, "t": None, "E_raw": None,
-        "inliers": np.zeros(n, dtype=bool), "scores": np.zeros(n, np.float32),
+        "E": None,
+        "R": None,
+        "t": None,
+        "E_raw": None,
+        "inliers": np.zeros(n, dtype=bool),
+        "scores": np.zeros(n, np.float32),
         "confidence": np.zeros(n, np.float32),
-        "kpts0_denoised": k0.float().cpu().numpy(), "kpts1_denoised": k1.float().cpu().numpy(),
-        "num_matches": n, "num_inliers": 0, "num_cheirality": 0, "success": False,
-        "reason": f"only {n} match(es); the eight-point solver needs at least {MIN_MATCHES}", "warning": "",
-        "E_linear": None, "R_linear": None, "t_linear": None, "refined": False, "support": 0, "quality": 0.0,
+        "kpts0_denoised": k0.float().cpu().numpy(),
+        "kpts1_denoised": k1.float().cpu().numpy(),
+        "num_matches": n,
+        "num_inliers": 0,
+        "num_cheirality": 0,
+        "success": False,
+        "reason": f"only {n} match(es); the eight-point solver needs at least {MIN_MATCHES}",
+        "warning": "",
+        "E_linear": None,
+        "R_linear": None,
+        "t_linear": None,
+        "refined": False,
+        "support": 0,
+        "quality": 0.0,
     }
 
 
@@ -1204,8 +1413,10 @@ def estimate_relative_pose_batch(
     r_pad = mu_pad = None
     if isinstance(kpts0, (list, tuple)):  # one array per pair (a nested list is read the same way)
         if not isinstance(kpts1, (list, tuple)) or len(kpts1) != len(kpts0):
-            raise ValueError(f"kpts1: expected a list of {len(kpts0)} arrays like kpts0, got "
-                             f"{len(kpts1) if isinstance(kpts1, (list, tuple)) else type(kpts1).__name__}")
+            raise ValueError(
+                f"kpts1: expected a list of {len(kpts0)} arrays like kpts0, got "
+                f"{len(kpts1) if isinstance(kpts1, (list, tuple)) else type(kpts1).__name__}"
+            )
         if len(kpts0) == 0:
             return []
         if mask is not None:
@@ -1213,14 +1424,22 @@ def estimate_relative_pose_batch(
         pairs = []
         for name, v in (("ratios", ratios), ("mutual", mutual)):
             if v is not None and (not isinstance(v, (list, tuple)) or len(v) != len(kpts0)):
-                raise ValueError(f"{name}: expected a list of {len(kpts0)} (N_i,) arrays like kpts0, got "
-                                 f"{f'{len(v)} items' if isinstance(v, (list, tuple)) else type(v).__name__}")
+                raise ValueError(
+                    f"{name}: expected a list of {len(kpts0)} (N_i,) arrays like kpts0, got "
+                    f"{f'{len(v)} items' if isinstance(v, (list, tuple)) else type(v).__name__}"
+                )
         sides = []
         for i, (a, b) in enumerate(zip(kpts0, kpts1)):
             try:
                 pairs.append(check_keypoints(a, b, dev))
-                sides.append(check_side_info(None if ratios is None else ratios[i],
-                                             None if mutual is None else mutual[i], pairs[-1][0].shape[0], dev))
+                sides.append(
+                    check_side_info(
+                        None if ratios is None else ratios[i],
+                        None if mutual is None else mutual[i],
+                        pairs[-1][0].shape[0],
+                        dev,
+                    )
+                )
             except ValueError as exc:
                 raise ValueError(f"pair {i}: {exc}") from None
         ns = [p[0].shape[0] for p in pairs]
@@ -1246,8 +1465,10 @@ def estimate_relative_pose_batch(
         k1 = _as_tensor(kpts1, "kpts1", dev)
         for name, k in (("kpts0", k0), ("kpts1", k1)):
             if k.dim() != 3 or k.shape[-1] != 2:
-                raise ValueError(f"{name}: expected a list of (N_i, 2) arrays or a padded (B, N, 2) array, "
-                                 f"got shape {tuple(k.shape)}")
+                raise ValueError(
+                    f"{name}: expected a list of (N_i, 2) arrays or a padded (B, N, 2) array, "
+                    f"got shape {tuple(k.shape)}"
+                )
         if k0.shape != k1.shape:
             raise ValueError(f"kpts0 and kpts1 must have the same shape, got {tuple(k0.shape)} and {tuple(k1.shape)}")
         B, N = k0.shape[:2]
@@ -1261,8 +1482,9 @@ def estimate_relative_pose_batch(
         bad = m & ~(torch.isfinite(k0).all(-1) & torch.isfinite(k1).all(-1))
         if bool(bad.any()):
             b, i = (int(v) for v in torch.nonzero(bad)[0])
-            raise ValueError(f"kpts0/kpts1: NaN or inf at real matches (first: pair {b}, match {i}); remove them "
-                             "or mask them out")
+            raise ValueError(
+                f"kpts0/kpts1: NaN or inf at real matches (first: pair {b}, match {i}); remove them or mask them out"
+            )
         k0 = torch.where(m[..., None], k0, torch.zeros_like(k0))
         k1 = torch.where(m[..., None], k1, torch.zeros_like(k1))
         trim = [None] * B
@@ -1272,8 +1494,9 @@ def estimate_relative_pose_batch(
     K0t = _stack_intrinsics(K0, "K0", B, dev)
     K1t = _stack_intrinsics(K1, "K1", B, dev)
     _warn_subsampled(m.sum(1).tolist(), max_matches, seed)
-    core, host = _run(k0, k1, K0t, K1t, m, model, max_matches, seed, min_inliers, checks, r_pad, mu_pad,
-                      refine, min_quality)
+    core, host = _run(
+        k0, k1, K0t, K1t, m, model, max_matches, seed, min_inliers, checks, r_pad, mu_pad, refine, min_quality
+    )
     out = [_to_result(core, b, trim[b], host) for b in range(B)]
     if hopts is not None:  # mode="hybrid": PoseLib per pair on the network's ranking (nacnet.hybrid)
         from nacnet.hybrid import apply_hybrid
@@ -1281,9 +1504,17 @@ def estimate_relative_pose_batch(
         rp = None if r_pad is None else _as_tensor(r_pad, "ratios")
         for b in range(B):
             n_b = trim[b] if trim[b] is not None else N
-            out[b] = apply_hybrid(out[b], k0[b, :n_b], k1[b, :n_b], K0t[b], K1t[b],
-                                  None if rp is None else rp[b, :n_b], hopts, seed,
-                                  real=None if trim[b] is not None else m[b].cpu().numpy())
+            out[b] = apply_hybrid(
+                out[b],
+                k0[b, :n_b],
+                k1[b, :n_b],
+                K0t[b],
+                K1t[b],
+                None if rp is None else rp[b, :n_b],
+                hopts,
+                seed,
+                real=None if trim[b] is not None else m[b].cpu().numpy(),
+            )
     return out
 
 
@@ -1296,11 +1527,17 @@ def _timed_stages() -> None:
     from nacnet.timing import stage
 
     g = globals()
-    for name, label in (("check_keypoints", "input checks"), ("check_intrinsics", "input checks"),
-                        ("check_side_info", "input checks"), ("_check_magnitude", "input checks"),
-                        ("_side_batch", "side features"), ("pose_from_prediction", "pose: decompose E + cheirality"),
-                        ("sampson_distance", "Sampson distances"), ("_degeneracy_stats", "degeneracy checks"),
-                        ("_to_result", "result building")):
+    for name, label in (
+        ("check_keypoints", "input checks"),
+        ("check_intrinsics", "input checks"),
+        ("check_side_info", "input checks"),
+        ("_check_magnitude", "input checks"),
+        ("_side_batch", "side features"),
+        ("pose_from_prediction", "pose: decompose E + cheirality"),
+        ("sampson_distance", "Sampson distances"),
+        ("_degeneracy_stats", "degeneracy checks"),
+        ("_to_result", "result building"),
+    ):
         if name in g:  # a renamed function loses its mark, not the import (tests/test_timing.py checks the stages)
             g[name] = stage(label)(g[name])
     import nacnet.refine as _refine  # imported by the core at call time: mark the module's function

@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from typing import Sequence
+from collections.abc import Sequence
 
 # (name, module) of every subcommand, in the order shown by ``nacnet --help``.
 SUBCOMMANDS: tuple[tuple[str, str], ...] = (
@@ -30,8 +30,7 @@ SUBCOMMANDS: tuple[tuple[str, str], ...] = (
     ("convert", "nacnet.commands.convert"),
 )
 
-USER_ERRORS = (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError,
-               PermissionError, KeyError, OSError)
+USER_ERRORS = (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError, KeyError, OSError)
 
 
 def _load(module: str):

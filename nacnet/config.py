@@ -29,8 +29,9 @@ import copy
 import difflib
 import os
 import re
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import yaml
 
@@ -172,6 +173,7 @@ _ENV_RE = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
 # ----------------------------------------------------------------------------- helpers
 
+
 def close_matches_hint(key: str, options: Sequence[str]) -> str:
     """``"; did you mean 'lr'? (known keys: ...)"`` for an unknown ``key``."""
     m = difflib.get_close_matches(key, list(options), n=3, cutoff=0.5)
@@ -267,7 +269,9 @@ def _check_sources(conf: dict[str, Any]) -> None:
             schema = SOURCE_SCHEMAS[kind]
             for k in src:
                 if k not in schema:
-                    raise ValueError(f"unknown config key '{path}.{k}' for a {kind!r} source{close_matches_hint(k, list(schema))}")
+                    raise ValueError(
+                        f"unknown config key '{path}.{k}' for a {kind!r} source{close_matches_hint(k, list(schema))}"
+                    )
             merged = copy.deepcopy(schema)
             for k, v in src.items():
                 merged[k] = _check_type(f"{path}.{k}", schema[k], v) if schema[k] is not None else v
@@ -281,8 +285,10 @@ def _check_sources(conf: dict[str, Any]) -> None:
                     if k not in known:
                         raise ValueError(f"unknown config key '{path}.config.{k}'{close_matches_hint(k, known)}")
                 if merged["generator"] not in SYNTHETIC_GENERATORS:
-                    raise ValueError(f"config key {path}.generator: expected one of {list(SYNTHETIC_GENERATORS)}, "
-                                     f"got {merged['generator']!r}")
+                    raise ValueError(
+                        f"config key {path}.generator: expected one of {list(SYNTHETIC_GENERATORS)}, "
+                        f"got {merged['generator']!r}"
+                    )
             if kind == "rendered":
                 from dataclasses import fields
 
@@ -290,14 +296,17 @@ def _check_sources(conf: dict[str, Any]) -> None:
 
                 known = [f.name for f in fields(RenderedConfig)]
                 if not isinstance(merged["config"], Mapping):
-                    raise ValueError(f"config key {path}.config: expected a mapping of RenderedConfig fields, "
-                                     f"got {merged['config']!r}")
+                    raise ValueError(
+                        f"config key {path}.config: expected a mapping of RenderedConfig fields, "
+                        f"got {merged['config']!r}"
+                    )
                 for k in merged["config"]:
                     if k not in known:
                         raise ValueError(f"unknown config key '{path}.config.{k}'{close_matches_hint(k, known)}")
                 if merged["exclude"] is not None and not isinstance(merged["exclude"], list):
-                    raise ValueError(f"config key {path}.exclude: expected a list of set names or null, "
-                                     f"got {merged['exclude']!r}")
+                    raise ValueError(
+                        f"config key {path}.exclude: expected a list of set names or null, got {merged['exclude']!r}"
+                    )
             if isinstance(merged.get("weight"), float) and merged["weight"] < 0:
                 raise ValueError(f"config key {path}.weight: must be >= 0, got {merged['weight']}")
             sources[name] = merged
@@ -306,6 +315,7 @@ def _check_sources(conf: dict[str, Any]) -> None:
 def expand_env(value: Any, path: str = "") -> Any:
     """Expand ``${VAR}`` / ``${VAR:-default}`` in every string of a (nested) config value."""
     if isinstance(value, str):
+
         def sub(m: re.Match) -> str:
             var, default = m.group(1), m.group(2)
             env = os.environ.get(var)
@@ -313,8 +323,11 @@ def expand_env(value: Any, path: str = "") -> Any:
                 return env
             if default is not None:
                 return default
-            raise ValueError(f"config key {path!r}: environment variable {var} is not set (in {value!r}; "
-                             f"set it or write ${{{var}:-default}})")
+            raise ValueError(
+                f"config key {path!r}: environment variable {var} is not set (in {value!r}; "
+                f"set it or write ${{{var}:-default}})"
+            )
+
         return _ENV_RE.sub(sub, value)
     if isinstance(value, Mapping):
         return {k: expand_env(v, f"{path}.{k}" if path else str(k)) for k, v in value.items()}
@@ -382,8 +395,10 @@ def config_path(name_or_path: str | os.PathLike) -> Path:
     shipped = CONFIG_DIR / f"{name_or_path}.yaml"
     if shipped.is_file():
         return shipped
-    raise FileNotFoundError(f"no config file {str(name_or_path)!r} and no shipped config of that name "
-                            f"(shipped: {', '.join(list_configs()) or 'none'})")
+    raise FileNotFoundError(
+        f"no config file {str(name_or_path)!r} and no shipped config of that name "
+        f"(shipped: {', '.join(list_configs()) or 'none'})"
+    )
 
 
 def list_configs() -> list[str]:
@@ -418,7 +433,9 @@ def read_yaml(path: str | os.PathLike, _seen: tuple[Path, ...] = ()) -> dict[str
     return _merge(read_yaml(bp, _seen + (p,)), conf, "", strict=False)
 
 
-def resolve_config(conf: Mapping[str, Any] | None = None, overrides: Sequence[str] | Mapping[str, Any] = ()) -> dict[str, Any]:
+def resolve_config(
+    conf: Mapping[str, Any] | None = None, overrides: Sequence[str] | Mapping[str, Any] = ()
+) -> dict[str, Any]:
     """Merge ``conf`` (a raw config dict) and ``overrides`` onto the defaults, check the keys and
     types, fill the data sources' defaults and expand environment variables."""
     if conf is not None and not isinstance(conf, Mapping):
@@ -449,13 +466,16 @@ def _check_values(conf: dict[str, Any]) -> None:
     if t["lr"] <= 0:
         raise ValueError(f"config key 'train.lr': must be > 0, got {t['lr']}")
     if isinstance(t["ema_decay"], bool) or not 0.0 <= t["ema_decay"] < 1.0:
-        raise ValueError(f"config key 'train.ema_decay': expected a number in [0, 1) (0 = no average; "
-                         f"e.g. 0.999), got {t['ema_decay']!r}")
+        raise ValueError(
+            f"config key 'train.ema_decay': expected a number in [0, 1) (0 = no average; "
+            f"e.g. 0.999), got {t['ema_decay']!r}"
+        )
     if t["grad_clip"] < 0:
         raise ValueError(f"config key 'train.grad_clip': must be >= 0, got {t['grad_clip']}")
     if any(isinstance(m, bool) or not isinstance(m, int) or m < 1 for m in t["lr_milestones"]):
-        raise ValueError(f"config key 'train.lr_milestones': expected a list of positive step numbers, "
-                         f"got {t['lr_milestones']!r}")
+        raise ValueError(
+            f"config key 'train.lr_milestones': expected a list of positive step numbers, got {t['lr_milestones']!r}"
+        )
     if len(t["adam_betas"]) != 2:
         raise ValueError(f"config key 'train.adam_betas': expected two numbers, got {t['adam_betas']!r}")
     for split in ("train", "val"):
@@ -481,12 +501,16 @@ def _check_loss_schedule(schedule: Any) -> None:
             if k == "step":
                 continue
             if k not in default_loss_conf:
-                raise ValueError(f"unknown config key 'train.loss_schedule[{i}].{k}' (a loss key)"
-                                 f"{close_matches_hint(k, list(default_loss_conf))}")
+                raise ValueError(
+                    f"unknown config key 'train.loss_schedule[{i}].{k}' (a loss key)"
+                    f"{close_matches_hint(k, list(default_loss_conf))}"
+                )
             entry[k] = _check_type(f"train.loss_schedule[{i}].{k}", default_loss_conf[k], v)
 
 
-def load_config(path: str | os.PathLike | None = None, overrides: Sequence[str] | Mapping[str, Any] = ()) -> dict[str, Any]:
+def load_config(
+    path: str | os.PathLike | None = None, overrides: Sequence[str] | Mapping[str, Any] = ()
+) -> dict[str, Any]:
     """The resolved config from a YAML file (path or shipped name; None = defaults only) and
     ``key=value`` overrides. See the module docstring for the order and the checks.
 

@@ -30,8 +30,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from nacnet.models.nacnet import SIDE_INFO_KEYS, NACNet
 from nacnet.io import atomic_path
+from nacnet.models.nacnet import SIDE_INFO_KEYS, NACNet
 
 INPUT_NAME = "x"
 OUTPUT_NAMES = ("logits", "confidence", "x_denoised")
@@ -60,13 +60,18 @@ class NACNetExport(nn.Module):
         h = x
         n_side = len(self.model.conf.get("side_info", []))
         if len(side) != n_side:
-            raise ValueError(f"NACNetExport: the model reads {n_side} side-information input(s) "
-                             f"{input_names(self.model)[1:]}, got {len(side)}")
+            raise ValueError(
+                f"NACNetExport: the model reads {n_side} side-information input(s) "
+                f"{input_names(self.model)[1:]}, got {len(side)}"
+            )
         feats = torch.stack([s.to(x.dtype) for s in side], -1) if side else None
         out: dict[str, torch.Tensor] = {}
         for block in self.model.blocks:
-            out = block(h, None, None, latent, mute, side=feats) if feats is not None else \
-                block(h, None, None, latent, mute)
+            out = (
+                block(h, None, None, latent, mute, side=feats)
+                if feats is not None
+                else block(h, None, None, latent, mute)
+            )
             latent, h = out["latent"], out["x_denoised"]
         return out["logits"], out["confidence"], out["x_denoised"]
 
@@ -103,7 +108,7 @@ def export_onnx(
     wrapper = NACNetExport(cpu_model).eval()
     g = torch.Generator().manual_seed(0)
     n = int(example_matches)
-    x = (torch.rand(1, n, 4, generator=g) - 0.5)
+    x = torch.rand(1, n, 4, generator=g) - 0.5
     names = input_names(cpu_model)
     example = {"ratios": torch.rand(1, n, generator=g), "mutual": torch.rand(1, n, generator=g) < 0.5}
     args = (x,) + tuple(example[k] for k in names[1:])
@@ -114,9 +119,17 @@ def export_onnx(
         # exporter needs onnxscript); its deprecation warning is not for our users
         warnings.simplefilter("ignore", DeprecationWarning)
         warnings.simplefilter("ignore", UserWarning)
-        torch.onnx.export(wrapper, args, str(tmp), dynamo=False, input_names=names,
-                          output_names=list(OUTPUT_NAMES), dynamic_axes=dyn, opset_version=opset,
-                          do_constant_folding=True)
+        torch.onnx.export(
+            wrapper,
+            args,
+            str(tmp),
+            dynamo=False,
+            input_names=names,
+            output_names=list(OUTPUT_NAMES),
+            dynamic_axes=dyn,
+            opset_version=opset,
+            do_constant_folding=True,
+        )
     return p
 
 
@@ -132,8 +145,9 @@ def onnx_session(path: str | os.PathLike) -> Any:
     return ort.InferenceSession(str(p), providers=["CPUExecutionProvider"])
 
 
-def run_onnx(session: Any, x: np.ndarray, ratios: np.ndarray | None = None,
-             mutual: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def run_onnx(
+    session: Any, x: np.ndarray, ratios: np.ndarray | None = None, mutual: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
     """Run an exported model: ``x (B, N, 4)`` or ``(N, 4)`` normalized matches -> dict of
     ``logits``, ``confidence``, ``x_denoised`` (numpy float32, batch axis kept as given).
 
@@ -155,15 +169,19 @@ def run_onnx(session: Any, x: np.ndarray, ratios: np.ndarray | None = None,
             raise ValueError(f"the ONNX file has an input {name!r} that this nacnet does not know")
         v = given[name]
         if v is None:
-            raise ValueError(f"this ONNX file's model reads side information (inputs {wanted}) and needs "
-                             f"{name}= {'(N,)' if single else '(B, N)'} (Lowe ratios d1 / d2 / mutual-NN flags of the "
-                             "matches; nacnet.match_images returns them: m['ratios'], m['mutual'])")
+            raise ValueError(
+                f"this ONNX file's model reads side information (inputs {wanted}) and needs "
+                f"{name}= {'(N,)' if single else '(B, N)'} (Lowe ratios d1 / d2 / mutual-NN flags of the "
+                "matches; nacnet.match_images returns them: m['ratios'], m['mutual'])"
+            )
         v = np.asarray(v)
         if single:
             v = v[None]
         if v.shape != x.shape[:2]:
-            raise ValueError(f"{name}: expected shape {x.shape[:2] if not single else x.shape[1:2]} like x's "
-                             f"matches, got {v.shape if not single else v.shape[1:]}")
+            raise ValueError(
+                f"{name}: expected shape {x.shape[:2] if not single else x.shape[1:2]} like x's "
+                f"matches, got {v.shape if not single else v.shape[1:]}"
+            )
         if name == "ratios":
             v = v.astype(np.float32)
             from nacnet.api import RATIO_TOL
@@ -210,7 +228,12 @@ def pose_numpy(E: np.ndarray, x: np.ndarray, inliers: np.ndarray) -> tuple[np.nd
 
     x = np.asarray(x, dtype=np.float64)
     mask = np.asarray(inliers, dtype=np.uint8).reshape(-1, 1)
-    n, R, t, _ = cv2.recoverPose(np.asarray(E, np.float64), np.ascontiguousarray(x[:, :2]),
-                                 np.ascontiguousarray(x[:, 2:]), np.eye(3), mask=mask.copy())
+    n, R, t, _ = cv2.recoverPose(
+        np.asarray(E, np.float64),
+        np.ascontiguousarray(x[:, :2]),
+        np.ascontiguousarray(x[:, 2:]),
+        np.eye(3),
+        mask=mask.copy(),
+    )
     t = t.reshape(3)
     return R, t / np.linalg.norm(t), int(n)

@@ -49,8 +49,9 @@ from __future__ import annotations
 import dataclasses
 import time
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -119,7 +120,9 @@ class HybridOptions:
             object.__setattr__(self, name, float(v))
 
         if self.selection not in SELECTIONS:
-            raise ValueError(f"hybrid option selection: expected one of {', '.join(SELECTIONS)}, got {self.selection!r}")
+            raise ValueError(
+                f"hybrid option selection: expected one of {', '.join(SELECTIONS)}, got {self.selection!r}"
+            )
         if self.solver not in SOLVERS:
             raise ValueError(f"hybrid option solver: expected one of {', '.join(SOLVERS)}, got {self.solver!r}")
         num("fraction", 0.0, 1.0, True, False)
@@ -133,17 +136,24 @@ class HybridOptions:
             if v is None and allow_none:
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"hybrid option {name}: expected a positive integer"
-                                 f"{' or None' if allow_none else ''}, got {v!r}")
+                raise ValueError(
+                    f"hybrid option {name}: expected a positive integer{' or None' if allow_none else ''}, got {v!r}"
+                )
 
     @property
     def label(self) -> str:
         """Short name of the rule, e.g. ``top0.5+prosac`` (benchmark rows)."""
-        sel = {"top": f"top{self.fraction:g}", "prob": f"p>{self.min_prob:g}",
-               "union": f"p>{self.min_prob:g}|ratio<{self.ratio_max:g}", "all": "all"}[self.selection]
-        return f"{sel}{'+prosac' if self.prosac and self.solver == 'poselib' else ''}" + \
-            ("" if self.solver == "poselib" else f"/{self.solver}") + \
-            ("" if self.max_iters is None else f", max {self.max_iters} it")
+        sel = {
+            "top": f"top{self.fraction:g}",
+            "prob": f"p>{self.min_prob:g}",
+            "union": f"p>{self.min_prob:g}|ratio<{self.ratio_max:g}",
+            "all": "all",
+        }[self.selection]
+        return (
+            f"{sel}{'+prosac' if self.prosac and self.solver == 'poselib' else ''}"
+            + ("" if self.solver == "poselib" else f"/{self.solver}")
+            + ("" if self.max_iters is None else f", max {self.max_iters} it")
+        )
 
 
 def check_mode(mode: Any) -> str:
@@ -153,8 +163,10 @@ def check_mode(mode: Any) -> str:
     if isinstance(mode, str) and mode in MODE_ALIASES:
         return MODE_ALIASES[mode]
     if not isinstance(mode, str) or mode not in MODES:
-        raise ValueError(f"mode: expected one of {', '.join(repr(m) for m in MODES)} (or 'ransac-free', "
-                         f"the same as 'nacnet'), got {mode!r}")
+        raise ValueError(
+            f"mode: expected one of {', '.join(repr(m) for m in MODES)} (or 'ransac-free', "
+            f"the same as 'nacnet'), got {mode!r}"
+        )
     return mode
 
 
@@ -170,8 +182,9 @@ def resolve_options(options: HybridOptions | Mapping[str, Any] | None) -> Hybrid
         if bad:
             raise ValueError(f"hybrid options: unknown key(s) {bad}; accepted: {sorted(names)}")
         return HybridOptions(**options)
-    raise ValueError(f"hybrid: expected a nacnet.hybrid.HybridOptions, a dict of its fields or None, "
-                     f"got {type(options).__name__}")
+    raise ValueError(
+        f"hybrid: expected a nacnet.hybrid.HybridOptions, a dict of its fields or None, got {type(options).__name__}"
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -251,8 +264,9 @@ def count_in_front(R: np.ndarray, t: np.ndarray, x0: np.ndarray, x1: np.ndarray)
     return int(((d0 > 0) & (d1 > 0) & (np.abs(det) > 1e-15)).sum())
 
 
-def _poselib_cameras(K0: np.ndarray, K1: np.ndarray, k0: np.ndarray, k1: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray, dict[str, Any], dict[str, Any]]:
+def _poselib_cameras(
+    K0: np.ndarray, K1: np.ndarray, k0: np.ndarray, k1: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any], dict[str, Any]]:
     """Pixel points and PoseLib PINHOLE cameras. Without skew: the real cameras (as the
     ``poselib`` baseline); with skew (PINHOLE has none): the normalized points seen by a
     skew-free virtual camera of the mean focal length."""
@@ -265,23 +279,31 @@ def _poselib_cameras(K0: np.ndarray, K1: np.ndarray, k0: np.ndarray, k1: np.ndar
     return f * _normalize(k0, K0), f * _normalize(k1, K1), cam, dict(cam)
 
 
-def _run_poselib(k0: np.ndarray, k1: np.ndarray, K0: np.ndarray, K1: np.ndarray, options: HybridOptions,
-                 seed: int) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray, int | None, str]:
+def _run_poselib(
+    k0: np.ndarray, k1: np.ndarray, K0: np.ndarray, K1: np.ndarray, options: HybridOptions, seed: int
+) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray, int | None, str]:
     """(R, t, inlier mask (M,), iterations, reason) of PoseLib on the ordered selection."""
     from nacnet.eval.baselines import _import_poselib
 
     poselib = _import_poselib()
     p0, p1, cam0, cam1 = _poselib_cameras(K0, K1, k0, k1)
-    ransac = {"max_epipolar_error": options.threshold_px, "seed": int(seed) % 2**32,
-              "progressive_sampling": bool(options.prosac)}
+    ransac = {
+        "max_epipolar_error": options.threshold_px,
+        "seed": int(seed) % 2**32,
+        "progressive_sampling": bool(options.prosac),
+    }
     if options.max_iters is not None:
         m = int(options.max_iters)
-        ransac.update(max_iterations=m, max_prosac_iterations=m,
-                      min_iterations=min(m, int(poselib.RansacOptions()["min_iterations"])))
+        ransac.update(
+            max_iterations=m,
+            max_prosac_iterations=m,
+            min_iterations=min(m, int(poselib.RansacOptions()["min_iterations"])),
+        )
     m = len(k0)
     try:
-        pose, info = poselib.estimate_relative_pose(np.ascontiguousarray(p0), np.ascontiguousarray(p1),
-                                                    cam0, cam1, ransac, {})
+        pose, info = poselib.estimate_relative_pose(
+            np.ascontiguousarray(p0), np.ascontiguousarray(p1), cam0, cam1, ransac, {}
+        )
     except (RuntimeError, ValueError) as exc:
         return None, None, np.zeros(m, dtype=bool), None, f"PoseLib error: {exc}"
     inl = np.asarray(info.get("inliers", np.zeros(m, dtype=bool)), dtype=bool).reshape(-1)
@@ -297,13 +319,15 @@ def _run_poselib(k0: np.ndarray, k1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
     return R, t / np.linalg.norm(t), inl, iters, ""
 
 
-def _run_opencv(k0: np.ndarray, k1: np.ndarray, K0: np.ndarray, K1: np.ndarray, options: HybridOptions,
-                seed: int) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray, int | None, str]:
+def _run_opencv(
+    k0: np.ndarray, k1: np.ndarray, K0: np.ndarray, K1: np.ndarray, options: HybridOptions, seed: int
+) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray, int | None, str]:
     from nacnet.eval.baselines import estimate
 
     opts = {} if options.max_iters is None else {"max_iters": int(options.max_iters)}
-    res = estimate("opencv-lo-ransac", k0, k1, K0, K1, threshold_px=options.threshold_px, seed=int(seed) % 2**31,
-                   **opts)
+    res = estimate(
+        "opencv-lo-ransac", k0, k1, K0, K1, threshold_px=options.threshold_px, seed=int(seed) % 2**31, **opts
+    )
     if not res["success"]:
         return None, None, res["inliers"], None, f"OpenCV USAC: {res['reason']}"
     return res["R"], res["t"], res["inliers"], None, ""
@@ -370,14 +394,33 @@ def estimate_from_scores(
     return _solve(k0, k1, K0n, K1n, s, None if r is None else r.numpy(), opts, int(seed))
 
 
-def _solve(k0: np.ndarray, k1: np.ndarray, K0: np.ndarray, K1: np.ndarray, scores: np.ndarray,
-           ratios: np.ndarray | None, opts: HybridOptions, seed: int) -> dict[str, Any]:
+def _solve(
+    k0: np.ndarray,
+    k1: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    scores: np.ndarray,
+    ratios: np.ndarray | None,
+    opts: HybridOptions,
+    seed: int,
+) -> dict[str, Any]:
     """:func:`estimate_from_scores` on validated numpy inputs."""
     n = len(k0)
-    out: dict[str, Any] = {"E": None, "R": None, "t": None, "inliers": np.zeros(n, dtype=bool),
-                           "selected": np.zeros(n, dtype=bool), "num_inliers": 0, "num_selected": 0,
-                           "num_cheirality": 0, "success": False, "reason": "", "solver": opts.solver,
-                           "ransac_iterations": None, "time_ransac_s": 0.0}
+    out: dict[str, Any] = {
+        "E": None,
+        "R": None,
+        "t": None,
+        "inliers": np.zeros(n, dtype=bool),
+        "selected": np.zeros(n, dtype=bool),
+        "num_inliers": 0,
+        "num_selected": 0,
+        "num_cheirality": 0,
+        "success": False,
+        "reason": "",
+        "solver": opts.solver,
+        "ransac_iterations": None,
+        "time_ransac_s": 0.0,
+    }
     if n < MIN_POSE_MATCHES:
         out["reason"] = f"only {n} match(es); the five-point solver needs at least {MIN_POSE_MATCHES}"
         return out
@@ -395,14 +438,30 @@ def _solve(k0: np.ndarray, k1: np.ndarray, K0: np.ndarray, K1: np.ndarray, score
     inliers = np.zeros(n, dtype=bool)
     inliers[idx[inl]] = True
     E = _skew(t) @ R
-    out.update(E=E / np.linalg.norm(E), R=R, t=t, inliers=inliers, num_inliers=int(inliers.sum()), success=True,
-               num_cheirality=count_in_front(R, t, _normalize(k0[inliers], K0), _normalize(k1[inliers], K1)))
+    out.update(
+        E=E / np.linalg.norm(E),
+        R=R,
+        t=t,
+        inliers=inliers,
+        num_inliers=int(inliers.sum()),
+        success=True,
+        num_cheirality=count_in_front(R, t, _normalize(k0[inliers], K0), _normalize(k1[inliers], K1)),
+    )
     return out
 
 
-def apply_hybrid(result: dict[str, Any], kpts0: Any, kpts1: Any, K0: Any, K1: Any, ratios: Any,
-                 options: HybridOptions, seed: int, real: np.ndarray | None = None, stacklevel: int = 3
-                 ) -> dict[str, Any]:
+def apply_hybrid(
+    result: dict[str, Any],
+    kpts0: Any,
+    kpts1: Any,
+    K0: Any,
+    K1: Any,
+    ratios: Any,
+    options: HybridOptions,
+    seed: int,
+    real: np.ndarray | None = None,
+    stacklevel: int = 3,
+) -> dict[str, Any]:
     """The hybrid result of one pair from its RANSAC-free ``result`` (:mod:`nacnet.api` dict,
     whose ``scores`` are the network's inlier probabilities) and its validated inputs (pixels
     ``(N, 2)``, ``(3, 3)`` intrinsics, ``(N,)`` ratios or None; numpy or torch, any device).
@@ -427,21 +486,33 @@ def apply_hybrid(result: dict[str, Any], kpts0: Any, kpts1: Any, K0: Any, K1: An
         inl = np.zeros(len(k0), dtype=bool)
         inl[idx[h["inliers"]]] = True
         h["inliers"] = inl
-    res.update(num_selected=h["num_selected"], ransac_iterations=h["ransac_iterations"],
-               time_ransac_s=h["time_ransac_s"])
+    res.update(
+        num_selected=h["num_selected"], ransac_iterations=h["ransac_iterations"], time_ransac_s=h["time_ransac_s"]
+    )
     if h["success"]:
         warn = ""
         if h["num_inliers"] < FEW_INLIERS:
-            warn = (f"only {h['num_inliers']} inliers: too few to tell a geometry from noise; verify the pose")
+            warn = f"only {h['num_inliers']} inliers: too few to tell a geometry from noise; verify the pose"
         if result["reason"].startswith("degenerate"):
             note = f"the RANSAC-free checks flagged the network's inliers: {result['reason']}"
             warn = f"{warn}; {note}" if warn else note
-        res.update(E=h["E"], R=h["R"], t=h["t"], inliers=h["inliers"], num_inliers=h["num_inliers"],
-                   num_cheirality=h["num_cheirality"], success=True, reason="", warning=warn,
-                   solver=options.solver, refined=False)
+        res.update(
+            E=h["E"],
+            R=h["R"],
+            t=h["t"],
+            inliers=h["inliers"],
+            num_inliers=h["num_inliers"],
+            num_cheirality=h["num_cheirality"],
+            success=True,
+            reason="",
+            warning=warn,
+            solver=options.solver,
+            refined=False,
+        )
         return res
-    note = (f"hybrid: {h['reason']} on the {h['num_selected']} selected matches; returning the RANSAC-free pose"
-            + ("" if result["success"] else f" (which failed too: {result['reason']})"))
+    note = f"hybrid: {h['reason']} on the {h['num_selected']} selected matches; returning the RANSAC-free pose" + (
+        "" if result["success"] else f" (which failed too: {result['reason']})"
+    )
     warnings.warn(note, UserWarning, stacklevel=stacklevel)
     res["warning"] = f"{result['warning']}; {note}" if result.get("warning") else note
     res["solver"] = "ransac-free (fallback)"

@@ -131,8 +131,9 @@ def noise_loss(
     return l0 + l1
 
 
-def outlier_mass_loss(confidence: torch.Tensor, labels: torch.Tensor, mask: torch.Tensor | None = None,
-                      eps: float = 1e-6) -> torch.Tensor:
+def outlier_mass_loss(
+    confidence: torch.Tensor, labels: torch.Tensor, mask: torch.Tensor | None = None, eps: float = 1e-6
+) -> torch.Tensor:
     """``-log(sum of the confidence over the GT inliers + eps)`` per pair.
 
     Args:
@@ -154,8 +155,9 @@ def _log_score(logits: torch.Tensor, weight_logits: torch.Tensor) -> torch.Tenso
     return F.logsigmoid(-logits.float()) + weight_logits.float()
 
 
-def inlier_spread_loss(logits: torch.Tensor, weight_logits: torch.Tensor, labels: torch.Tensor,
-                       mask: torch.Tensor | None = None) -> torch.Tensor:
+def inlier_spread_loss(
+    logits: torch.Tensor, weight_logits: torch.Tensor, labels: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
     """``KL(u || C)`` per pair: ``u`` uniform over the GT inliers, ``C`` the confidence.
 
     ``C = softmax(log Yhat + W)`` over the pair's real matches (SPEC eq. 2), computed here in log
@@ -180,8 +182,9 @@ def inlier_spread_loss(logits: torch.Tensor, weight_logits: torch.Tensor, labels
     return torch.where(n > 0, loss, torch.zeros_like(loss))
 
 
-def inlier_concentration_loss(logits: torch.Tensor, weight_logits: torch.Tensor, labels: torch.Tensor,
-                              mask: torch.Tensor | None = None) -> torch.Tensor:
+def inlier_concentration_loss(
+    logits: torch.Tensor, weight_logits: torch.Tensor, labels: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
     """``log(n_in * sum_i p_i^2)`` per pair, ``p`` the confidence restricted to the GT inliers.
 
     ``p_i = softmax_{GT inliers}(log Yhat + W)`` (the confidence ``C_i / sum_{inliers} C``), in

@@ -65,8 +65,12 @@ _SET_LAYER = (("fc_0", "A"), ("fc_1", "B"), ("layer_norm", "norm"))
 # layout
 
 
-def official_layout(dim: int, num_res_blocks: int, num_nac_blocks: int, input_dim: int = 4,
-                    ) -> dict[str, tuple[tuple[int, ...], str | None, bool]]:
+def official_layout(
+    dim: int,
+    num_res_blocks: int,
+    num_nac_blocks: int,
+    input_dim: int = 4,
+) -> dict[str, tuple[tuple[int, ...], str | None, bool]]:
     """The official ``RobustModel`` state-dict layout, in the official key order.
 
     Returns ``{official_key: (shape, nacnet_key or None, negate_row1)}``; ``None``: a dropped
@@ -107,7 +111,7 @@ def official_layout(dim: int, num_res_blocks: int, num_nac_blocks: int, input_di
 def _is_dropped(key: str) -> bool:
     """Whether ``key`` belongs to a head that nacnet drops (any layer of it)."""
     m = _BLOCK_KEY.match(key)
-    return bool(m) and key[m.end():].split(".", 1)[0] in DROPPED_HEADS
+    return bool(m) and key[m.end() :].split(".", 1)[0] in DROPPED_HEADS
 
 
 def looks_like_checkpoint(obj: Any) -> bool:
@@ -154,26 +158,36 @@ def _sizes_from_shapes(sd: Mapping[str, Any], where: str) -> dict[str, int]:
     keys = [k for k in sd if isinstance(k, str)]
     if not any(k.startswith("eor_blocks.") for k in keys):
         tail = "a checkpoint of another model" if keys else "an empty state dict"
-        raise ValueError(f"{where}: not an official NACNet checkpoint: {tail}, its state_dict has no "
-                         f"'eor_blocks.*' keys (has {_preview(keys)})")
+        raise ValueError(
+            f"{where}: not an official NACNet checkpoint: {tail}, its state_dict has no "
+            f"'eor_blocks.*' keys (has {_preview(keys)})"
+        )
     first = "eor_blocks.0.encoder.init_layer.fc_0.weight"
     w = sd.get(first)
     if not torch.is_tensor(w) or w.dim() != 2:
         got = "missing" if w is None else f"a {type(w).__name__} of shape {tuple(getattr(w, 'shape', ()))}"
-        raise ValueError(f"{where}: not a complete official NACNet state dict: {first!r} (the first set layer, "
-                         f"expected a (dim, 4) tensor) is {got}")
+        raise ValueError(
+            f"{where}: not a complete official NACNet state dict: {first!r} (the first set layer, "
+            f"expected a (dim, 4) tensor) is {got}"
+        )
     blocks = sorted({int(m.group(1)) for k in keys if (m := _BLOCK_KEY.match(k))})
     res = sorted({int(m.group(1)) for k in keys if (m := _RES_KEY.match(k))})
     if blocks != list(range(len(blocks))):
         raise ValueError(f"{where}: NAC blocks of the official state dict are not numbered 0..n-1: {blocks}")
     if res != list(range(len(res))):
         raise ValueError(f"{where}: residual blocks of the official state dict are not numbered 0..n-1: {res}")
-    return {"dim": int(w.shape[0]), "input_dim": int(w.shape[1]), "num_res_blocks": len(res),
-            "num_nac_blocks": len(blocks)}
+    return {
+        "dim": int(w.shape[0]),
+        "input_dim": int(w.shape[1]),
+        "num_res_blocks": len(res),
+        "num_nac_blocks": len(blocks),
+    }
 
 
-def convert_state_dict(sd: Mapping[str, Any], where: str = "checkpoint",
-                       ) -> tuple[dict[str, torch.Tensor], dict[str, int], dict[str, Any]]:
+def convert_state_dict(
+    sd: Mapping[str, Any],
+    where: str = "checkpoint",
+) -> tuple[dict[str, torch.Tensor], dict[str, int], dict[str, Any]]:
     """Port an official ``RobustModel`` state dict to :class:`nacnet.NACNet`'s.
 
     Args:
@@ -189,8 +203,10 @@ def convert_state_dict(sd: Mapping[str, Any], where: str = "checkpoint",
     """
     sizes = _sizes_from_shapes(sd, where)
     if sizes["input_dim"] != 4:
-        raise ValueError(f"{where}: the first set layer takes {sizes['input_dim']} inputs per match; NACNet "
-                         "for two views takes 4 (x0, y0, x1, y1)")
+        raise ValueError(
+            f"{where}: the first set layer takes {sizes['input_dim']} inputs per match; NACNet "
+            "for two views takes 4 (x0, y0, x1, y1)"
+        )
     layout = official_layout(sizes["dim"], sizes["num_res_blocks"], sizes["num_nac_blocks"], sizes["input_dim"])
     required = {k for k, (_, ours, _) in layout.items() if ours is not None}
     missing = [k for k in layout if k in required and k not in sd]
@@ -217,8 +233,10 @@ def convert_state_dict(sd: Mapping[str, Any], where: str = "checkpoint",
             parts.append(f"wrong tensors: {_preview(wrong, 3)}")
         raise ValueError(
             f"{where}: not the official NACNet layout for dim={sizes['dim']}, {sizes['num_res_blocks']} residual "
-            f"blocks, {sizes['num_nac_blocks']} NAC blocks (sizes read from the shapes): " + "; ".join(parts)
-            + " (another architecture, e.g. a different n_mlp_blocks, or an edited / partial file?)")
+            f"blocks, {sizes['num_nac_blocks']} NAC blocks (sizes read from the shapes): "
+            + "; ".join(parts)
+            + " (another architecture, e.g. a different n_mlp_blocks, or an edited / partial file?)"
+        )
     out: dict[str, torch.Tensor] = {}
     dropped_keys, dropped_values = 0, 0
     for k, (_, ours, negate) in layout.items():
@@ -230,13 +248,17 @@ def convert_state_dict(sd: Mapping[str, Any], where: str = "checkpoint",
             continue
         t = v.detach().to("cpu", torch.float32).clone()
         if not torch.isfinite(t).all():
-            raise ValueError(f"{where}: tensor {k!r} has non-finite values (NaN or inf): a corrupt or diverged "
-                             "checkpoint")
+            raise ValueError(
+                f"{where}: tensor {k!r} has non-finite values (NaN or inf): a corrupt or diverged checkpoint"
+            )
         if negate:
             t[1] = -t[1]  # official weight exp(-c1) sigmoid(-c0); nacnet exp(W) sigmoid(-c0): W = -c1
         out[ours] = t
-    dropped = {"keys": dropped_keys, "values": dropped_values,
-               "heads": [h for h in DROPPED_HEADS if any(_is_dropped(k) and f".{h}." in k for k in sd)]}
+    dropped = {
+        "keys": dropped_keys,
+        "values": dropped_values,
+        "heads": [h for h in DROPPED_HEADS if any(_is_dropped(k) and f".{h}." in k for k in sd)],
+    }
     return out, sizes, dropped
 
 
@@ -274,15 +296,27 @@ def _from_args(args: Mapping[str, Any], source: str) -> dict[str, Any]:
     if "stereo_geod_th" in args and args.get("noise_norm_func", "max_noise") == "max_noise":
         try:
             found["noise_scale"] = float(args["stereo_geod_th"])
-            found["noise_scale_source"] = f"{source}: stereo_geod_th = {found['noise_scale']:g} (noise_norm_func max_noise)"
+            found["noise_scale_source"] = (
+                f"{source}: stereo_geod_th = {found['noise_scale']:g} (noise_norm_func max_noise)"
+            )
         except (TypeError, ValueError):
             pass
-    unsupported = {k: v for k, v in (("noise_norm_func", "max_noise"), ("encoder_type", "SetNet"), ("setnet_beta", 1),
-                                     ("pred_from_samples", True)) if k in args and args[k] != v}
+    unsupported = {
+        k: v
+        for k, v in (
+            ("noise_norm_func", "max_noise"),
+            ("encoder_type", "SetNet"),
+            ("setnet_beta", 1),
+            ("pred_from_samples", True),
+        )
+        if k in args and args[k] != v
+    }
     if unsupported:
-        raise ValueError(f"{source}: the checkpoint was trained with {unsupported}; nacnet implements the published "
-                         "configuration only (noise_norm_func max_noise, encoder_type SetNet, setnet_beta 1, "
-                         "pred_from_samples True)")
+        raise ValueError(
+            f"{source}: the checkpoint was trained with {unsupported}; nacnet implements the published "
+            "configuration only (noise_norm_func max_noise, encoder_type SetNet, setnet_beta 1, "
+            "pred_from_samples True)"
+        )
     return found
 
 
@@ -338,8 +372,11 @@ def _from_adam(ckpt: Mapping[str, Any], sd: Mapping[str, Any]) -> dict[str, Any]
     if peak > 0:
         return {"stage": 2, "stage_source": f"Adam state: the noise heads were trained (max |exp_avg| {peak:.1e})"}
     if len(moments) == len(noise):
-        return {"stage": 1, "stage_source": "Adam state: every noise-head parameter has Adam moments exactly 0 "
-                                            "(a muted head gets zero gradients: noise-free stage 1)"}
+        return {
+            "stage": 1,
+            "stage_source": "Adam state: every noise-head parameter has Adam moments exactly 0 "
+            "(a muted head gets zero gradients: noise-free stage 1)",
+        }
     return {}
 
 
@@ -357,8 +394,13 @@ def _run_name(ckpt: Mapping[str, Any]) -> tuple[str | None, str | None]:
     return None, None
 
 
-def infer_stage(ckpt: Mapping[str, Any], path: str | os.PathLike | None = None, *, stage: int | None = None,
-                noise_scale: float | None = None) -> dict[str, Any]:
+def infer_stage(
+    ckpt: Mapping[str, Any],
+    path: str | os.PathLike | None = None,
+    *,
+    stage: int | None = None,
+    noise_scale: float | None = None,
+) -> dict[str, Any]:
     """Stage (1 or 2) and noise scale of an official checkpoint, with where each came from.
 
     Args:
@@ -372,7 +414,9 @@ def infer_stage(ckpt: Mapping[str, Any], path: str | os.PathLike | None = None, 
     if stage is not None and stage not in (1, 2):
         raise ValueError(f"stage must be 1 (noise-free, noise head muted) or 2 (noise head active), got {stage!r}")
     if noise_scale is not None and not (float(noise_scale) > 0 and float(noise_scale) < float("inf")):
-        raise ValueError(f"noise_scale must be a positive number (official: stereo_geod_th = 3e-3), got {noise_scale!r}")
+        raise ValueError(
+            f"noise_scale must be a positive number (official: stereo_geod_th = 3e-3), got {noise_scale!r}"
+        )
     sd = _state_dict_of(ckpt, str(path or "checkpoint"))
     sources: list[dict[str, Any]] = []
     hp = _flat_hparams(ckpt.get("hyper_parameters")) if isinstance(ckpt, Mapping) else {}
@@ -390,29 +434,40 @@ def infer_stage(ckpt: Mapping[str, Any], path: str | os.PathLike | None = None, 
     if stage is not None:
         out["stage"], out["stage_source"] = int(stage), "given explicitly"
         if inferred_stage and inferred_stage["stage"] != stage:
-            out["hints"].append(f"the given stage {stage} differs from the inferred one "
-                                f"({inferred_stage['stage_source']}: stage {inferred_stage['stage']})")
+            out["hints"].append(
+                f"the given stage {stage} differs from the inferred one "
+                f"({inferred_stage['stage_source']}: stage {inferred_stage['stage']})"
+            )
     elif inferred_stage:
         out["stage"], out["stage_source"] = inferred_stage["stage"], inferred_stage["stage_source"]
     else:
         out["stage"] = PUBLISHED_STAGE
-        out["stage_source"] = ("assumed: the file does not record it (no hyper_parameters, no experiment-folder "
-                               "hparams.yaml, no usable Adam state); stage 2 (noise head active) as the published "
-                               "models are evaluated (official eval_runs.py with the stage-2 confs)")
+        out["stage_source"] = (
+            "assumed: the file does not record it (no hyper_parameters, no experiment-folder "
+            "hparams.yaml, no usable Adam state); stage 2 (noise head active) as the published "
+            "models are evaluated (official eval_runs.py with the stage-2 confs)"
+        )
         out["assumed"].append("stage 2")
     if noise_scale is not None:
         out["noise_scale"], out["noise_scale_source"] = float(noise_scale), "given explicitly"
     elif inferred_scale:
-        out["noise_scale"], out["noise_scale_source"] = inferred_scale["noise_scale"], inferred_scale["noise_scale_source"]
+        out["noise_scale"], out["noise_scale_source"] = (
+            inferred_scale["noise_scale"],
+            inferred_scale["noise_scale_source"],
+        )
     else:
         out["noise_scale"] = PUBLISHED_NOISE_SCALE
-        out["noise_scale_source"] = ("assumed: not recorded in the file; 3e-3, the stereo_geod_th of every official "
-                                     "conf (noise head output x 3e-3)")
+        out["noise_scale_source"] = (
+            "assumed: not recorded in the file; 3e-3, the stereo_geod_th of every official "
+            "conf (noise head output x 3e-3)"
+        )
         out["assumed"].append("noise_scale 3e-3")
     ms = ckpt.get("lr_schedulers") if isinstance(ckpt, Mapping) else None
     if isinstance(ms, (list, tuple)) and ms and isinstance(ms[0], Mapping) and "milestones" in ms[0]:
-        out["hints"].append(f"lr scheduler milestones {dict(ms[0]['milestones'])} (official stage-2 confs set 8, "
-                            "the noise-free conf none; not used to decide)")
+        out["hints"].append(
+            f"lr scheduler milestones {dict(ms[0]['milestones'])} (official stage-2 confs set 8, "
+            "the noise-free conf none; not used to decide)"
+        )
     return out
 
 
@@ -428,8 +483,14 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def convert_checkpoint(ckpt: Any, path: str | os.PathLike | None = None, *, stage: int | None = None,
-                       noise_scale: float | None = None, warn: bool = True) -> dict[str, Any]:
+def convert_checkpoint(
+    ckpt: Any,
+    path: str | os.PathLike | None = None,
+    *,
+    stage: int | None = None,
+    noise_scale: float | None = None,
+    warn: bool = True,
+) -> dict[str, Any]:
     """An official checkpoint (already loaded) as a nacnet weights dict.
 
     Args:
@@ -450,9 +511,13 @@ def convert_checkpoint(ckpt: Any, path: str | os.PathLike | None = None, *, stag
     state, sizes, dropped = convert_state_dict(sd, where)
     st = infer_stage(ckpt, path, stage=stage, noise_scale=noise_scale)
     # only the keys that the official model fixes (other keys keep nacnet's defaults)
-    conf = {**{k: sizes[k] for k in ("dim", "num_res_blocks", "num_nac_blocks", "input_dim")},
-            "noise_scale": float(st["noise_scale"]), "leaky_slope": 0.1, "layer_norm_eps": 1e-5,
-            "mute_noise": st["stage"] == 1}
+    conf = {
+        **{k: sizes[k] for k in ("dim", "num_res_blocks", "num_nac_blocks", "input_dim")},
+        "noise_scale": float(st["noise_scale"]),
+        "leaky_slope": 0.1,
+        "layer_norm_eps": 1e-5,
+        "mute_noise": st["stage"] == 1,
+    }
     run_name, version = _run_name(ckpt) if isinstance(ckpt, Mapping) else (None, None)
     meta: dict[str, Any] = {
         "name": f"official:{Path(path).name}" if path is not None else "official NACNet checkpoint",
@@ -461,25 +526,36 @@ def convert_checkpoint(ckpt: Any, path: str | os.PathLike | None = None, *, stag
         "stage_source": st["stage_source"],
         "noise_scale": float(st["noise_scale"]),
         "noise_scale_source": st["noise_scale_source"],
-        "assumed": st["assumed"] + ["architecture constants of the official code: Softplus beta 1 (setnet_beta), "
-                                    "LayerNorm eps 1e-5, LeakyReLU slope 0.1 in the noise head"],
+        "assumed": st["assumed"]
+        + [
+            "architecture constants of the official code: Softplus beta 1 (setnet_beta), "
+            "LayerNorm eps 1e-5, LeakyReLU slope 0.1 in the noise head"
+        ],
         "hints": st["hints"],
-        "dropped": {**dropped, "why": "reg_head (pose regression) and features_head (3D points) are never used by "
-                                      "the published models (pred_from_samples, loss SED); nacnet has no counterpart"},
+        "dropped": {
+            **dropped,
+            "why": "reg_head (pose regression) and features_head (3D points) are never used by "
+            "the published models (pred_from_samples, loss SED); nacnet has no counterpart",
+        },
         "sign_convention": "row 1 of blocks.k.cls_head.2 (weight and bias) negated: official eight-point weight "
-                           "exp(-c1) sigmoid(-c0), nacnet exp(W) sigmoid(-c0) with W = -c1",
+        "exp(-c1) sigmoid(-c0), nacnet exp(W) sigmoid(-c0) with W = -c1",
         "num_parameters": int(sum(v.numel() for v in state.values())),
         "citation": CITATION,
         "licence": "official NACNet code: MIT, Copyright (c) 2024 drormoran; for the terms of the trained weights "
-                   f"see {OFFICIAL_REPO}",
-        "data": {"trained by": f"the authors ({OFFICIAL_REPO})",
-                 "official run name": run_name or "not recorded",
-                 "note": "YFCC100M / SUN3D training splits as prepared by OANet; the in-scene test files "
-                         "(*-testknown.hdf5) share their scenes"},
+        f"see {OFFICIAL_REPO}",
+        "data": {
+            "trained by": f"the authors ({OFFICIAL_REPO})",
+            "official run name": run_name or "not recorded",
+            "note": "YFCC100M / SUN3D training splits as prepared by OANet; the in-scene test files "
+            "(*-testknown.hdf5) share their scenes",
+        },
     }
     if isinstance(ckpt, Mapping) and sd is not ckpt:
-        for key, name in (("pytorch-lightning_version", "lightning_version"), ("epoch", "epoch"),
-                          ("global_step", "global_step")):
+        for key, name in (
+            ("pytorch-lightning_version", "lightning_version"),
+            ("epoch", "epoch"),
+            ("global_step", "global_step"),
+        ):
             v = ckpt.get(key)
             if isinstance(v, (int, float, str)) and not isinstance(v, bool):
                 meta[name] = v if not isinstance(v, str) else str(v)
@@ -491,15 +567,19 @@ def convert_checkpoint(ckpt: Any, path: str | os.PathLike | None = None, *, stag
         meta["source_sha256"] = _sha256(p)
         meta["source_bytes"] = int(p.stat().st_size)
     if warn and "stage 2" in st["assumed"]:
-        warnings.warn(f"{where}: the checkpoint does not record its training stage; assumed stage 2 (noise head "
-                      "active, as the published models). For a stage-1 (noise-free) checkpoint convert it with "
-                      "`nacnet convert CKPT OUT.pt --stage 1` (Python: nacnet.official.load_official(path, stage=1))",
-                      UserWarning, stacklevel=3)
+        warnings.warn(
+            f"{where}: the checkpoint does not record its training stage; assumed stage 2 (noise head "
+            "active, as the published models). For a stage-1 (noise-free) checkpoint convert it with "
+            "`nacnet convert CKPT OUT.pt --stage 1` (Python: nacnet.official.load_official(path, stage=1))",
+            UserWarning,
+            stacklevel=3,
+        )
     return {"format": FORMAT, "format_version": FORMAT_VERSION, "model_conf": conf, "state_dict": state, "meta": meta}
 
 
-def read_official(path: str | os.PathLike, *, stage: int | None = None, noise_scale: float | None = None,
-                  warn: bool = True) -> dict[str, Any]:
+def read_official(
+    path: str | os.PathLike, *, stage: int | None = None, noise_scale: float | None = None, warn: bool = True
+) -> dict[str, Any]:
     """Load an official ``.ckpt`` (``weights_only=True``) and convert it: a nacnet weights dict.
 
     Raises ``FileNotFoundError`` for a missing file and ``ValueError`` for a truncated or
@@ -519,8 +599,13 @@ def read_official(path: str | os.PathLike, *, stage: int | None = None, noise_sc
     return convert_checkpoint(obj, p, stage=stage, noise_scale=noise_scale, warn=warn)
 
 
-def load_official(path: str | os.PathLike, *, stage: int | None = None, noise_scale: float | None = None,
-                  device: str | torch.device | None = None):
+def load_official(
+    path: str | os.PathLike,
+    *,
+    stage: int | None = None,
+    noise_scale: float | None = None,
+    device: str | torch.device | None = None,
+):
     """An official ``.ckpt`` as a :class:`nacnet.NACNet` in ``eval()`` mode (``meta`` attached).
 
     ``nacnet.load_pretrained(path)`` does the same with ``stage`` / ``noise_scale`` inferred
@@ -590,7 +675,7 @@ def model_card(meta: Mapping[str, Any], conf: Mapping[str, Any], out_name: str) 
         f"CLI: `--weights {out_name}`. The matches must be of the kind the model was trained on: a SIFT model "
         "expects SIFT-2000 nearest-neighbour matches (what `nacnet.match_images` makes), a SuperPoint model "
         "SuperPoint matches made the same way (nacnet does not compute them: pass your own keypoints to "
-        "`estimate_relative_pose`). See docs/usage.md, \"Using the authors' models\".",
+        '`estimate_relative_pose`). See docs/usage.md, "Using the authors\' models".',
         "",
         "## Cite",
         "",
@@ -604,8 +689,9 @@ def model_card(meta: Mapping[str, Any], conf: Mapping[str, Any], out_name: str) 
     return "\n".join(lines)
 
 
-def convert_file(src: str | os.PathLike, out: str | os.PathLike, *, stage: int | None = None,
-                 noise_scale: float | None = None) -> tuple[Path, Path, dict[str, Any]]:
+def convert_file(
+    src: str | os.PathLike, out: str | os.PathLike, *, stage: int | None = None, noise_scale: float | None = None
+) -> tuple[Path, Path, dict[str, Any]]:
     """``nacnet convert``: write ``out`` (a nacnet weights file) and its model card ``out.md``.
 
     Returns ``(weights_path, card_path, weights_dict)``. Both files are written atomically.

@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import os
 import re
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 
@@ -80,8 +81,10 @@ def _plain(obj: Any, where: str) -> Any:
                 raise ValueError(f"save_weights: {where} has a non-string key {k!r}")
             out[str(k)] = _plain(v, f"{where}[{k!r}]")
         return out
-    raise ValueError(f"save_weights: {where} must hold plain data (str, numbers, bool, None, lists, dicts), "
-                     f"got {type(obj).__name__}; convert it, e.g. str(value)")
+    raise ValueError(
+        f"save_weights: {where} must hold plain data (str, numbers, bool, None, lists, dicts), "
+        f"got {type(obj).__name__}; convert it, e.g. str(value)"
+    )
 
 
 def save_weights(model: NACNet, path: str | os.PathLike, meta: dict[str, Any] | None = None) -> Path:
@@ -115,20 +118,28 @@ def read_weights(path: str | os.PathLike) -> dict[str, Any]:
     try:
         obj = official.torch_load(p)  # weights_only=True (plus argparse.Namespace: plain data)
     except Exception as exc:  # truncated, not a torch file, unpickling refused, ...
-        raise ValueError(f"{p}: not a readable nacnet weights file or official NACNet checkpoint "
-                         f"({_load_error(p, exc)})") from None
+        raise ValueError(
+            f"{p}: not a readable nacnet weights file or official NACNet checkpoint ({_load_error(p, exc)})"
+        ) from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         # a training checkpoint also carries the model: accept it
         if isinstance(obj, dict) and obj.get("format") == "nacnet-checkpoint" and "model" in obj:
-            obj = {"format": FORMAT, "format_version": FORMAT_VERSION, "model_conf": obj.get("model_conf", {}),
-                   "state_dict": obj["model"], "meta": {"checkpoint_step": obj.get("step")}}
+            obj = {
+                "format": FORMAT,
+                "format_version": FORMAT_VERSION,
+                "model_conf": obj.get("model_conf", {}),
+                "state_dict": obj["model"],
+                "meta": {"checkpoint_step": obj.get("step")},
+            }
         elif official.looks_like_checkpoint(obj):  # the authors' Lightning .ckpt: converted in memory
             obj = official.convert_checkpoint(obj, p)
         else:
             raise ValueError(f"{p}: not a nacnet weights file (expected a dict with format={FORMAT!r})")
     if int(obj.get("format_version", 0)) > FORMAT_VERSION:
-        raise ValueError(f"{p}: weights format version {obj['format_version']} is newer than this nacnet "
-                         f"supports ({FORMAT_VERSION}); upgrade nacnet")
+        raise ValueError(
+            f"{p}: weights format version {obj['format_version']} is newer than this nacnet "
+            f"supports ({FORMAT_VERSION}); upgrade nacnet"
+        )
     conf = obj.get("model_conf")
     if not isinstance(conf, dict) or set(conf) - set(default_conf):
         raise ValueError(f"{p}: invalid model_conf in weights file: {conf!r}")
@@ -137,8 +148,9 @@ def read_weights(path: str | os.PathLike) -> dict[str, Any]:
     return obj
 
 
-def average_weights(paths: Sequence[str | os.PathLike], out: str | os.PathLike,
-                    meta: dict[str, Any] | None = None) -> Path:
+def average_weights(
+    paths: Sequence[str | os.PathLike], out: str | os.PathLike, meta: dict[str, Any] | None = None
+) -> Path:
     """Uniform average of the parameters of several weights files (snapshots of one run), written
     to ``out`` in the weights-file format (atomically).
 
@@ -154,8 +166,10 @@ def average_weights(paths: Sequence[str | os.PathLike], out: str | os.PathLike,
     conf0, sd0 = objs[0]["model_conf"], objs[0]["state_dict"]
     for p, o in zip(paths[1:], objs[1:]):
         if o["model_conf"] != conf0:
-            raise ValueError(f"average_weights: {p} has model_conf {o['model_conf']}, expected "
-                             f"{conf0} like {paths[0]} (only snapshots of one architecture average)")
+            raise ValueError(
+                f"average_weights: {p} has model_conf {o['model_conf']}, expected "
+                f"{conf0} like {paths[0]} (only snapshots of one architecture average)"
+            )
         if set(o["state_dict"]) != set(sd0):
             diff = sorted(set(o["state_dict"]) ^ set(sd0))
             raise ValueError(f"average_weights: {p} has other parameters than {paths[0]}: {diff[:5]}")
@@ -197,8 +211,10 @@ def _load_error(p: Path, exc: Exception) -> str:
 
 
 def load_pretrained(
-    name_or_path: str | os.PathLike | None = None, device: str | torch.device | None = None,
-    precision: str | None = None, compile: bool = False,
+    name_or_path: str | os.PathLike | None = None,
+    device: str | torch.device | None = None,
+    precision: str | None = None,
+    compile: bool = False,
 ) -> NACNet:
     """Load NACNet weights offline, ready for inference (``eval()`` mode).
 
@@ -226,8 +242,11 @@ def load_pretrained(
     state = obj["state_dict"]
     missing = [k for k in expected if k not in state]
     unexpected = [k for k in state if k not in expected]
-    wrong = [f"{k}: {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in expected.items()
-             if k in state and (not torch.is_tensor(state[k]) or state[k].shape != v.shape)]
+    wrong = [
+        f"{k}: {tuple(state[k].shape)} vs {tuple(v.shape)}"
+        for k, v in expected.items()
+        if k in state and (not torch.is_tensor(state[k]) or state[k].shape != v.shape)
+    ]
     if missing or unexpected or wrong:
         raise ValueError(
             f"{path}: weights do not fit the model config {obj['model_conf']}: missing {missing[:3]}, "

@@ -100,8 +100,11 @@ def quality_features(
     """
     B = x.shape[0]
     dev = x.device
-    f = focal.double().to(dev) if focal is not None else torch.full((B,), NOMINAL_FOCAL_PX, dtype=torch.float64,
-                                                                    device=dev)
+    f = (
+        focal.double().to(dev)
+        if focal is not None
+        else torch.full((B,), NOMINAL_FOCAL_PX, dtype=torch.float64, device=dev)
+    )
     sup = support_counts(E.double(), x.double(), mask, SUPPORT_PX / f).double()
     n_in = num_inliers.double().to(dev)
     w = confidence.double()
@@ -130,4 +133,3 @@ def quality_score(features: dict[str, torch.Tensor], has_pose: torch.Tensor) -> 
         z = z + float(wgt) * torch.where(torch.isfinite(v), v, torch.zeros_like(v))
     q = torch.sigmoid(z)
     return torch.where(has_pose, q, torch.zeros_like(q))
-

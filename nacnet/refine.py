@@ -69,8 +69,13 @@ def _check(select: str, top_fraction: float, loss: str, scale_px: float) -> None
         raise ValueError(f"refine scale_px: expected a positive number of pixels, got {scale_px!r}")
 
 
-def select_trusted(confidence: torch.Tensor, inliers: torch.Tensor, mask: torch.Tensor,
-                   select: str = REFINE_SELECT, top_fraction: float = REFINE_TOP_FRACTION) -> torch.Tensor:
+def select_trusted(
+    confidence: torch.Tensor,
+    inliers: torch.Tensor,
+    mask: torch.Tensor,
+    select: str = REFINE_SELECT,
+    top_fraction: float = REFINE_TOP_FRACTION,
+) -> torch.Tensor:
     """The matches the refinement uses, ``(B, N)`` bool.
 
     Args:
@@ -110,8 +115,9 @@ def support_counts(E: torch.Tensor, x: torch.Tensor, mask: torch.Tensor, thresho
     return inside.sum(1)
 
 
-def _poselib_refine(x: np.ndarray, R: np.ndarray, t: np.ndarray, loss: str, scale: float,
-                    max_iters: int) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+def _poselib_refine(
+    x: np.ndarray, R: np.ndarray, t: np.ndarray, loss: str, scale: float, max_iters: int
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """PoseLib's refinement of ``(R, t)`` on the normalized matches ``x (n, 4)``."""
     import poselib
 
@@ -120,8 +126,9 @@ def _poselib_refine(x: np.ndarray, R: np.ndarray, t: np.ndarray, loss: str, scal
     pose.R = R
     pose.t = t
     opts = {"loss_type": loss, "loss_scale": float(scale), "max_iterations": int(max_iters)}
-    out, info = poselib.refine_relative_pose(np.ascontiguousarray(x[:, :2]), np.ascontiguousarray(x[:, 2:]),
-                                             pose, cam, cam, opts)
+    out, info = poselib.refine_relative_pose(
+        np.ascontiguousarray(x[:, :2]), np.ascontiguousarray(x[:, 2:]), pose, cam, cam, opts
+    )
     return np.asarray(out.R, dtype=np.float64), np.asarray(out.t, dtype=np.float64), dict(info)
 
 
@@ -165,8 +172,11 @@ def refine_poses(
     B = x.shape[0]
     dev = x.device
     x64 = x.double()
-    f = focal.double().to(dev) if focal is not None else torch.full((B,), NOMINAL_FOCAL_PX, dtype=torch.float64,
-                                                                    device=dev)
+    f = (
+        focal.double().to(dev)
+        if focal is not None
+        else torch.full((B,), NOMINAL_FOCAL_PX, dtype=torch.float64, device=dev)
+    )
     scale = scale_px / f
     sup_th = SUPPORT_PX / f
     Rv = torch.where(valid[:, None, None], R.double(), torch.eye(3, dtype=torch.float64, device=dev).expand(B, 3, 3))
@@ -183,8 +193,7 @@ def refine_poses(
     for b in np.flatnonzero(valid.cpu().numpy()):
         xs = xh[b, sel[b]]
         if len(xs) < min_support:
-            fallback[b] = (f"refinement skipped: only {len(xs)} selected match(es), need {min_support}; "
-                           "linear pose kept")
+            fallback[b] = f"refinement skipped: only {len(xs)} selected match(es), need {min_support}; linear pose kept"
             continue
         R1, t1, _ = _poselib_refine(xs, Rh[b], th[b], loss, float(scale_h[b]), max_iters)
         nt = np.linalg.norm(t1)
@@ -196,19 +205,32 @@ def refine_poses(
     Rr = torch.from_numpy(Rh).to(dev)
     tr = torch.from_numpy(th).to(dev)
     E_ref = essential_from_pose(Rr, tr)
-    sup_ref = support_counts(torch.where(torch.from_numpy(tried).to(dev)[:, None, None], E_ref,
-                                         torch.full_like(E_ref, math.nan)), x64, mask, sup_th)
+    sup_ref = support_counts(
+        torch.where(torch.from_numpy(tried).to(dev)[:, None, None], E_ref, torch.full_like(E_ref, math.nan)),
+        x64,
+        mask,
+        sup_th,
+    )
     sup_ref_l, sup_lin_l = sup_ref.tolist(), sup_lin.tolist()
     keep = tried.copy()
     for b in np.flatnonzero(tried):
         need = max(min_support, math.ceil(SUPPORT_KEEP * sup_lin_l[b]))
         if sup_ref_l[b] < need:
             keep[b] = False
-            fallback[b] = (f"refinement rejected: its support ({sup_ref_l[b]} matches within {SUPPORT_PX:g} px) is "
-                           f"below {need} (the linear pose has {sup_lin_l[b]}); linear pose kept")
+            fallback[b] = (
+                f"refinement rejected: its support ({sup_ref_l[b]} matches within {SUPPORT_PX:g} px) is "
+                f"below {need} (the linear pose has {sup_lin_l[b]}); linear pose kept"
+            )
     keep_t = torch.from_numpy(keep).to(dev)
     R_out = torch.where(keep_t[:, None, None], Rr, R.double())
     t_out = torch.where(keep_t[:, None], tr, t.double())
     support = torch.where(keep_t, sup_ref, sup_lin)
-    return {"R": R_out, "t": t_out, "refined": keep_t, "support": support, "support_linear": sup_lin,
-            "num_selected": (selected & mask).sum(1), "fallback": fallback}
+    return {
+        "R": R_out,
+        "t": t_out,
+        "refined": keep_t,
+        "support": support,
+        "support_linear": sup_lin,
+        "num_selected": (selected & mask).sum(1),
+        "fallback": fallback,
+    }

@@ -166,14 +166,24 @@ def plot_pair(
             ax.scatter(segs[:, 0, 0], segs[:, 0, 1], s=2, c=[color], linewidths=0)
             ax.scatter(segs[:, 1, 0], segs[:, 1, 1], s=2, c=[color], linewidths=0)
     if E is not None and K0 is not None and K1 is not None and num_epilines > 0 and inl.any():
-        F = fundamental_from_essential(np.asarray(E, np.float64), np.asarray(K0, np.float64), np.asarray(K1, np.float64))
+        F = fundamental_from_essential(
+            np.asarray(E, np.float64), np.asarray(K0, np.float64), np.asarray(K1, np.float64)
+        )
         pick = np.flatnonzero(inl)
         pick = np.sort(rng.choice(pick, min(num_epilines, len(pick)), replace=False))
         from matplotlib import patheffects
 
         outline = [patheffects.withStroke(linewidth=3.5, foreground="black")]
-        colors = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.58, 0.4, 0.74), (0.09, 0.75, 0.81),
-                  (0.89, 0.47, 0.76), (0.74, 0.74, 0.13), (0.55, 0.34, 0.29), (0.5, 0.5, 0.5)]
+        colors = [
+            (0.12, 0.47, 0.71),
+            (1.0, 0.5, 0.05),
+            (0.58, 0.4, 0.74),
+            (0.09, 0.75, 0.81),
+            (0.89, 0.47, 0.76),
+            (0.74, 0.74, 0.13),
+            (0.55, 0.34, 0.29),
+            (0.5, 0.5, 0.5),
+        ]
         for j, i in enumerate(pick):
             c = colors[j % len(colors)]
             u0 = np.array([k0[i, 0], k0[i, 1], 1.0])
@@ -184,8 +194,16 @@ def plot_pair(
                     d = disp(seg)
                     ax.plot(d[:, 0], d[:, 1], color=c, linewidth=2.0, zorder=5, path_effects=outline)
                 p = disp(pt[None])[0]
-                ax.scatter([p[0]], [p[1]], s=60, facecolors="none", edgecolors=[c], linewidths=2.0, zorder=6,
-                           path_effects=outline)
+                ax.scatter(
+                    [p[0]],
+                    [p[1]],
+                    s=60,
+                    facecolors="none",
+                    edgecolors=[c],
+                    linewidths=2.0,
+                    zorder=6,
+                    path_effects=outline,
+                )
     if title:
         fig.suptitle(title, fontsize=10, y=1.0 - 0.5 * (40 / (H + 40)), va="center")
     return fig

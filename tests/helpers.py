@@ -83,8 +83,14 @@ def pairs_line_ground_truth(pairs_txt: str | Path, line: int = 0) -> dict:
     vals = np.array([float(v) for v in tok[4:]])
     T = vals[18:].reshape(4, 4)
     U, _, Vt = np.linalg.svd(T[:3, :3])
-    return {"img0": pairs_txt.parent / tok[0], "img1": pairs_txt.parent / tok[1], "K0": vals[:9].reshape(3, 3),
-            "K1": vals[9:18].reshape(3, 3), "R": U @ Vt, "t": T[:3, 3]}
+    return {
+        "img0": pairs_txt.parent / tok[0],
+        "img1": pairs_txt.parent / tok[1],
+        "K0": vals[:9].reshape(3, 3),
+        "K1": vals[9:18].reshape(3, 3),
+        "R": U @ Vt,
+        "t": T[:3, 3],
+    }
 
 
 def demo_ground_truth() -> dict:

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from helpers import rotation_np, tiny_model
+
 from nacnet.api import (
     RESULT_KEYS,
     estimate_from_normalized,
@@ -141,9 +141,15 @@ def test_core_without_checks_is_the_protocol(model):
 def test_torch_and_list_inputs_match_numpy(model):
     k0, k1, _, _ = scene(100, seed=5, noise_px=0.5)
     ref = estimate_relative_pose(k0, k1, K_A, K_B, model=model)
-    for a, b, KA, KB in ((torch.tensor(k0, dtype=torch.float32), torch.tensor(k1, dtype=torch.float32),
-                          torch.tensor(K_A), torch.tensor(K_B)),
-                         (k0.tolist(), k1.tolist(), K_A.tolist(), K_B.tolist())):
+    for a, b, KA, KB in (
+        (
+            torch.tensor(k0, dtype=torch.float32),
+            torch.tensor(k1, dtype=torch.float32),
+            torch.tensor(K_A),
+            torch.tensor(K_B),
+        ),
+        (k0.tolist(), k1.tolist(), K_A.tolist(), K_B.tolist()),
+    ):
         got = estimate_relative_pose(a, b, KA, KB, model=model)
         assert np.allclose(got["scores"], ref["scores"], atol=1e-4)
         assert got["success"] == ref["success"]
@@ -185,8 +191,10 @@ def test_int_and_float16_are_converted(oracle):
     _same_result(r16, estimate_relative_pose(h0.astype(np.float64), h1.astype(np.float64), K_A, K_B, model=oracle))
     _same_result(estimate_relative_pose(torch.tensor(h0), torch.tensor(h1), K_A, K_B, model=oracle), r16)
     bf = (torch.tensor(k0).bfloat16(), torch.tensor(k1).bfloat16())
-    _same_result(estimate_relative_pose(*bf, K_A, K_B, model=oracle),
-                 estimate_relative_pose(bf[0].double(), bf[1].double(), K_A, K_B, model=oracle))
+    _same_result(
+        estimate_relative_pose(*bf, K_A, K_B, model=oracle),
+        estimate_relative_pose(bf[0].double(), bf[1].double(), K_A, K_B, model=oracle),
+    )
     eR, et = errors(r16, R, t)
     assert eR < FACTOR * FLOAT16_MEASURED_DEG[0] and et < FACTOR * FLOAT16_MEASURED_DEG[1], (eR, et)
 
@@ -227,8 +235,9 @@ def test_batch_padded_with_mask_and_per_pair_K(oracle):
         k0[i, : len(a)], k1[i, : len(b)], mask[i, : len(a)] = a, b, True
     k0[0, 60:] = np.nan  # padding may hold anything
     Ks = np.stack([K_A, K_A])
-    res = estimate_relative_pose_batch(torch.tensor(k0), torch.tensor(k1), Ks, [K_B, K_B], model=oracle,
-                                       mask=torch.tensor(mask))
+    res = estimate_relative_pose_batch(
+        torch.tensor(k0), torch.tensor(k1), Ks, [K_B, K_B], model=oracle, mask=torch.tensor(mask)
+    )
     for r, (_, _, R, t) in zip(res, pairs):
         assert r["success"] and max(errors(r, R, t)) < 1e-3
         assert r["inliers"].shape == (N,)
@@ -300,8 +309,9 @@ def test_subsampling_scores_and_determinism(oracle):
     with pytest.warns(UserWarning):
         again = estimate_relative_pose(a, b, K_A, K_B, model=oracle, max_matches=500, seed=3)
         other = estimate_relative_pose(a, b, K_A, K_B, model=oracle, max_matches=500, seed=4)
-        batch = estimate_relative_pose_batch([a[:100], a], [b[:100], b], K_A, K_B, model=oracle,
-                                             max_matches=500, seed=3)
+        batch = estimate_relative_pose_batch(
+            [a[:100], a], [b[:100], b], K_A, K_B, model=oracle, max_matches=500, seed=3
+        )
     assert np.array_equal(again["confidence"] > 0, sampled)
     assert not np.array_equal(other["confidence"] > 0, sampled)
     assert np.array_equal(batch[1]["confidence"] > 0, sampled)  # a pair's subset ignores its batch
@@ -319,7 +329,9 @@ def test_model_none_without_shipped_weights(monkeypatch, tmp_path):
     monkeypatch.setattr(pretrained, "WEIGHTS_DIR", tmp_path)
     monkeypatch.setattr(api, "_MODEL_CACHE", {})
     k0, k1, _, _ = scene(20)
-    with pytest.raises(FileNotFoundError, match=f"shipped weights '{pretrained.DEFAULT_WEIGHTS}'.*not installed.*load_pretrained"):
+    with pytest.raises(
+        FileNotFoundError, match=f"shipped weights '{pretrained.DEFAULT_WEIGHTS}'.*not installed.*load_pretrained"
+    ):
         estimate_relative_pose(k0, k1, K_A, K_B)
 
 
@@ -373,8 +385,13 @@ def test_load_pretrained_corrupt_and_truncated(tmp_path):
 
 def test_load_pretrained_wrong_config(tmp_path):
     m = tiny_model()
-    good = {"format": FORMAT, "format_version": 1, "model_conf": {"dim": 16, "num_res_blocks": 1, "num_nac_blocks": 2},
-            "state_dict": m.state_dict(), "meta": {}}
+    good = {
+        "format": FORMAT,
+        "format_version": 1,
+        "model_conf": {"dim": 16, "num_res_blocks": 1, "num_nac_blocks": 2},
+        "state_dict": m.state_dict(),
+        "meta": {},
+    }
     cases = {
         "unknown_key": ({**good, "model_conf": {**good["model_conf"], "width": 3}}, "invalid model_conf"),
         "missing_layers": ({**good, "model_conf": {**good["model_conf"], "num_nac_blocks": 3}}, "do not fit"),
@@ -391,8 +408,13 @@ def test_load_pretrained_wrong_config(tmp_path):
 
 def test_load_pretrained_config_shape_mismatch(tmp_path):
     m = tiny_model()
-    obj = {"format": FORMAT, "format_version": 1, "model_conf": {"dim": 32, "num_res_blocks": 1, "num_nac_blocks": 2},
-           "state_dict": m.state_dict(), "meta": {}}
+    obj = {
+        "format": FORMAT,
+        "format_version": 1,
+        "model_conf": {"dim": 32, "num_res_blocks": 1, "num_nac_blocks": 2},
+        "state_dict": m.state_dict(),
+        "meta": {},
+    }
     p = tmp_path / "mismatch.pt"
     torch.save(obj, p)
     with pytest.raises(ValueError, match="do not fit"):

@@ -24,9 +24,9 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from helpers import rotation_np, tiny_model
 
 import nacnet.models.nacnet as nacnet_model
-from helpers import rotation_np, tiny_model
 from nacnet.api import estimate_relative_pose, estimate_relative_pose_batch
 
 K_A = np.array([[800.0, 0.0, 319.5], [0.0, 780.0, 239.5], [0.0, 0.0, 1.0]])
@@ -178,8 +178,10 @@ def test_reason_coincident_points_name_the_view(oracle, view):
     one = np.tile([[130.0, 90.0]], (60, 1))
     res = estimate_relative_pose(one if view == 0 else k0, k1 if view == 0 else one, K_A, K_B, model=oracle)
     assert_failure(res)
-    assert res["reason"] == (f"degenerate: the 60 inliers are collinear or coincide in view {view} "
-                             "(spread across their best-fit line 0.00e+00 normalized (0.00 px))")
+    assert res["reason"] == (
+        f"degenerate: the 60 inliers are collinear or coincide in view {view} "
+        "(spread across their best-fit line 0.00e+00 normalized (0.00 px))"
+    )
 
 
 def test_reason_collinear_quotes_the_spread(oracle):
@@ -187,8 +189,11 @@ def test_reason_collinear_quotes_the_spread(oracle):
     res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle)
     assert_failure(res)
     view = 0 if spread_np(k0, K_A) <= spread_np(k1, K_B) else 1
-    m = re.fullmatch(rf"degenerate: the 100 inliers are collinear or coincide in view {view} "
-                     rf"\(spread across their best-fit line ({NUM})\)", res["reason"])
+    m = re.fullmatch(
+        rf"degenerate: the 100 inliers are collinear or coincide in view {view} "
+        rf"\(spread across their best-fit line ({NUM})\)",
+        res["reason"],
+    )
     assert m, res["reason"]
     check_number(m[1], min(spread_np(k0, K_A), spread_np(k1, K_B)))
 
@@ -199,8 +204,11 @@ def test_reason_noise_quotes_the_median_sampson_distance(oracle, model, which):
     k0, k1 = rng.uniform(0, 640, (500, 2)), rng.uniform(0, 480, (500, 2))
     res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle if which == "oracle" else model)
     assert_failure(res)
-    m = re.fullmatch(rf"E does not fit its own inliers \(median Sampson distance ({NUM})\); "
-                     "the matches look like noise", res["reason"])
+    m = re.fullmatch(
+        rf"E does not fit its own inliers \(median Sampson distance ({NUM})\); "
+        "the matches look like noise",
+        res["reason"],
+    )
     assert m, res["reason"]
     value = median_sampson_np(res["E_raw"], k0, k1, res["inliers"])
     assert value > 1e-2  # the documented threshold INCONSISTENT_MIN
@@ -221,9 +229,14 @@ def test_reason_pure_rotation(oracle, noise_px):
     k0, k1, _, _ = scene(300, seed=12, kind="rotation", noise_px=noise_px)
     res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle)
     assert_failure(res)
-    _residual_pair(res["reason"], rf"degenerate: pure rotation \(zero baseline\): one rotation explains the inliers "
-                   rf"about as well as E \(median residual ({NUM}) vs ({NUM})\); the translation is not observable",
-                   res, k0, k1)
+    _residual_pair(
+        res["reason"],
+        rf"degenerate: pure rotation \(zero baseline\): one rotation explains the inliers "
+        rf"about as well as E \(median residual ({NUM}) vs ({NUM})\); the translation is not observable",
+        res,
+        k0,
+        k1,
+    )
 
 
 @pytest.mark.parametrize("noise_px", [0.0, 0.5])
@@ -231,9 +244,15 @@ def test_reason_planar_scene(oracle, noise_px):
     k0, k1, _, _ = scene(300, seed=11, kind="plane", noise_px=noise_px)
     res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle)
     assert_failure(res)
-    _residual_pair(res["reason"], rf"degenerate: planar scene: one homography explains the inliers about as well as "
-                   rf"E \(median transfer error ({NUM}) vs ({NUM})\); the eight-point solver cannot determine E "
-                   "from a plane", res, k0, k1)
+    _residual_pair(
+        res["reason"],
+        rf"degenerate: planar scene: one homography explains the inliers about as well as "
+        rf"E \(median transfer error ({NUM}) vs ({NUM})\); the eight-point solver cannot determine E "
+        "from a plane",
+        res,
+        k0,
+        k1,
+    )
 
 
 @pytest.mark.parametrize("distinct", [6, 7])
@@ -243,8 +262,10 @@ def test_reason_rank_deficient(oracle, distinct):
     k0, k1, _, _ = scene(distinct, seed=9)
     res = estimate_relative_pose(np.tile(k0, (5, 1)), np.tile(k1, (5, 1)), K_A, K_B, model=oracle)
     assert_failure(res)
-    assert res["reason"] == ("degenerate: the inliers give fewer than 8 independent epipolar constraints "
-                             "(duplicated or too few distinct matches); E is not determined")
+    assert res["reason"] == (
+        "degenerate: the inliers give fewer than 8 independent epipolar constraints "
+        "(duplicated or too few distinct matches); E is not determined"
+    )
 
 
 def test_reason_too_few_in_front_of_both_cameras(oracle):
@@ -294,8 +315,10 @@ def test_warning_few_inliers(oracle):
     k0, k1, R, t = scene(12, seed=4)
     res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle, min_quality=0)
     _assert_pose(res, R, t)
-    few = ("only 12 inliers: too few to tell a geometry from noise (an E can fit up to ~30 random matches); "
-           "verify the pose")
+    few = (
+        "only 12 inliers: too few to tell a geometry from noise (an E can fit up to ~30 random matches); "
+        "verify the pose"
+    )
     # the refinement (nacnet.refine) takes the top 10 % of the inliers by confidence: 2 of 12 < 5
     assert res["warning"] == few + "; refinement skipped: only 2 selected match(es), need 5; linear pose kept"
     res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle, min_quality=0, refine=False)
@@ -312,9 +335,11 @@ def test_warnings_are_joined_in_order(oracle):
     res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle, refine=False, min_quality=0)
     g = in_front_np(res["R"], res["t"], k0, k1)
     assert res["success"] and res["reason"] == "" and res["num_cheirality"] == g < 12.5
-    assert res["warning"] == (f"only {g} of 25 inliers are in front of both cameras; the pose may be unreliable; "
-                              "only 25 inliers: too few to tell a geometry from noise (an E can fit up to ~30 "
-                              "random matches); verify the pose")
+    assert res["warning"] == (
+        f"only {g} of 25 inliers are in front of both cameras; the pose may be unreliable; "
+        "only 25 inliers: too few to tell a geometry from noise (an E can fit up to ~30 "
+        "random matches); verify the pose"
+    )
 
 
 def test_subsampling_note_and_user_warning(oracle):
@@ -323,18 +348,23 @@ def test_subsampling_note_and_user_warning(oracle):
         warnings.simplefilter("always")
         res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle, max_matches=500, seed=3)
     _assert_pose(res, R, t)
-    assert res["warning"] == ("the network ran on a random subset of 500 of the 3000 matches (seed 3); the others "
-                              "are scored by their Sampson distance to its E")
+    assert res["warning"] == (
+        "the network ran on a random subset of 500 of the 3000 matches (seed 3); the others "
+        "are scored by their Sampson distance to its E"
+    )
     assert [str(w.message) for w in caught if w.category is UserWarning] == [
         "1 pair(s) have more than max_matches=500 matches (up to 3000): the network runs on a random subset of 500 "
-        "per pair (seed 3); the other matches are scored by their Sampson distance to the estimated E"]
+        "per pair (seed 3); the other matches are scored by their Sampson distance to the estimated E"
+    ]
     # a batch names how many pairs and the largest; the small pair carries no note
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = estimate_relative_pose_batch([k0[:100], k0[:2000], k0], [k1[:100], k1[:2000], k1], K_A, K_B,
-                                           model=oracle, max_matches=500, seed=3)
+        res = estimate_relative_pose_batch(
+            [k0[:100], k0[:2000], k0], [k1[:100], k1[:2000], k1], K_A, K_B, model=oracle, max_matches=500, seed=3
+        )
     assert [str(w.message).split(":")[0] for w in caught if w.category is UserWarning] == [
-        "2 pair(s) have more than max_matches=500 matches (up to 3000)"]
+        "2 pair(s) have more than max_matches=500 matches (up to 3000)"
+    ]
     assert res[0]["warning"] == "" and "random subset of 500 of the 2000 matches (seed 3)" in res[1]["warning"]
 
 
@@ -357,9 +387,11 @@ def test_reason_untrusted_quality(oracle):
     res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle)
     assert res["success"] is False and res["E"] is None and res["R"] is None and res["t"] is None
     assert 0.0 <= res["quality"] < QUALITY_MIN == 0.55
-    assert res["reason"] == (f"untrusted: quality {res['quality']:.2f} < 0.55 (support {res['support']} of "
-                             f"{res['num_inliers']} predicted inliers within 1 px, nacnet.quality); the pose is "
-                             "likely wrong (min_quality=0 returns it anyway)")
+    assert res["reason"] == (
+        f"untrusted: quality {res['quality']:.2f} < 0.55 (support {res['support']} of "
+        f"{res['num_inliers']} predicted inliers within 1 px, nacnet.quality); the pose is "
+        "likely wrong (min_quality=0 returns it anyway)"
+    )
     kept = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle, min_quality=0)
     _assert_pose(kept, R, t)
     assert kept["quality"] == res["quality"]

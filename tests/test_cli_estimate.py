@@ -20,12 +20,12 @@ import cv2
 import numpy as np
 import pytest
 import torch
-
 from helpers import write_odd_images
+
 from nacnet import NACNet
 from nacnet.cli import main
-from nacnet.commands.estimate import approximate_intrinsics, exif_focal_35mm, parse_intrinsics
 from nacnet.commands.demo import DEMO_DIR
+from nacnet.commands.estimate import approximate_intrinsics, exif_focal_35mm, parse_intrinsics
 from nacnet.pretrained import save_weights
 
 DEMO0 = DEMO_DIR / "castle_0003.jpg"
@@ -73,8 +73,9 @@ def test_estimate_default_weights_on_the_demo_pair(tmp_path, capsys):
 
     gt = demo_ground_truth()
     js, png = tmp_path / "out" / "r.json", tmp_path / "out" / "r.png"
-    rc, out, err = run_cli(capsys, "estimate", DEMO0, DEMO1, "--pairs", DEMO_DIR / "pairs.txt", "--json", js,
-                           "--viz", png)
+    rc, out, err = run_cli(
+        capsys, "estimate", DEMO0, DEMO1, "--pairs", DEMO_DIR / "pairs.txt", "--json", js, "--viz", png
+    )
     assert rc == 0 and err == [], err
     res = json.loads(js.read_text())
     assert res["num_matches"] == 2000 == len(res["matches"]["kpts0"]) == len(res["matches"]["inliers"])
@@ -124,8 +125,9 @@ def test_estimate_demo_pair_K_and_exif_fallback(weights, tmp_path, capsys):
     assert np.allclose(res["K0"], [[919.8266667, 0, 506.5633333], [0, 921.8365625, 335.4339502], [0, 0, 1]])
     kfile = tmp_path / "K.txt"
     kfile.write_text("919.8266667 0 506.5633333\n0 921.8365625 335.4339502\n0 0 1\n")
-    rc, out, err = run_cli(capsys, "estimate", DEMO0, DEMO1, "--weights", weights, "--K0", kfile, "--K1", kfile,
-                           "--json", js)
+    rc, out, err = run_cli(
+        capsys, "estimate", DEMO0, DEMO1, "--weights", weights, "--K0", kfile, "--K1", kfile, "--json", js
+    )
     assert "from --K0/--K1" in out and np.allclose(_rc_agrees(rc, js, err)["K1"], res["K0"])
     rc, out, err = run_cli(capsys, "estimate", DEMO0, DEMO1, "--weights", weights, "--json", js)
     assert "no EXIF focal length: assumed f = 1.2 * max(w, h) = 1228.8 px" in out
@@ -136,8 +138,12 @@ def test_parse_intrinsics_and_exif(tmp_path):
     K = parse_intrinsics("500 510 320 240", "--K0")
     assert np.allclose(K, [[500, 0, 320], [0, 510, 240], [0, 0, 1]])
     assert np.allclose(parse_intrinsics("[[500, 0, 1], [0, 500, 2], [0, 0, 1]]", "--K0")[:, 2], [1, 2, 1])
-    for bad, match in (("500 320 240", "got 3"), ("500 500 320 x", "no such file"), ("-5 5 1 1", "positive"),
-                       ("nan 5 1 1", "NaN")):
+    for bad, match in (
+        ("500 320 240", "got 3"),
+        ("500 500 320 x", "no such file"),
+        ("-5 5 1 1", "positive"),
+        ("nan 5 1 1", "NaN"),
+    ):
         with pytest.raises((ValueError, FileNotFoundError), match=match):
             parse_intrinsics(bad, "--K0")
     # EXIF 35 mm-equivalent focal: f_px = f35 / 36 * max(w, h), principal point at the centre
@@ -176,13 +182,16 @@ def _write_images(tmp_path: Path) -> dict[str, Path]:
     return files
 
 
-@pytest.mark.parametrize("kind, match", [
-    ("missing", "image not found"),
-    ("empty", "empty"),
-    ("truncated", "truncated"),
-    ("text", "could not decode"),
-    ("dir", "not a file"),
-])
+@pytest.mark.parametrize(
+    "kind, match",
+    [
+        ("missing", "image not found"),
+        ("empty", "empty"),
+        ("truncated", "truncated"),
+        ("text", "could not decode"),
+        ("dir", "not a file"),
+    ],
+)
 def test_estimate_bad_images_one_line_exit_2(weights, tmp_path, capsys, kind, match):
     files = _write_images(tmp_path)
     bad = files.get(kind, tmp_path / "missing.jpg")
@@ -195,16 +204,38 @@ def test_estimate_bad_images_one_line_exit_2(weights, tmp_path, capsys, kind, ma
 @pytest.mark.parametrize("kind", ["gray", "rgba", "16bit"])
 def test_estimate_image_formats(weights, tmp_path, capsys, kind):
     files = _write_images(tmp_path)
-    rc, out, err = run_cli(capsys, "estimate", files[kind], files["small"], "--weights", weights, "--K0",
-                           "360 360 199.5 133", "--viz", tmp_path / "v.png", "--json", tmp_path / "v.json")
+    rc, out, err = run_cli(
+        capsys,
+        "estimate",
+        files[kind],
+        files["small"],
+        "--weights",
+        weights,
+        "--K0",
+        "360 360 199.5 133",
+        "--viz",
+        tmp_path / "v.png",
+        "--json",
+        tmp_path / "v.json",
+    )
     n = _rc_agrees(rc, tmp_path / "v.json", err)["num_matches"]
     assert n > 100 and f"matches: {n}" in out and (tmp_path / "v.png").is_file()
 
 
 def test_estimate_tiny_image(weights, tmp_path, capsys):
     files = _write_images(tmp_path)
-    rc, out, err = run_cli(capsys, "estimate", files["tiny"], files["tiny"], "--weights", weights, "--K0",
-                           "20 20 7.5 7.5", "--json", tmp_path / "t.json")
+    rc, out, err = run_cli(
+        capsys,
+        "estimate",
+        files["tiny"],
+        files["tiny"],
+        "--weights",
+        weights,
+        "--K0",
+        "20 20 7.5 7.5",
+        "--json",
+        tmp_path / "t.json",
+    )
     assert rc == 1 and len(err) == 1 and "match(es)" in err[0]
     assert json.loads((tmp_path / "t.json").read_text())["success"] is False
 
@@ -215,8 +246,19 @@ def test_estimate_huge_image_is_resized_with_a_note(weights, tmp_path, capsys):
     big = tmp_path / "huge.jpg"
     g = np.linspace(0, 255, 8000, dtype=np.float32)[None, :].repeat(6000, 0).astype(np.uint8)
     cv2.imwrite(str(big), g, [cv2.IMWRITE_JPEG_QUALITY, 50])
-    rc, out, err = run_cli(capsys, "estimate", big, DEMO1, "--weights", weights, "--no-cache", "--max-size", "1024",
-                           "--json", tmp_path / "h.json")
+    rc, out, err = run_cli(
+        capsys,
+        "estimate",
+        big,
+        DEMO1,
+        "--weights",
+        weights,
+        "--no-cache",
+        "--max-size",
+        "1024",
+        "--json",
+        tmp_path / "h.json",
+    )
     _rc_agrees(rc, tmp_path / "h.json", err)
     assert "note: image0 is 8000x6000 px: SIFT ran on a copy resized to 1024 px long side" in out
     assert json.loads((tmp_path / "h.json").read_text())["image_size0"] == [8000, 6000]
@@ -272,8 +314,9 @@ def test_demo_assets():
 def test_demo_default_weights_reports_the_true_error(tmp_path, capsys):
     """``nacnet demo`` (shipped default): success, and the error it prints and writes equals the
     one recomputed here from the README path's pose (same matches, model and seed) and the GT."""
-    import nacnet
     from helpers import demo_ground_truth, pose_errors_deg_np
+
+    import nacnet
 
     out_dir = tmp_path / "demo"
     rc, out, err = run_cli(capsys, "demo", "--out", out_dir)
@@ -281,12 +324,21 @@ def test_demo_default_weights_reports_the_true_error(tmp_path, capsys):
     assert "pose error vs ground truth" in out and "OpenCV RANSAC (0.5 px" in out
     res = json.loads((out_dir / "demo.json").read_text())
     # independent check of the bundled K and ground truth: OpenCV RANSAC is accurate on this pair
-    assert res["opencv_ransac"]["success"] and max(res["opencv_ransac"]["err_R_deg"],
-                                                   res["opencv_ransac"]["err_t_deg"]) < 2.0
+    assert (
+        res["opencv_ransac"]["success"]
+        and max(res["opencv_ransac"]["err_R_deg"], res["opencv_ransac"]["err_t_deg"]) < 2.0
+    )
     gt = demo_ground_truth()
     m = nacnet.match_images(gt["img0"], gt["img1"])
-    api = nacnet.estimate_relative_pose(m["kpts0"], m["kpts1"], gt["K0"], gt["K1"], model=nacnet.load_pretrained(),
-                                        ratios=m["ratios"], mutual=m["mutual"])
+    api = nacnet.estimate_relative_pose(
+        m["kpts0"],
+        m["kpts1"],
+        gt["K0"],
+        gt["K1"],
+        model=nacnet.load_pretrained(),
+        ratios=m["ratios"],
+        mutual=m["mutual"],
+    )
     eR, et = pose_errors_deg_np(api["R"], api["t"], gt["R"], gt["t"])
     nac = res["nacnet"]
     assert nac["weights"] == "nacnet-cpu-v5" and nac["success"] and nac["reason"] == ""
@@ -313,8 +365,14 @@ def test_python_m_nacnet_demo_help():
     import sys
 
     repo = Path(__file__).resolve().parents[1]
-    proc = subprocess.run([sys.executable, "-m", "nacnet", "demo", "--help"], capture_output=True, text=True,
-                          cwd=repo, env={**os.environ, "PYTHONPATH": str(repo)}, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "nacnet", "demo", "--help"],
+        capture_output=True,
+        text=True,
+        cwd=repo,
+        env={**os.environ, "PYTHONPATH": str(repo)},
+        timeout=120,
+    )
     assert proc.returncode == 0 and "--weights" in proc.stdout and "--out" in proc.stdout
 
 
@@ -323,11 +381,18 @@ def test_missing_image_is_reported_before_torch_is_imported(tmp_path):
     import subprocess
     import sys
 
-    code = ("import sys\nfrom nacnet.cli import main\n"
-            "try:\n    rc = main(['estimate', sys.argv[1], sys.argv[1]])\nexcept SystemExit as e:\n    rc = e.code\n"
-            "print(rc, 'torch' in sys.modules)")
+    code = (
+        "import sys\nfrom nacnet.cli import main\n"
+        "try:\n    rc = main(['estimate', sys.argv[1], sys.argv[1]])\nexcept SystemExit as e:\n    rc = e.code\n"
+        "print(rc, 'torch' in sys.modules)"
+    )
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "missing.jpg")], capture_output=True,
-                          text=True, timeout=120, env=env)
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path / "missing.jpg")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
     assert proc.stdout.split() == ["2", "False"], proc.stdout + proc.stderr
     assert proc.stderr.strip().splitlines() == [f"nacnet estimate: error: image not found: {tmp_path / 'missing.jpg'}"]

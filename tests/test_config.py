@@ -35,22 +35,36 @@ def test_defaults_only():
     assert DEFAULT_CONFIG["train"]["lr"] == 1e-4
 
 
-@pytest.mark.parametrize("text, expected", [
-    ("3e-4", 3e-4), ("1.5", 1.5), ("12", 12), ("true", True), ("null", None), ("[1, 2]", [1, 2]),
-    ("abc", "abc"), ("-2E+3", -2000.0), ("{a: 1}", {"a": 1}),
-])
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("3e-4", 3e-4),
+        ("1.5", 1.5),
+        ("12", 12),
+        ("true", True),
+        ("null", None),
+        ("[1, 2]", [1, 2]),
+        ("abc", "abc"),
+        ("-2E+3", -2000.0),
+        ("{a: 1}", {"a": 1}),
+    ],
+)
 def test_parse_value(text, expected):
     v = parse_value(text)
     assert v == expected and type(v) is type(expected)
 
 
 def test_overrides_dotted_and_typed(tmp_path):
-    p = _write(tmp_path, "c.yaml", """
+    p = _write(
+        tmp_path,
+        "c.yaml",
+        """
         train:
           lr: 1e-3        # YAML 1.1 reads this as a string; it must become a float
           steps: 10
         model: {dim: 64}
-    """)
+    """,
+    )
     conf = load_config(p, ["train.lr=3e-4", "model.dim=32", "train.lr_milestones=[5, 8]", "seed=7"])
     assert conf["train"]["lr"] == pytest.approx(3e-4) and isinstance(conf["train"]["lr"], float)
     assert conf["model"]["dim"] == 32 and conf["train"]["lr_milestones"] == [5, 8] and conf["seed"] == 7
@@ -62,13 +76,16 @@ def test_overrides_dotted_and_typed(tmp_path):
     assert isinstance(load_config(None, ["train.lr=1"])["train"]["lr"], float)
 
 
-@pytest.mark.parametrize("override, key, hint", [
-    ("train.lrr=1", "train.lrr", "did you mean 'lr'"),  # nested typo with a close match
-    ("modle.dim=3", "modle", "did you mean 'model'"),
-    ("model.dimm=3", "model.dimm", "did you mean 'dim'"),
-    ("loss.beta_outt=3", "loss.beta_outt", "did you mean 'beta_out'"),
-    ("data.train.max_match=3", "data.train.max_match", "did you mean 'max_matches'"),
-])
+@pytest.mark.parametrize(
+    "override, key, hint",
+    [
+        ("train.lrr=1", "train.lrr", "did you mean 'lr'"),  # nested typo with a close match
+        ("modle.dim=3", "modle", "did you mean 'model'"),
+        ("model.dimm=3", "model.dimm", "did you mean 'dim'"),
+        ("loss.beta_outt=3", "loss.beta_outt", "did you mean 'beta_out'"),
+        ("data.train.max_match=3", "data.train.max_match", "did you mean 'max_matches'"),
+    ],
+)
 def test_unknown_keys_are_errors_with_close_matches(override, key, hint):
     with pytest.raises(ValueError) as e:
         load_config(None, [override])
@@ -79,28 +96,40 @@ def test_unknown_keys_in_files_and_sources(tmp_path):
     p = _write(tmp_path, "c.yaml", "train: {stepz: 3}\n")
     with pytest.raises(ValueError, match="train.stepz.*steps"):
         load_config(p)
-    p = _write(tmp_path, "s.yaml", """
+    p = _write(
+        tmp_path,
+        "s.yaml",
+        """
         data:
           train:
             sources:
               syn: {type: synthetic, num_pair: 5}
-    """)
+    """,
+    )
     with pytest.raises(ValueError, match="num_pair.*num_pairs"):
         load_config(p)
-    p = _write(tmp_path, "s2.yaml", """
+    p = _write(
+        tmp_path,
+        "s2.yaml",
+        """
         data:
           train:
             sources:
               syn: {type: synthetic, config: {inlier_ratoi: [0.1, 0.2]}}
-    """)
+    """,
+    )
     with pytest.raises(ValueError, match="inlier_ratoi.*inlier_ratio"):
         load_config(p)
-    p = _write(tmp_path, "s3.yaml", """
+    p = _write(
+        tmp_path,
+        "s3.yaml",
+        """
         data:
           train:
             sources:
               x: {type: sqlite}
-    """)
+    """,
+    )
     with pytest.raises(ValueError, match="type"):
         load_config(p)
 
@@ -114,13 +143,17 @@ def test_wrong_types_are_errors():
 
 
 def test_sources_get_their_schema_defaults(tmp_path):
-    p = _write(tmp_path, "c.yaml", """
+    p = _write(
+        tmp_path,
+        "c.yaml",
+        """
         data:
           train:
             sources:
               syn: {type: synthetic, weight: 2}
               dev: {type: image_pairs, sets: [a]}
-    """)
+    """,
+    )
     conf = load_config(p, ["data.train.sources.syn.num_pairs=5"])
     syn = conf["data"]["train"]["sources"]["syn"]
     assert syn["weight"] == 2.0 and syn["num_pairs"] == 5
@@ -130,13 +163,17 @@ def test_sources_get_their_schema_defaults(tmp_path):
 
 
 def test_env_expansion(tmp_path, monkeypatch):
-    p = _write(tmp_path, "c.yaml", """
+    p = _write(
+        tmp_path,
+        "c.yaml",
+        """
         data:
           root: ${MY_DATA_ROOT:-/default/data}
           train:
             sources:
               h: {type: hdf5, path: "${MY_DATA}/yfcc-sift-2000-train.hdf5"}
-    """)
+    """,
+    )
     monkeypatch.delenv("MY_DATA_ROOT", raising=False)
     monkeypatch.delenv("MY_DATA", raising=False)
     with pytest.raises(ValueError, match="MY_DATA"):
@@ -190,8 +227,9 @@ def test_shipped_configs_resolve():
         for src in conf["data"]["train"]["sources"].values():
             if src["type"] == "image_pairs":
                 assert src["sets"] and not held & set(src["sets"])
-        val_sets = {s for src in conf["data"]["val"]["sources"].values() if src["type"] == "image_pairs"
-                    for s in src["sets"]}
+        val_sets = {
+            s for src in conf["data"]["val"]["sources"].values() if src["type"] == "image_pairs" for s in src["sets"]
+        }
         assert val_sets == held
     y1 = load_config("yfcc-stage1")
     assert (y1["model"]["dim"], y1["model"]["num_res_blocks"], y1["model"]["num_nac_blocks"]) == (512, 6, 3)

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from helpers import scene_np
+
 from nacnet import NACNet
 from nacnet.cli import main
 from nacnet.export import (
@@ -118,7 +118,10 @@ def test_side_info_model_exports_with_extra_inputs(tmp_path, capsys):
     assert input_names(m) == ["x", "ratios", "mutual"]
     sess = onnx_session(export_onnx(m, tmp_path / "side.onnx"))
     assert [(i.name, i.type) for i in sess.get_inputs()] == [
-        ("x", "tensor(float)"), ("ratios", "tensor(float)"), ("mutual", "tensor(bool)")]
+        ("x", "tensor(float)"),
+        ("ratios", "tensor(float)"),
+        ("mutual", "tensor(bool)"),
+    ]
     g = torch.Generator().manual_seed(5)
     for B, N in ((1, 57), (3, 333)):
         x = (torch.rand(B, N, 4, generator=g) - 0.5) * 0.8

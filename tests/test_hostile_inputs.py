@@ -42,8 +42,13 @@ from hypothesis.extra.numpy import arrays
 
 import nacnet
 from nacnet import NACNet
-from nacnet.api import MAX_MATCHES, RESULT_KEYS, estimate_from_normalized, estimate_relative_pose, \
-    estimate_relative_pose_batch
+from nacnet.api import (
+    MAX_MATCHES,
+    RESULT_KEYS,
+    estimate_from_normalized,
+    estimate_relative_pose,
+    estimate_relative_pose_batch,
+)
 from nacnet.cli import main
 from nacnet.commands.demo import DEMO_DIR
 from nacnet.data.image_pairs import ImagePairDataset, read_pairs_file
@@ -159,14 +164,22 @@ def _few(n: int) -> str:
 # The full reason, as a regular expression (re.fullmatch): exact text, numbers as _NUM
 # (api._fmt with the pixel equivalent); the numbers themselves are recomputed in test_api_reasons.py.
 _NUM = r"\d\.\d\de[+-]\d\d normalized \(\d+\.\d\d px\)"
-_COLLINEAR = rf"degenerate: the 100 inliers are collinear or coincide in view [01] \(spread across their best-fit line {_NUM}\)"
-_PLANAR = (rf"degenerate: planar scene: one homography explains the inliers about as well as E \(median transfer error "
-           rf"{_NUM} vs {_NUM}\); the eight-point solver cannot determine E from a plane")
-_ROTATION = (rf"degenerate: pure rotation \(zero baseline\): one rotation explains the inliers about as well as E "
-             rf"\(median residual {_NUM} vs {_NUM}\); the translation is not observable")
+_COLLINEAR = (
+    rf"degenerate: the 100 inliers are collinear or coincide in view [01] \(spread across their best-fit line {_NUM}\)"
+)
+_PLANAR = (
+    rf"degenerate: planar scene: one homography explains the inliers about as well as E \(median transfer error "
+    rf"{_NUM} vs {_NUM}\); the eight-point solver cannot determine E from a plane"
+)
+_ROTATION = (
+    rf"degenerate: pure rotation \(zero baseline\): one rotation explains the inliers about as well as E "
+    rf"\(median residual {_NUM} vs {_NUM}\); the translation is not observable"
+)
 _NOISE = rf"E does not fit its own inliers \(median Sampson distance {_NUM}\); the matches look like noise"
-_RANK = re.escape("degenerate: the inliers give fewer than 8 independent epipolar constraints (duplicated or too "
-                  "few distinct matches); E is not determined")
+_RANK = re.escape(
+    "degenerate: the inliers give fewer than 8 independent epipolar constraints (duplicated or too "
+    "few distinct matches); E is not determined"
+)
 
 # Pose error bounds (max of rotation / translation error, degrees) from the measurement on each
 # scene (all-inlier model, AMD EPYC CPU): 8 matches 0.00095, integer pixels 0.072, float16 0.125,
@@ -183,51 +196,101 @@ API_CASES = {
     "1 match": ((_G[0][:1], _G[1][:1], K_A, K_B, "oracle"), ("fail", _few(1))),
     "7 matches": ((_G[0][:7], _G[1][:7], K_A, K_B, "oracle"), ("fail", _few(7))),
     "exactly 8 matches": ((_G8[0], _G8[1], K_A, K_B, "oracle"), ("pose", _FACTOR * 0.00095, _G8)),
-    "lengths differ": ((_G[0], _G[1][:99], K_A, K_B, "model"), ("raise", ValueError, "same number of matches, got 100 and 99")),
+    "lengths differ": (
+        (_G[0], _G[1][:99], K_A, K_B, "model"),
+        ("raise", ValueError, "same number of matches, got 100 and 99"),
+    ),
     "shape (N, 3)": ((np.c_[_G[0], np.ones(100)], _G[1], K_A, K_B, "model"), ("raise", ValueError, "homogeneous")),
     "shape (2, N)": ((_G[0].T, _G[1].T, K_A, K_B, "model"), ("raise", ValueError, "transposed")),
     "1-D": ((_G[0].ravel(), _G[1].ravel(), K_A, K_B, "model"), ("raise", ValueError, "flat array")),
     "3-D": ((_G[0][None], _G[1][None], K_A, K_B, "model"), ("raise", ValueError, "shape (N, 2), got (1, 100, 2)")),
     "scalar": ((3.0, 4.0, K_A, K_B, "model"), ("raise", ValueError, "shape (N, 2)")),
-    "int dtype": ((np.round(_G[0]).astype(np.int32), np.round(_G[1]).astype(np.int64), K_A, K_B, "oracle"),
-                  ("pose", _FACTOR * 0.072, _G)),
-    "float16": ((_G[0].astype(np.float16), _G[1].astype(np.float16), K_A, K_B, "oracle"), ("pose", _FACTOR * 0.125, _G)),
-    "torch float16": ((torch.tensor(_G[0], dtype=torch.float16), torch.tensor(_G[1], dtype=torch.float16),
-                       K_A, K_B, "oracle"), ("pose", _FACTOR * 0.125, _G)),
-    "object dtype": ((_G[0].astype(object), _G[1], K_A, K_B, "model"), ("raise", ValueError, "convert with .astype(float)")),
+    "int dtype": (
+        (np.round(_G[0]).astype(np.int32), np.round(_G[1]).astype(np.int64), K_A, K_B, "oracle"),
+        ("pose", _FACTOR * 0.072, _G),
+    ),
+    "float16": (
+        (_G[0].astype(np.float16), _G[1].astype(np.float16), K_A, K_B, "oracle"),
+        ("pose", _FACTOR * 0.125, _G),
+    ),
+    "torch float16": (
+        (torch.tensor(_G[0], dtype=torch.float16), torch.tensor(_G[1], dtype=torch.float16), K_A, K_B, "oracle"),
+        ("pose", _FACTOR * 0.125, _G),
+    ),
+    "object dtype": (
+        (_G[0].astype(object), _G[1], K_A, K_B, "model"),
+        ("raise", ValueError, "convert with .astype(float)"),
+    ),
     "None": ((None, None, K_A, K_B, "model"), ("raise", ValueError, "dtype object")),
     "bool dtype": ((_G[0] > 100, _G[1], K_A, K_B, "model"), ("raise", ValueError, "dtype bool")),
     "complex dtype": ((_G[0].astype(complex), _G[1], K_A, K_B, "model"), ("raise", ValueError, "complex")),
     "strings": ((_G[0].astype(str), _G[1], K_A, K_B, "model"), ("raise", ValueError, "dtype <U")),
-    "ragged list": (([[1.0, 2.0], [3.0]], [[1.0, 2.0], [3.0, 4.0]], K_A, K_B, "model"),
-                    ("raise", ValueError, "numpy cannot convert")),
+    "ragged list": (
+        ([[1.0, 2.0], [3.0]], [[1.0, 2.0], [3.0, 4.0]], K_A, K_B, "model"),
+        ("raise", ValueError, "numpy cannot convert"),
+    ),
     "nested lists": ((_G[0].tolist(), _G[1].tolist(), K_A.tolist(), K_B.tolist(), "oracle"), ("pose", 1e-3, _G)),
-    "torch tensors": ((torch.tensor(_G[0]), torch.tensor(_G[1]), torch.tensor(K_A), torch.tensor(K_B), "oracle"),
-                      ("pose", 1e-3, _G)),
-    "NaN in kpts0": ((_with(_G[0], 5, 0, np.nan), _G[1], K_A, K_B, "model"),
-                     ("raise", ValueError, "kpts0: 1 keypoint(s) with NaN or inf (first at index 5)")),
-    "inf in kpts1": ((_G[0], _with(_G[1], 9, 1, np.inf), K_A, K_B, "model"),
-                     ("raise", ValueError, "kpts1: 1 keypoint(s) with NaN or inf (first at index 9)")),
+    "torch tensors": (
+        (torch.tensor(_G[0]), torch.tensor(_G[1]), torch.tensor(K_A), torch.tensor(K_B), "oracle"),
+        ("pose", 1e-3, _G),
+    ),
+    "NaN in kpts0": (
+        (_with(_G[0], 5, 0, np.nan), _G[1], K_A, K_B, "model"),
+        ("raise", ValueError, "kpts0: 1 keypoint(s) with NaN or inf (first at index 5)"),
+    ),
+    "inf in kpts1": (
+        (_G[0], _with(_G[1], 9, 1, np.inf), K_A, K_B, "model"),
+        ("raise", ValueError, "kpts1: 1 keypoint(s) with NaN or inf (first at index 9)"),
+    ),
     "-inf in kpts1": ((_G[0], _with(_G[1], 0, 0, -np.inf), K_A, K_B, "model"), ("raise", ValueError, "NaN or inf")),
-    "NaN in K0": ((_G[0], _G[1], _K(k00=np.nan), K_B, "model"), ("raise", ValueError, "K0: intrinsics contain NaN or inf")),
-    "inf in K1": ((_G[0], _G[1], K_A, _K(k12=np.inf), "model"), ("raise", ValueError, "K1: intrinsics contain NaN or inf")),
+    "NaN in K0": (
+        (_G[0], _G[1], _K(k00=np.nan), K_B, "model"),
+        ("raise", ValueError, "K0: intrinsics contain NaN or inf"),
+    ),
+    "inf in K1": (
+        (_G[0], _G[1], K_A, _K(k12=np.inf), "model"),
+        ("raise", ValueError, "K1: intrinsics contain NaN or inf"),
+    ),
     "singular K (fx = 0)": ((_G[0], _G[1], _K(k00=0.0), K_B, "model"), ("raise", ValueError, "singular")),
     "singular K (zeros)": ((_G[0], _G[1], np.zeros((3, 3)), K_B, "model"), ("raise", ValueError, "last row (0, 0, 1)")),
-    "negative focal": ((_G[0], _G[1], _K(k11=-780.0), K_B, "model"), ("raise", ValueError, "focal lengths must be positive")),
+    "negative focal": (
+        (_G[0], _G[1], _K(k11=-780.0), K_B, "model"),
+        ("raise", ValueError, "focal lengths must be positive"),
+    ),
     "K not upper triangular": ((_G[0], _G[1], _K(k10=3.0), K_B, "model"), ("raise", ValueError, "upper-triangular")),
     "K last row": ((_G[0], _G[1], _K(k22=2.0), K_B, "model"), ("raise", ValueError, "last row (0, 0, 1)")),
     "K 4x4": ((_G[0], _G[1], np.eye(4), K_B, "model"), ("raise", ValueError, "expected a (3, 3) intrinsic matrix")),
-    "K as 4 numbers": ((_G[0], _G[1], np.array([800.0, 780, 319.5, 239.5]), K_B, "model"), ("raise", ValueError, "(3, 3)")),
-    "K huge (f = 1e300)": ((_G[0], _G[1], _K(k00=1e300, k11=1e300), K_B, "model"), ("raise", ValueError, "|K| <= 1e+08")),
-    "K tiny (f = 1e-300)": ((_G[0], _G[1], _K(k00=1e-300, k11=1e-300), K_B, "model"),
-                            ("raise", ValueError, "in magnitude; expected at most 1e+06")),
-    "keypoints 1e300 px": ((_G[0] * 1e300, _G[1], K_A, K_B, "model"), ("raise", ValueError, "are the keypoints and K in pixels")),
-    "all matches identical": ((np.tile([[100.0, 120.0]], (50, 1)), np.tile([[130.0, 90.0]], (50, 1)), K_A, K_B, "oracle"),
-                              ("fail", re.escape("degenerate: the 50 inliers are collinear or coincide in view 0 "
-                                                 "(spread across their best-fit line 0.00e+00 normalized (0.00 px))"))),
+    "K as 4 numbers": (
+        (_G[0], _G[1], np.array([800.0, 780, 319.5, 239.5]), K_B, "model"),
+        ("raise", ValueError, "(3, 3)"),
+    ),
+    "K huge (f = 1e300)": (
+        (_G[0], _G[1], _K(k00=1e300, k11=1e300), K_B, "model"),
+        ("raise", ValueError, "|K| <= 1e+08"),
+    ),
+    "K tiny (f = 1e-300)": (
+        (_G[0], _G[1], _K(k00=1e-300, k11=1e-300), K_B, "model"),
+        ("raise", ValueError, "in magnitude; expected at most 1e+06"),
+    ),
+    "keypoints 1e300 px": (
+        (_G[0] * 1e300, _G[1], K_A, K_B, "model"),
+        ("raise", ValueError, "are the keypoints and K in pixels"),
+    ),
+    "all matches identical": (
+        (np.tile([[100.0, 120.0]], (50, 1)), np.tile([[130.0, 90.0]], (50, 1)), K_A, K_B, "oracle"),
+        (
+            "fail",
+            re.escape(
+                "degenerate: the 50 inliers are collinear or coincide in view 0 "
+                "(spread across their best-fit line 0.00e+00 normalized (0.00 px))"
+            ),
+        ),
+    ),
     "duplicated matches": ((np.r_[_G[0], _G[0]], np.r_[_G[1], _G[1]], K_A, K_B, "oracle"), ("pose", 1e-3, _G)),
-    "6 distinct matches repeated": ((np.tile(_G[0][:6], (5, 1)), np.tile(_G[1][:6], (5, 1)), K_A, K_B, "oracle"),
-                                    ("fail", _RANK)),
+    "6 distinct matches repeated": (
+        (np.tile(_G[0][:6], (5, 1)), np.tile(_G[1][:6], (5, 1)), K_A, K_B, "oracle"),
+        ("fail", _RANK),
+    ),
     "collinear points": (scene(100, 10, kind="line")[:2] + (K_A, K_B, "oracle"), ("fail", _COLLINEAR)),
     "collinear points, 0.5 px": (scene(100, 10, 0.5, kind="line")[:2] + (K_A, K_B, "oracle"), ("fail", _COLLINEAR)),
     "one plane": (scene(300, 11, kind="plane")[:2] + (K_A, K_B, "oracle"), ("fail", _PLANAR)),
@@ -238,8 +301,14 @@ API_CASES = {
     "pure noise, all-inlier model": (_noise() + (K_A, K_B, "oracle"), ("fail", _NOISE)),
     "pure noise, random model": (_noise() + (K_A, K_B, "model"), ("fail", _NOISE)),
     "pure noise, shipped model": (_noise() + (K_A, K_B, "shipped"), ("fail", _NOISE)),
-    "general scene, 0.5 px (not flagged)": ((_NOISY[0], _NOISY[1], K_A, K_B, "oracle"), ("pose", _FACTOR * 0.91, _NOISY)),
-    "general scene, 1 px (not flagged)": ((_NOISY1[0], _NOISY1[1], K_A, K_B, "oracle"), ("pose", _FACTOR * 3.33, _NOISY1)),
+    "general scene, 0.5 px (not flagged)": (
+        (_NOISY[0], _NOISY[1], K_A, K_B, "oracle"),
+        ("pose", _FACTOR * 0.91, _NOISY),
+    ),
+    "general scene, 1 px (not flagged)": (
+        (_NOISY1[0], _NOISY1[1], K_A, K_B, "oracle"),
+        ("pose", _FACTOR * 3.33, _NOISY1),
+    ),
 }
 
 
@@ -278,13 +347,17 @@ def _noise_side(model, seed: int, n: int) -> dict:
 
 
 def _few_inliers_warning(n: int) -> str:
-    return (f"only {n} inliers: too few to tell a geometry from noise (an E can fit up to ~30 random matches); "
-            "verify the pose")
+    return (
+        f"only {n} inliers: too few to tell a geometry from noise (an E can fit up to ~30 random matches); "
+        "verify the pose"
+    )
 
 
 # the quality gate's failure (nacnet.quality, min_quality=None: QUALITY_MIN)
-_UNTRUSTED = (r"untrusted: quality \d\.\d\d < 0\.55 \(support \d+ of \d+ predicted inliers within 1 px, "
-              r"nacnet\.quality\); the pose is likely wrong \(min_quality=0 returns it anyway\)")
+_UNTRUSTED = (
+    r"untrusted: quality \d\.\d\d < 0\.55 \(support \d+ of \d+ predicted inliers within 1 px, "
+    r"nacnet\.quality\); the pose is likely wrong \(min_quality=0 returns it anyway\)"
+)
 
 
 def test_api_pure_noise_shipped_model_seeds(shipped):
@@ -299,8 +372,11 @@ def test_api_pure_noise_shipped_model_seeds(shipped):
             assert res["num_inliers"] < nacnet.api.FEW_INLIERS, res["num_inliers"]
             assert res["warning"].endswith(_few_inliers_warning(res["num_inliers"])), res["warning"]
         else:
-            assert re.fullmatch(rf"{_NOISE}|{_UNTRUSTED}|only \d+ predicted inlier\(s\) \(outlier probability < 0\.5\); "
-                                "need at least 5", res["reason"]), res["reason"]
+            assert re.fullmatch(
+                rf"{_NOISE}|{_UNTRUSTED}|only \d+ predicted inlier\(s\) \(outlier probability < 0\.5\); "
+                "need at least 5",
+                res["reason"],
+            ), res["reason"]
 
 
 def test_api_small_pure_noise_never_a_silent_pose(shipped):
@@ -310,8 +386,14 @@ def test_api_small_pure_noise_never_a_silent_pose(shipped):
     for seed in range(60):
         rng = np.random.default_rng(7000 + seed)
         n = (30, 50, 100, 150, 200, 300)[seed % 6]
-        res = estimate_relative_pose(rng.uniform(0, 640, (n, 2)), rng.uniform(0, 480, (n, 2)), K_A, K_B,
-                                     model=shipped, **_noise_side(shipped, seed, n))
+        res = estimate_relative_pose(
+            rng.uniform(0, 640, (n, 2)),
+            rng.uniform(0, 480, (n, 2)),
+            K_A,
+            K_B,
+            model=shipped,
+            **_noise_side(shipped, seed, n),
+        )
         assert_no_nan_pose(res)
         if res["success"]:
             assert res["num_inliers"] < nacnet.api.FEW_INLIERS
@@ -345,16 +427,19 @@ def test_api_few_inliers_warning_on_a_clean_scene(oracle):
     assert res["success"] and res["warning"] == ""
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(max_matches=3), "max_matches: expected an integer >= 8"),
-    (dict(max_matches=1.5), "max_matches"),
-    (dict(seed=-1), "seed: expected a non-negative integer"),
-    (dict(seed=1.5), "seed"),
-    (dict(min_inliers=0), "min_inliers: expected a positive integer"),
-    (dict(device="bogus"), "device: expected e.g. 'cpu'"),
-    (dict(device="meta"), "but the model is on 'cpu'"),
-    (dict(model=torch.nn.Linear(2, 2)), "model: expected a nacnet.NACNet"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(max_matches=3), "max_matches: expected an integer >= 8"),
+        (dict(max_matches=1.5), "max_matches"),
+        (dict(seed=-1), "seed: expected a non-negative integer"),
+        (dict(seed=1.5), "seed"),
+        (dict(min_inliers=0), "min_inliers: expected a positive integer"),
+        (dict(device="bogus"), "device: expected e.g. 'cpu'"),
+        (dict(device="meta"), "but the model is on 'cpu'"),
+        (dict(model=torch.nn.Linear(2, 2)), "model: expected a nacnet.NACNet"),
+    ],
+)
 def test_api_bad_options(model, kwargs, match):
     kwargs = {"model": model, **kwargs}
     with pytest.raises(ValueError, match=match.replace("(", r"\(").replace(")", r"\)").replace(".", r"\.")):
@@ -382,8 +467,10 @@ def test_batch_and_core_hostile_inputs(model, oracle):
         estimate_from_normalized(x[0], model)
     core = estimate_from_normalized(x, model)  # all matches at the principal point
     assert not bool(core["success"][0]) and torch.isnan(core["R"]).all()
-    assert core["reason"] == ["degenerate: the 20 inliers are collinear or coincide in view 0 (spread across their "
-                              "best-fit line 0.00e+00 normalized)"]  # no focal length given: no pixels
+    assert core["reason"] == [
+        "degenerate: the 20 inliers are collinear or coincide in view 0 (spread across their "
+        "best-fit line 0.00e+00 normalized)"
+    ]  # no focal length given: no pixels
 
 
 def test_api_100k_matches_subsampled_with_a_warning(model):
@@ -395,8 +482,9 @@ def test_api_100k_matches_subsampled_with_a_warning(model):
     seen = []
     hook = model.register_forward_pre_hook(lambda mod, args: seen.append(tuple(args[0]["x"].shape)))
     try:
-        with pytest.warns(UserWarning, match=re.escape(f"1 pair(s) have more than max_matches={MAX_MATCHES} matches "
-                                                       "(up to 100000)")):
+        with pytest.warns(
+            UserWarning, match=re.escape(f"1 pair(s) have more than max_matches={MAX_MATCHES} matches (up to 100000)")
+        ):
             res = estimate_relative_pose(k0, k1, K_A, K_B, model=model)
     finally:
         hook.remove()
@@ -405,8 +493,10 @@ def test_api_100k_matches_subsampled_with_a_warning(model):
     assert int((res["confidence"] > 0).sum()) == MAX_MATCHES
     assert seen and max(s[1] for s in seen) == MAX_MATCHES
     assert re.fullmatch(_NOISE, res["reason"]), res["reason"]  # uniform noise
-    assert res["warning"] == (f"the network ran on a random subset of {MAX_MATCHES} of the 100000 matches (seed 0); "
-                              "the others are scored by their Sampson distance to its E")
+    assert res["warning"] == (
+        f"the network ran on a random subset of {MAX_MATCHES} of the 100000 matches (seed 0); "
+        "the others are scored by their Sampson distance to its E"
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -434,8 +524,14 @@ def _write_oanet(path: Path, n_pairs: int = 3, drop: tuple[str, ...] = ()) -> Pa
             X1 = X @ R.T + t
             x = np.column_stack([X[:, :2] / X[:, 2:], X1[:, :2] / X1[:, 2:]])
             x = np.concatenate([x, rng.uniform(-0.8, 0.8, (40, 4))])
-            data = {"xs": x[None], "ys": np.zeros((100, 1)), "Rs": R, "ts": t[:, None],
-                    "ratios": rng.uniform(0.3, 1.0, 100), "mutuals": (rng.random(100) < 0.5).astype(float)}
+            data = {
+                "xs": x[None],
+                "ys": np.zeros((100, 1)),
+                "Rs": R,
+                "ts": t[:, None],
+                "ratios": rng.uniform(0.3, 1.0, 100),
+                "mutuals": (rng.random(100) < 0.5).astype(float),
+            }
             for k, g in groups.items():
                 g.create_dataset(str(i), data=np.asarray(data[k], np.float32))
     return path
@@ -456,13 +552,31 @@ def files(tmp_path_factory) -> dict[str, Path]:
     f["weights_empty"] = d / "empty.pt"
     f["weights_empty"].write_bytes(b"")
     f["weights_shape"] = d / "shape.pt"  # config says dim 32, tensors are dim 16
-    torch.save({"format": FORMAT, "format_version": 1, "model_conf": {"dim": 32, "num_res_blocks": 1, "num_nac_blocks": 2},
-                "state_dict": tiny_model().state_dict(), "meta": {}}, f["weights_shape"])
+    torch.save(
+        {
+            "format": FORMAT,
+            "format_version": 1,
+            "model_conf": {"dim": 32, "num_res_blocks": 1, "num_nac_blocks": 2},
+            "state_dict": tiny_model().state_dict(),
+            "meta": {},
+        },
+        f["weights_shape"],
+    )
     f["weights_badkey"] = d / "badkey.pt"
-    torch.save({"format": FORMAT, "format_version": 1, "model_conf": {"dim": 16, "width": 3},
-                "state_dict": tiny_model().state_dict(), "meta": {}}, f["weights_badkey"])
+    torch.save(
+        {
+            "format": FORMAT,
+            "format_version": 1,
+            "model_conf": {"dim": 16, "width": 3},
+            "state_dict": tiny_model().state_dict(),
+            "meta": {},
+        },
+        f["weights_badkey"],
+    )
     f["weights_newer"] = d / "newer.pt"
-    torch.save({"format": FORMAT, "format_version": 99, "model_conf": {}, "state_dict": {}, "meta": {}}, f["weights_newer"])
+    torch.save(
+        {"format": FORMAT, "format_version": 99, "model_conf": {}, "state_dict": {}, "meta": {}}, f["weights_newer"]
+    )
     f["weights_foreign"] = d / "foreign.pt"
     torch.save({"weights": torch.zeros(3)}, f["weights_foreign"])
     # images
@@ -500,8 +614,11 @@ def files(tmp_path_factory) -> dict[str, Path]:
     f["pairs_bad"].write_text("# a comment\n" + _pairs_line(c3="x") + "\n")
     f["pairs_other"] = d / "other_pairs.txt"
     f["pairs_other"].write_text(_pairs_line("other0.jpg", "other1.jpg") + "\n")
-    for name, lines in (("set_missing", [_pairs_line("gone.jpg")]), ("set_badpairs", ["a b c"]),
-                        ("set_corrupt", [_pairs_line()])):
+    for name, lines in (
+        ("set_missing", [_pairs_line("gone.jpg")]),
+        ("set_badpairs", ["a b c"]),
+        ("set_corrupt", [_pairs_line()]),
+    ):
         s = d / name
         s.mkdir()
         (s / "pairs.txt").write_text("\n".join(lines) + "\n")
@@ -542,17 +659,20 @@ def files(tmp_path_factory) -> dict[str, Path]:
 # 2. images
 
 
-@pytest.mark.parametrize("key, exc, match", [
-    ("missing", FileNotFoundError, "image not found"),
-    ("folder", ValueError, "image path is not a file"),
-    ("empty_img", ValueError, "image file is empty"),
-    ("trunc_jpg", ValueError, "corrupt or truncated JPEG"),
-    ("corrupt_jpg", ValueError, "corrupt or truncated JPEG"),
-    ("trunc_png", ValueError, "corrupt or truncated PNG file"),
-    ("crc_png", ValueError, "corrupt or truncated PNG file"),
-    ("trunc_tif", ValueError, "corrupt or truncated TIFF file"),
-    ("text_img", ValueError, "could not decode image (not an image"),
-])
+@pytest.mark.parametrize(
+    "key, exc, match",
+    [
+        ("missing", FileNotFoundError, "image not found"),
+        ("folder", ValueError, "image path is not a file"),
+        ("empty_img", ValueError, "image file is empty"),
+        ("trunc_jpg", ValueError, "corrupt or truncated JPEG"),
+        ("corrupt_jpg", ValueError, "corrupt or truncated JPEG"),
+        ("trunc_png", ValueError, "corrupt or truncated PNG file"),
+        ("crc_png", ValueError, "corrupt or truncated PNG file"),
+        ("trunc_tif", ValueError, "corrupt or truncated TIFF file"),
+        ("text_img", ValueError, "could not decode image (not an image"),
+    ],
+)
 def test_bad_image_files(files, capfd, key, exc, match):
     path = files.get(key, files["dir"] / "missing.jpg")
     with pytest.raises(exc) as info:
@@ -561,8 +681,9 @@ def test_bad_image_files(files, capfd, key, exc, match):
     assert capfd.readouterr().err == ""  # the codecs' own messages do not leak to stderr
 
 
-@pytest.mark.parametrize("key, shape", [("gray", (267, 400)), ("rgba", (267, 400)), ("16bit", (267, 400)),
-                                        ("tiny", (16, 16))])
+@pytest.mark.parametrize(
+    "key, shape", [("gray", (267, 400)), ("rgba", (267, 400)), ("16bit", (267, 400)), ("tiny", (16, 16))]
+)
 def test_image_formats_are_read(files, key, shape):
     gray, scale = load_image(files[key])
     assert gray.shape == shape and gray.dtype == np.uint8 and np.all(scale == 1)
@@ -593,26 +714,49 @@ def _cli_cases(f: dict[str, Path]) -> dict[str, tuple[list, str]]:
     h5 = ["benchmark", "--methods", "opencv-ransac", "--data"]
     return {
         # estimate: images
-        "estimate missing image": (["estimate", f["dir"] / "nope.jpg", DEMO1, "--weights", f["weights"]],
-                                   "image not found"),
-        "estimate folder as image": (["estimate", f["folder"], DEMO1, "--weights", f["weights"]], "image path is not a file"),
+        "estimate missing image": (
+            ["estimate", f["dir"] / "nope.jpg", DEMO1, "--weights", f["weights"]],
+            "image not found",
+        ),
+        "estimate folder as image": (
+            ["estimate", f["folder"], DEMO1, "--weights", f["weights"]],
+            "image path is not a file",
+        ),
         "estimate empty image": (["estimate", f["empty_img"], DEMO1, "--weights", f["weights"]], "image file is empty"),
-        "estimate truncated JPEG": (["estimate", DEMO0, f["trunc_jpg"], "--weights", f["weights"], "--no-cache"],
-                                    "corrupt or truncated JPEG"),
-        "estimate corrupt JPEG": (["estimate", f["corrupt_jpg"], DEMO1, "--weights", f["weights"], "--no-cache"],
-                                  "corrupt or truncated JPEG"),
-        "estimate truncated PNG": (["estimate", f["trunc_png"], DEMO1, "--weights", f["weights"], "--no-cache"],
-                                   "corrupt or truncated PNG"),
-        "estimate text file as image": (["estimate", f["text_img"], DEMO1, "--weights", f["weights"]], "could not decode"),
+        "estimate truncated JPEG": (
+            ["estimate", DEMO0, f["trunc_jpg"], "--weights", f["weights"], "--no-cache"],
+            "corrupt or truncated JPEG",
+        ),
+        "estimate corrupt JPEG": (
+            ["estimate", f["corrupt_jpg"], DEMO1, "--weights", f["weights"], "--no-cache"],
+            "corrupt or truncated JPEG",
+        ),
+        "estimate truncated PNG": (
+            ["estimate", f["trunc_png"], DEMO1, "--weights", f["weights"], "--no-cache"],
+            "corrupt or truncated PNG",
+        ),
+        "estimate text file as image": (
+            ["estimate", f["text_img"], DEMO1, "--weights", f["weights"]],
+            "could not decode",
+        ),
         # estimate: pairs, weights, intrinsics, outputs, device
-        "estimate malformed pairs.txt": (est + ["--pairs", f["pairs_bad"]], f"{f['pairs_bad']}, line 2: non-numeric value 'x'"),
+        "estimate malformed pairs.txt": (
+            est + ["--pairs", f["pairs_bad"]],
+            f"{f['pairs_bad']}, line 2: non-numeric value 'x'",
+        ),
         "estimate pairs.txt is a folder": (est + ["--pairs", f["folder"]], "pairs file expected, got a folder"),
         "estimate pairs.txt missing": (est + ["--pairs", f["dir"] / "nope.txt"], "pairs file not found"),
         "estimate pairs.txt without the pair": (est + ["--pairs", f["pairs_other"]], "no line lists"),
         "estimate corrupt weights": (est[:3] + ["--weights", f["weights_junk"]], "not a readable nacnet weights file"),
-        "estimate truncated weights": (est[:3] + ["--weights", f["weights_trunc"]], "not a readable nacnet weights file"),
+        "estimate truncated weights": (
+            est[:3] + ["--weights", f["weights_trunc"]],
+            "not a readable nacnet weights file",
+        ),
         "estimate empty weights": (est[:3] + ["--weights", f["weights_empty"]], "the file is empty"),
-        "estimate weights of another config": (est[:3] + ["--weights", f["weights_shape"]], "do not fit the model config"),
+        "estimate weights of another config": (
+            est[:3] + ["--weights", f["weights_shape"]],
+            "do not fit the model config",
+        ),
         "estimate weights with unknown conf key": (est[:3] + ["--weights", f["weights_badkey"]], "invalid model_conf"),
         "estimate weights missing": (est[:3] + ["--weights", f["dir"] / "nope.pt"], "weights file not found"),
         "estimate weights unknown name": (est[:3] + ["--weights", "no-such-weights"], "no shipped weights named"),
@@ -627,12 +771,20 @@ def _cli_cases(f: dict[str, Path]) -> dict[str, tuple[list, str]]:
         "estimate --max-keypoints 0": (est + ["--max-keypoints", "0"], "max_keypoints: expected a positive integer"),
         "estimate --max-size 0": (est + ["--max-size", "0"], "max_size: expected a positive integer"),
         # demo
-        "demo corrupt weights": (["demo", "--weights", f["weights_junk"], "--out", f["dir"] / "demo"], "not a readable"),
+        "demo corrupt weights": (
+            ["demo", "--weights", f["weights_junk"], "--out", f["dir"] / "demo"],
+            "not a readable",
+        ),
         "demo --out is a file": (["demo", "--weights", f["weights"], "--out", f["a_file"]], "--out: not a folder"),
-        "demo --out under a file": (["demo", "--weights", f["weights"], "--out", f["a_file"] / "d"], "--out: cannot write"),
+        "demo --out under a file": (
+            ["demo", "--weights", f["weights"], "--out", f["a_file"] / "d"],
+            "--out: cannot write",
+        ),
         # benchmark
-        "benchmark unknown method": (["benchmark", "--data", f["h5"], "--methods", "bogus"] + bench,
-                                     "unknown method 'bogus'"),
+        "benchmark unknown method": (
+            ["benchmark", "--data", f["h5"], "--methods", "bogus"] + bench,
+            "unknown method 'bogus'",
+        ),
         "benchmark missing data": (h5 + [f["dir"] / "nope"] + bench, "data not found"),
         "benchmark data not a set or HDF5": (h5 + [f["weights"]] + bench, "expected an image-pair folder"),
         "benchmark HDF5 missing keys": (h5 + [f["h5_no_Rs"]] + bench, "missing group(s) ['Rs']"),
@@ -642,39 +794,80 @@ def _cli_cases(f: dict[str, Path]) -> dict[str, tuple[list, str]]:
         "benchmark malformed pairs.txt": (h5 + [f["set_badpairs"]] + bench, "pairs.txt, line 1: expected 38 columns"),
         "benchmark set with a missing image": (h5 + [f["set_missing"]] + bench, "gone.jpg"),
         "benchmark set with a corrupt image": (h5 + [f["set_corrupt"]] + bench, "corrupt or truncated JPEG"),
-        "benchmark weights of another config": (["benchmark", "--data", f["h5"], "--methods", "nacnet", "--weights",
-                                                 f["weights_shape"]] + bench, "do not fit"),
-        "benchmark --out is a file": (h5 + [f["h5"], "--out", f["a_file"], "--no-progress", "--assume-focal", "1000"],
-                                      "--out: not a folder"),
+        "benchmark weights of another config": (
+            ["benchmark", "--data", f["h5"], "--methods", "nacnet", "--weights", f["weights_shape"]] + bench,
+            "do not fit",
+        ),
+        "benchmark --out is a file": (
+            h5 + [f["h5"], "--out", f["a_file"], "--no-progress", "--assume-focal", "1000"],
+            "--out: not a folder",
+        ),
         # train
-        "train unknown override key": (["train", "--config", "cpu-stage1", "train.lrr=3", "--print-config"],
-                                       "unknown config key 'train.lrr'; did you mean 'lr'?"),
-        "train unknown key in YAML": (["train", "--config", f["yaml_badkey"], "--print-config"],
-                                      "unknown config key 'train.stepz'"),
+        "train unknown override key": (
+            ["train", "--config", "cpu-stage1", "train.lrr=3", "--print-config"],
+            "unknown config key 'train.lrr'; did you mean 'lr'?",
+        ),
+        "train unknown key in YAML": (
+            ["train", "--config", f["yaml_badkey"], "--print-config"],
+            "unknown config key 'train.stepz'",
+        ),
         "train invalid YAML": (["train", "--config", f["yaml_invalid"], "--print-config"], "not valid YAML"),
         "train missing config": (["train", "--config", f["dir"] / "nope.yaml"], "config file not found"),
-        "train bad override value": (["train", "--config", "cpu-stage1", "train.steps=abc", "--print-config"],
-                                     "expected an integer"),
-        "train override without =": (["train", "--config", "cpu-stage1", "oops", "--print-config"], "expected key=value"),
-        "train HDF5 source missing keys": (["train", "--config", f["yaml_h5_no_Rs"], "--out", f["dir"] / "run_h5"],
-                                           "missing group(s) ['Rs']"),
-        "train init_from corrupt weights": (["train", "--config", f["yaml_init_junk"], "--out", f["dir"] / "run_init"],
-                                            "not a readable nacnet weights file"),
+        "train bad override value": (
+            ["train", "--config", "cpu-stage1", "train.steps=abc", "--print-config"],
+            "expected an integer",
+        ),
+        "train override without =": (
+            ["train", "--config", "cpu-stage1", "oops", "--print-config"],
+            "expected key=value",
+        ),
+        "train HDF5 source missing keys": (
+            ["train", "--config", f["yaml_h5_no_Rs"], "--out", f["dir"] / "run_h5"],
+            "missing group(s) ['Rs']",
+        ),
+        "train init_from corrupt weights": (
+            ["train", "--config", f["yaml_init_junk"], "--out", f["dir"] / "run_init"],
+            "not a readable nacnet weights file",
+        ),
         # prepare
-        "prepare set with a missing image": (["prepare", "--from", "pairs", f["set_missing"], "--out",
-                                              f["dir"] / "p.hdf5", "--no-progress"], "gone.jpg"),
-        "prepare malformed pairs.txt": (["prepare", "--from", "pairs", f["set_badpairs"], "--out", f["dir"] / "p.hdf5",
-                                         "--no-progress"], "pairs.txt, line 1"),
-        "prepare set with a corrupt image": (["prepare", "--from", "pairs", f["set_corrupt"], "--out",
-                                              f["dir"] / "p.hdf5", "--no-progress"], "corrupt or truncated JPEG"),
-        "prepare output folder missing": (["prepare", "--from", "pairs", DEMO_DIR, "--out", f["dir"] / "no" / "p.hdf5",
-                                           "--no-progress"], "output folder does not exist"),
-        "prepare output under a file": (["prepare", "--from", "pairs", DEMO_DIR, "--out", f["a_file"] / "x.hdf5",
-                                         "--no-progress"], "is a file, not a folder"),
-        "prepare output exists": (["prepare", "--from", "pairs", DEMO_DIR, "--out", f["h5"], "--no-progress"],
-                                  "output exists"),
-        "prepare not a COLMAP model": (["prepare", "--from", "colmap", f["folder"], "--images", f["folder"], "--out",
-                                        f["dir"] / "c.hdf5", "--no-progress"], "not a COLMAP model folder"),
+        "prepare set with a missing image": (
+            ["prepare", "--from", "pairs", f["set_missing"], "--out", f["dir"] / "p.hdf5", "--no-progress"],
+            "gone.jpg",
+        ),
+        "prepare malformed pairs.txt": (
+            ["prepare", "--from", "pairs", f["set_badpairs"], "--out", f["dir"] / "p.hdf5", "--no-progress"],
+            "pairs.txt, line 1",
+        ),
+        "prepare set with a corrupt image": (
+            ["prepare", "--from", "pairs", f["set_corrupt"], "--out", f["dir"] / "p.hdf5", "--no-progress"],
+            "corrupt or truncated JPEG",
+        ),
+        "prepare output folder missing": (
+            ["prepare", "--from", "pairs", DEMO_DIR, "--out", f["dir"] / "no" / "p.hdf5", "--no-progress"],
+            "output folder does not exist",
+        ),
+        "prepare output under a file": (
+            ["prepare", "--from", "pairs", DEMO_DIR, "--out", f["a_file"] / "x.hdf5", "--no-progress"],
+            "is a file, not a folder",
+        ),
+        "prepare output exists": (
+            ["prepare", "--from", "pairs", DEMO_DIR, "--out", f["h5"], "--no-progress"],
+            "output exists",
+        ),
+        "prepare not a COLMAP model": (
+            [
+                "prepare",
+                "--from",
+                "colmap",
+                f["folder"],
+                "--images",
+                f["folder"],
+                "--out",
+                f["dir"] / "c.hdf5",
+                "--no-progress",
+            ],
+            "not a COLMAP model folder",
+        ),
         # export
         "export under a file": (["export", f["a_file"] / "x.onnx", "--weights", f["weights"]], "OUT: cannot write"),
         "export wrong suffix": (["export", f["dir"] / "x.txt", "--weights", f["weights"]], "ending in .onnx"),
@@ -682,11 +875,43 @@ def _cli_cases(f: dict[str, Path]) -> dict[str, tuple[list, str]]:
     }
 
 
-CLI_CASE_NAMES = list(_cli_cases({k: Path("/") for k in (
-    "weights", "dir", "folder", "empty_img", "trunc_jpg", "corrupt_jpg", "trunc_png", "text_img", "pairs_bad",
-    "pairs_other", "weights_junk", "weights_trunc", "weights_empty", "weights_shape", "weights_badkey", "a_file", "h5", "h5_no_Rs",
-    "h5_trunc", "h5_text", "h5_no_ratios", "set_badpairs", "set_missing", "set_corrupt", "yaml_badkey",
-    "yaml_invalid", "yaml_h5_no_Rs", "yaml_init_junk")}))
+CLI_CASE_NAMES = list(
+    _cli_cases(
+        {
+            k: Path("/")
+            for k in (
+                "weights",
+                "dir",
+                "folder",
+                "empty_img",
+                "trunc_jpg",
+                "corrupt_jpg",
+                "trunc_png",
+                "text_img",
+                "pairs_bad",
+                "pairs_other",
+                "weights_junk",
+                "weights_trunc",
+                "weights_empty",
+                "weights_shape",
+                "weights_badkey",
+                "a_file",
+                "h5",
+                "h5_no_Rs",
+                "h5_trunc",
+                "h5_text",
+                "h5_no_ratios",
+                "set_badpairs",
+                "set_missing",
+                "set_corrupt",
+                "yaml_badkey",
+                "yaml_invalid",
+                "yaml_h5_no_Rs",
+                "yaml_init_junk",
+            )
+        }
+    )
+)
 
 
 def assert_one_line_error(rc: int, err: str, command: str, fragment: str) -> None:
@@ -718,8 +943,19 @@ def test_cli_export_to_unwritable_folder(files, capfd):
 
 @pytest.mark.parametrize("key", ["gray", "rgba", "16bit"])
 def test_cli_estimate_image_formats_run(files, capfd, key, tmp_path):
-    rc = main(["estimate", str(files[key]), str(files["small"]), "--weights", str(files["weights"]), "--K0",
-               "360 360 199.5 133", "--json", str(tmp_path / "r.json")])
+    rc = main(
+        [
+            "estimate",
+            str(files[key]),
+            str(files["small"]),
+            "--weights",
+            str(files["weights"]),
+            "--K0",
+            "360 360 199.5 133",
+            "--json",
+            str(tmp_path / "r.json"),
+        ]
+    )
     out, err = capfd.readouterr()
     res = json.loads((tmp_path / "r.json").read_text())
     assert res["num_matches"] > 100 and "Traceback" not in err
@@ -729,8 +965,18 @@ def test_cli_estimate_image_formats_run(files, capfd, key, tmp_path):
 
 
 def test_cli_estimate_tiny_image_exit_1(files, capfd):
-    rc = main(["estimate", str(files["tiny"]), str(files["tiny"]), "--weights", str(files["weights"]), "--K0",
-               "20 20 7.5 7.5", "--no-cache"])
+    rc = main(
+        [
+            "estimate",
+            str(files["tiny"]),
+            str(files["tiny"]),
+            "--weights",
+            str(files["weights"]),
+            "--K0",
+            "20 20 7.5 7.5",
+            "--no-cache",
+        ]
+    )
     err = capfd.readouterr().err.strip().splitlines()
     assert rc == 1 and len(err) == 1 and err[0].startswith("nacnet estimate: no pose: only ") and "match(es)" in err[0]
 
@@ -741,7 +987,9 @@ def test_cli_estimate_huge_image_is_resized_with_a_note(files, capfd, tmp_path):
     big = tmp_path / "huge.jpg"
     g = np.tile(np.linspace(0, 255, 8000, dtype=np.float32).astype(np.uint8), (6000, 1))
     cv2.imwrite(str(big), g, [cv2.IMWRITE_JPEG_QUALITY, 50])
-    rc = main(["estimate", str(big), str(DEMO1), "--weights", str(files["weights"]), "--no-cache", "--max-size", "1024"])
+    rc = main(
+        ["estimate", str(big), str(DEMO1), "--weights", str(files["weights"]), "--no-cache", "--max-size", "1024"]
+    )
     out, err = capfd.readouterr()
     assert rc in (0, 1) and "Traceback" not in err
     assert "note: image0 is 8000x6000 px: SIFT ran on a copy resized to 1024 px long side" in out
@@ -750,21 +998,36 @@ def test_cli_estimate_huge_image_is_resized_with_a_note(files, capfd, tmp_path):
 # ----------------------------------------------------------------------------------------------
 # 2. the CLI as real processes (a subset: what only a real process shows)
 
-SUBPROCESS_CASES = ["estimate corrupt JPEG", "estimate truncated PNG", "train invalid YAML",
-                    "benchmark unknown method", "export under a file"]
+SUBPROCESS_CASES = [
+    "estimate corrupt JPEG",
+    "estimate truncated PNG",
+    "train invalid YAML",
+    "benchmark unknown method",
+    "export under a file",
+]
 
 
 @pytest.fixture(scope="module")
 def subprocess_results(files) -> dict[str, subprocess.CompletedProcess]:
     """The subset run as ``python -m nacnet ...``, two at a time (each pays the imports)."""
     cases = _cli_cases(files)
-    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
-           "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+        "OMP_NUM_THREADS": "1",
+        "OMP_WAIT_POLICY": "PASSIVE",
+    }
 
     def run(name):
         argv = [str(a) for a in cases[name][0]]
-        return name, subprocess.run([sys.executable, "-m", "nacnet", *argv], capture_output=True, text=True,
-                                    timeout=300, cwd=files["dir"], env=env)
+        return name, subprocess.run(
+            [sys.executable, "-m", "nacnet", *argv],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=files["dir"],
+            env=env,
+        )
 
     with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
         return dict(pool.map(run, SUBPROCESS_CASES))
@@ -784,17 +1047,20 @@ def test_cli_user_error_in_a_real_process(files, subprocess_results, case):
 # 3. files and data sources
 
 
-@pytest.mark.parametrize("lines, match", [
-    (["a b c"], "line 1: expected 38 columns"),
-    ([_pairs_line(c5="x")], "line 1: non-numeric value 'x' in columns 3-38"),
-    ([_pairs_line(c5="nan")], "line 1: non-finite value 'nan' in column 6"),
-    ([_pairs_line(c4="0")], "line 1: K0 is singular or invalid: focal lengths must be positive"),
-    ([_pairs_line(c13="-919.8")], "line 1: K1 is singular or invalid"),
-    ([_pairs_line(c22="5")], "line 1: T_0to1's rotation is not a rotation matrix"),
-    ([_pairs_line(c25="0", c29="0", c33="0")], "line 1: T_0to1 has zero translation"),
-    ([_pairs_line(c2="1")], "line 1: nonzero EXIF rotation flags"),
-    ([_pairs_line(), "# comment", "", _pairs_line(c7="1")], "line 4: K0 must be upper triangular"),
-])
+@pytest.mark.parametrize(
+    "lines, match",
+    [
+        (["a b c"], "line 1: expected 38 columns"),
+        ([_pairs_line(c5="x")], "line 1: non-numeric value 'x' in columns 3-38"),
+        ([_pairs_line(c5="nan")], "line 1: non-finite value 'nan' in column 6"),
+        ([_pairs_line(c4="0")], "line 1: K0 is singular or invalid: focal lengths must be positive"),
+        ([_pairs_line(c13="-919.8")], "line 1: K1 is singular or invalid"),
+        ([_pairs_line(c22="5")], "line 1: T_0to1's rotation is not a rotation matrix"),
+        ([_pairs_line(c25="0", c29="0", c33="0")], "line 1: T_0to1 has zero translation"),
+        ([_pairs_line(c2="1")], "line 1: nonzero EXIF rotation flags"),
+        ([_pairs_line(), "# comment", "", _pairs_line(c7="1")], "line 4: K0 must be upper triangular"),
+    ],
+)
 def test_malformed_pairs_file_names_file_and_line(tmp_path, lines, match):
     p = tmp_path / "pairs.txt"
     p.write_text("\n".join(lines) + "\n")
@@ -834,17 +1100,20 @@ def test_image_pair_dataset_bad_folders(files, tmp_path):
         ImagePairDataset(empty)
 
 
-@pytest.mark.parametrize("key, kwargs, exc, match", [
-    ("missing", {}, FileNotFoundError, "HDF5 file not found"),
-    ("folder", {}, ValueError, "not a file"),
-    ("h5_text", {}, ValueError, "cannot open as HDF5"),
-    ("h5_trunc", {}, ValueError, "the file is truncated"),
-    ("h5_no_Rs", {}, ValueError, "missing group(s) ['Rs']"),
-    ("h5_missing_pair", {}, ValueError, "group 'ts' holds 2 pairs but 'xs' holds 3"),
-    ("h5_no_ratios", {"ratio_threshold": 0.8}, ValueError, "needs the 'ratios' group"),
-    ("h5", {"ratio_threshold": float("nan")}, ValueError, "ratio_threshold: expected a positive number"),
-    ("h5", {"max_matches": 0}, ValueError, "max_matches: expected a positive integer"),
-])
+@pytest.mark.parametrize(
+    "key, kwargs, exc, match",
+    [
+        ("missing", {}, FileNotFoundError, "HDF5 file not found"),
+        ("folder", {}, ValueError, "not a file"),
+        ("h5_text", {}, ValueError, "cannot open as HDF5"),
+        ("h5_trunc", {}, ValueError, "the file is truncated"),
+        ("h5_no_Rs", {}, ValueError, "missing group(s) ['Rs']"),
+        ("h5_missing_pair", {}, ValueError, "group 'ts' holds 2 pairs but 'xs' holds 3"),
+        ("h5_no_ratios", {"ratio_threshold": 0.8}, ValueError, "needs the 'ratios' group"),
+        ("h5", {"ratio_threshold": float("nan")}, ValueError, "ratio_threshold: expected a positive number"),
+        ("h5", {"max_matches": 0}, ValueError, "max_matches: expected a positive integer"),
+    ],
+)
 def test_oanet_hdf5_bad_files(files, key, kwargs, exc, match):
     path = files.get(key, files["dir"] / "nope.hdf5")
     with pytest.raises(exc) as info:
@@ -863,19 +1132,22 @@ def test_oanet_hdf5_bad_dataset_inside(files, tmp_path):
         ds[1]
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(num_matches=(10, 5)), "num_matches: low must not exceed high"),
-    (dict(num_matches=(0, 5)), "num_matches: expected values >= 1"),
-    (dict(num_matches="many"), "num_matches: expected a (low, high) pair"),
-    (dict(inlier_ratio=(float("nan"), 0.5)), "inlier_ratio: expected a finite number"),
-    (dict(inlier_ratio=(0.0, 0.5)), "inlier_ratio: expected a range inside (0, 1]"),
-    (dict(noise_sigma_px=(-1.0, 1.0)), "noise_sigma_px: expected non-negative values"),
-    (dict(max_rotation_deg=float("inf")), "max_rotation_deg: expected a finite number"),
-    (dict(focal_range=(0.0, 100.0)), "focal_range: expected positive values"),
-    (dict(image_sizes=((0, 480),)), "image_sizes"),
-    (dict(outlier_mix={"uniforn": 1.0}), "outlier_mix"),
-    (dict(mutual_prob_inlier=2.0), "mutual_prob_inlier: expected a probability"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(num_matches=(10, 5)), "num_matches: low must not exceed high"),
+        (dict(num_matches=(0, 5)), "num_matches: expected values >= 1"),
+        (dict(num_matches="many"), "num_matches: expected a (low, high) pair"),
+        (dict(inlier_ratio=(float("nan"), 0.5)), "inlier_ratio: expected a finite number"),
+        (dict(inlier_ratio=(0.0, 0.5)), "inlier_ratio: expected a range inside (0, 1]"),
+        (dict(noise_sigma_px=(-1.0, 1.0)), "noise_sigma_px: expected non-negative values"),
+        (dict(max_rotation_deg=float("inf")), "max_rotation_deg: expected a finite number"),
+        (dict(focal_range=(0.0, 100.0)), "focal_range: expected positive values"),
+        (dict(image_sizes=((0, 480),)), "image_sizes"),
+        (dict(outlier_mix={"uniforn": 1.0}), "outlier_mix"),
+        (dict(mutual_prob_inlier=2.0), "mutual_prob_inlier: expected a probability"),
+    ],
+)
 def test_synthetic_config_bad_values(kwargs, match):
     with pytest.raises(ValueError) as info:
         SyntheticConfig(**kwargs)
@@ -889,17 +1161,20 @@ def test_synthetic_config_from_dict_errors():
         SyntheticConfig.from_dict([("num_matches", [1, 2])])
 
 
-@pytest.mark.parametrize("key, exc, match", [
-    ("weights_junk", ValueError, "not a file written by torch.save"),
-    ("weights_trunc", ValueError, "corrupt or truncated?"),
-    ("weights_empty", ValueError, "the file is empty"),
-    ("weights_shape", ValueError, "do not fit the model config"),
-    ("weights_badkey", ValueError, "invalid model_conf"),
-    ("weights_newer", ValueError, "newer than this nacnet supports"),
-    ("weights_foreign", ValueError, "not a nacnet weights file"),
-    ("missing", FileNotFoundError, "weights file not found"),
-    ("folder", IsADirectoryError, "got a directory"),
-])
+@pytest.mark.parametrize(
+    "key, exc, match",
+    [
+        ("weights_junk", ValueError, "not a file written by torch.save"),
+        ("weights_trunc", ValueError, "corrupt or truncated?"),
+        ("weights_empty", ValueError, "the file is empty"),
+        ("weights_shape", ValueError, "do not fit the model config"),
+        ("weights_badkey", ValueError, "invalid model_conf"),
+        ("weights_newer", ValueError, "newer than this nacnet supports"),
+        ("weights_foreign", ValueError, "not a nacnet weights file"),
+        ("missing", FileNotFoundError, "weights file not found"),
+        ("folder", IsADirectoryError, "got a directory"),
+    ],
+)
 def test_bad_weights_files(files, key, exc, match):
     path = files.get(key, files["dir"] / "nope.pt")
     with pytest.raises(exc) as info:
@@ -914,15 +1189,33 @@ def test_bad_weights_files(files, key, exc, match):
 def _tiny_train_raw(steps: int, **train) -> dict:
     """A dim-16 model on 32 small synthetic pairs, one thread, no progress bar or TensorBoard."""
     return {
-        "name": "hostile", "seed": 3,
+        "name": "hostile",
+        "seed": 3,
         "model": {"dim": 16, "num_res_blocks": 1, "num_nac_blocks": 2, "mute_noise": True},
         "loss": {"blocks": "all", "noise": False},
-        "data": {"train": {"sources": {"syn": {"type": "synthetic", "num_pairs": 32, "seed": 11,
-                                               "config": {"num_matches": [60, 120]}}},
-                           "max_matches": 100, "clean_inliers": True},
-                 "val": {"sources": {}, "batch_size": 4}},
-        "train": {"steps": steps, "batch_size": 4, "lr": 1e-3, "val_every": 0, "checkpoint_every": 5,
-                  "log_every": 5, "threads": 1, "progress": False, "tensorboard": False, "device": "cpu", **train},
+        "data": {
+            "train": {
+                "sources": {
+                    "syn": {"type": "synthetic", "num_pairs": 32, "seed": 11, "config": {"num_matches": [60, 120]}}
+                },
+                "max_matches": 100,
+                "clean_inliers": True,
+            },
+            "val": {"sources": {}, "batch_size": 4},
+        },
+        "train": {
+            "steps": steps,
+            "batch_size": 4,
+            "lr": 1e-3,
+            "val_every": 0,
+            "checkpoint_every": 5,
+            "log_every": 5,
+            "threads": 1,
+            "progress": False,
+            "tensorboard": False,
+            "device": "cpu",
+            **train,
+        },
     }
 
 
@@ -971,9 +1264,16 @@ _pix = st.floats(-1e4, 1e4, allow_nan=False, allow_infinity=False, width=64)
 
 
 @PROPS
-@given(n=st.integers(0, 60), data=st.data(), f=st.floats(1.0, 1e5), cx=st.floats(-1e3, 1e3),
-       skew=st.floats(-5.0, 5.0), oracle_model=st.booleans(), repeat=st.booleans(),
-       exponent=st.sampled_from([0, 0, 0, 3, 20, 300]))
+@given(
+    n=st.integers(0, 60),
+    data=st.data(),
+    f=st.floats(1.0, 1e5),
+    cx=st.floats(-1e3, 1e3),
+    skew=st.floats(-5.0, 5.0),
+    oracle_model=st.booleans(),
+    repeat=st.booleans(),
+    exponent=st.sampled_from([0, 0, 0, 3, 20, 300]),
+)
 def test_property_api_never_crashes_never_nan_pose(n, data, f, cx, skew, oracle_model, repeat, exponent):
     """Any finite input with a valid K: a result dict that never presents NaN as a pose, or (only
     for keypoints far beyond any image, here scaled by 10**exponent) the ValueError on their
@@ -1047,9 +1347,13 @@ def test_property_geometry_float32_finite(x, data, aa, t):
 
 
 @PROPS
-@given(x=st.integers(1, 40).flatmap(lambda n: arrays(np.float64, (n, 4), elements=st.floats(-2, 2, width=64))),
-       pts=st.integers(1, 20).flatmap(lambda n: arrays(np.float64, (n, 3), elements=st.floats(-1, 1, width=64))),
-       noise=st.floats(0.0, 3e-3), aa=_rot, t=_trans)
+@given(
+    x=st.integers(1, 40).flatmap(lambda n: arrays(np.float64, (n, 4), elements=st.floats(-2, 2, width=64))),
+    pts=st.integers(1, 20).flatmap(lambda n: arrays(np.float64, (n, 3), elements=st.floats(-1, 1, width=64))),
+    noise=st.floats(0.0, 3e-3),
+    aa=_rot,
+    t=_trans,
+)
 def test_property_inlier_labels_consistent(x, pts, noise, aa, t):
     """SPEC labels on random matches plus noisy projections of 3D points: finite noise-free
     points; every inlier's noise-free point is on the geometry and within the threshold (mean

@@ -11,8 +11,8 @@ import warnings
 
 import numpy as np
 import pytest
-
 from helpers import scene_np, tiny_model
+
 from nacnet.api import estimate_relative_pose, estimate_relative_pose_batch
 from nacnet.hybrid import HybridOptions, count_in_front, estimate_from_scores, select_matches
 
@@ -130,8 +130,9 @@ def test_constant_scores_give_plain_poselib(selection, prosac):
     opts = HybridOptions(selection=selection, fraction=0.3, min_prob=0.5, prosac=prosac, threshold_px=0.75)
     res = estimate_from_scores(k0, k1, K, K, np.full(len(k0), 0.5), options=opts, seed=7)
     cam = {"model": "PINHOLE", "width": 641, "height": 481, "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
-    pose, info = poselib.estimate_relative_pose(k0, k1, cam, cam, {"max_epipolar_error": 0.75, "seed": 7,
-                                                                  "progressive_sampling": prosac}, {})
+    pose, info = poselib.estimate_relative_pose(
+        k0, k1, cam, cam, {"max_epipolar_error": 0.75, "seed": 7, "progressive_sampling": prosac}, {}
+    )
     assert res["num_selected"] == len(k0)
     assert np.allclose(res["R"], pose.R, atol=1e-12)
     assert np.allclose(res["t"], pose.t / np.linalg.norm(pose.t), atol=1e-12)
@@ -145,15 +146,16 @@ def test_ranked_prosac_equals_poselib_on_hand_sorted_matches():
     k0, k1, R, t, labels = pixel_pair(seed=12, outliers=0.5)
     rng = np.random.default_rng(5)
     scores = np.round(np.where(labels, 0.7, 0.3) + 0.2 * rng.normal(size=len(labels)), 2)  # with ties
-    res = estimate_from_scores(k0, k1, K, K, scores, options=HybridOptions(selection="top", fraction=0.5,
-                                                                          min_selected=1), seed=11)
+    res = estimate_from_scores(
+        k0, k1, K, K, scores, options=HybridOptions(selection="top", fraction=0.5, min_selected=1), seed=11
+    )
     order = sorted(range(len(scores)), key=lambda i: -scores[i])
     kth = sorted(scores, reverse=True)[int(np.ceil(0.5 * len(scores))) - 1]
     order = [i for i in order if scores[i] >= kth]  # the top half, ties at the cut kept
     cam = {"model": "PINHOLE", "width": 641, "height": 481, "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
-    pose, info = poselib.estimate_relative_pose(k0[order], k1[order], cam, cam,
-                                                {"max_epipolar_error": 0.5, "seed": 11,
-                                                 "progressive_sampling": True}, {})
+    pose, info = poselib.estimate_relative_pose(
+        k0[order], k1[order], cam, cam, {"max_epipolar_error": 0.5, "seed": 11, "progressive_sampling": True}, {}
+    )
     assert res["num_selected"] == len(order)
     assert np.allclose(res["R"], pose.R, atol=1e-12)
     assert np.allclose(res["t"], pose.t / np.linalg.norm(pose.t), atol=1e-12)
@@ -180,19 +182,28 @@ def test_deterministic_with_a_seed():
     runs = [estimate_from_scores(k0, k1, K, K, scores, options=opts, seed=s) for s in (0, 0, 1, 2, 3)]
     assert np.array_equal(runs[0]["R"], runs[1]["R"]) and np.array_equal(runs[0]["inliers"], runs[1]["inliers"])
     assert len({r["ransac_iterations"] for r in runs[1:]}) > 1 or any(
-        not np.array_equal(r["inliers"], runs[0]["inliers"]) for r in runs[2:])
+        not np.array_equal(r["inliers"], runs[0]["inliers"]) for r in runs[2:]
+    )
 
 
 def test_opencv_solver_matches_opencv_usac():
     import cv2
 
     k0, k1, R, t, _ = pixel_pair(seed=5, outliers=0.3)
-    res = estimate_from_scores(k0, k1, K, K, np.full(len(k0), 0.5),
-                               options=HybridOptions(selection="all", solver="opencv"))
+    res = estimate_from_scores(
+        k0, k1, K, K, np.full(len(k0), 0.5), options=HybridOptions(selection="all", solver="opencv")
+    )
     x0 = cv2.undistortPoints(k0.reshape(-1, 1, 2), K, None).reshape(-1, 2)
     x1 = cv2.undistortPoints(k1.reshape(-1, 1, 2), K, None).reshape(-1, 2)
-    E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), method=cv2.USAC_DEFAULT, prob=0.999,
-                                   threshold=0.5 / np.mean([K[0, 0], K[1, 1]]), maxIters=1000)
+    E, mask = cv2.findEssentialMat(
+        x0,
+        x1,
+        np.eye(3),
+        method=cv2.USAC_DEFAULT,
+        prob=0.999,
+        threshold=0.5 / np.mean([K[0, 0], K[1, 1]]),
+        maxIters=1000,
+    )
     _, R_cv, t_cv, _ = cv2.recoverPose(E, x0, x1, np.eye(3), mask=mask.copy())
     assert res["success"] and res["solver"] == "opencv" and res["ransac_iterations"] is None
     assert np.allclose(res["R"], R_cv, atol=1e-9) and np.allclose(res["t"], t_cv.ravel(), atol=1e-9)
@@ -222,8 +233,9 @@ def test_batch_hybrid_equals_single_pair_calls():
     model = tiny_model()
     pairs = [pixel_pair(seed=s, n=n, outliers=0.3) for s, n in ((10, 200), (11, 150))]
     singles = [estimate_relative_pose(p[0], p[1], K, K, model=model, mode="hybrid", seed=3) for p in pairs]
-    batch = estimate_relative_pose_batch([p[0] for p in pairs], [p[1] for p in pairs], K, K, model=model,
-                                         mode="hybrid", seed=3)
+    batch = estimate_relative_pose_batch(
+        [p[0] for p in pairs], [p[1] for p in pairs], K, K, model=model, mode="hybrid", seed=3
+    )
     # padded input with a mask: the pose of the real matches only
     N = 200
     kp0 = np.zeros((2, N, 2))
@@ -259,8 +271,9 @@ def _error(fn, *a, **k) -> str:
     return str(exc.value)
 
 
-@pytest.mark.parametrize("case", ["nan", "shape3", "transposed", "lengths", "K_singular", "K_nan", "ratios_big",
-                                  "strings"])
+@pytest.mark.parametrize(
+    "case", ["nan", "shape3", "transposed", "lengths", "K_singular", "K_nan", "ratios_big", "strings"]
+)
 def test_bad_inputs_same_errors_as_ransac_free(case):
     model = tiny_model()
     k0, k1, _, _, _ = pixel_pair(seed=8, n=40)
@@ -305,10 +318,16 @@ def test_bad_mode_and_options():
         estimate_relative_pose(k0, k1, K, K, model=model, hybrid={"fraction": 0.3})
     with pytest.raises(ValueError, match=r"unknown key\(s\) \['frac'\]"):
         estimate_relative_pose(k0, k1, K, K, model=model, mode="hybrid", hybrid={"frac": 0.3})
-    for bad, match in (({"fraction": 0.0}, "fraction"), ({"fraction": 1.5}, "fraction"),
-                       ({"selection": "best"}, "selection"), ({"solver": "magsac"}, "solver"),
-                       ({"threshold_px": -1}, "threshold_px"), ({"max_iters": 0}, "max_iters"),
-                       ({"prosac": "yes"}, "prosac"), ({"min_prob": float("nan")}, "min_prob")):
+    for bad, match in (
+        ({"fraction": 0.0}, "fraction"),
+        ({"fraction": 1.5}, "fraction"),
+        ({"selection": "best"}, "selection"),
+        ({"solver": "magsac"}, "solver"),
+        ({"threshold_px": -1}, "threshold_px"),
+        ({"max_iters": 0}, "max_iters"),
+        ({"prosac": "yes"}, "prosac"),
+        ({"min_prob": float("nan")}, "min_prob"),
+    ):
         with pytest.raises(ValueError, match=match):
             estimate_relative_pose(k0, k1, K, K, model=model, mode="hybrid", hybrid=bad)
     with pytest.raises(ValueError, match="union.*ratios="):
@@ -340,8 +359,21 @@ def test_cli_estimate_mode_hybrid(tmp_path, capsys):
     js = tmp_path / "r.json"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        rc = main(["estimate", str(DEMO_DIR / "castle_0003.jpg"), str(DEMO_DIR / "castle_0006.jpg"), "--weights",
-                   str(w), "--pairs", str(DEMO_DIR / "pairs.txt"), "--mode", "hybrid", "--json", str(js)])
+        rc = main(
+            [
+                "estimate",
+                str(DEMO_DIR / "castle_0003.jpg"),
+                str(DEMO_DIR / "castle_0006.jpg"),
+                "--weights",
+                str(w),
+                "--pairs",
+                str(DEMO_DIR / "pairs.txt"),
+                "--mode",
+                "hybrid",
+                "--json",
+                str(js),
+            ]
+        )
     out = capsys.readouterr().out
     res = json.loads(js.read_text())
     assert rc == 0 and res["success"] and res["mode"] == "hybrid" and res["solver"] == "poselib"
@@ -380,8 +412,9 @@ def test_cuda_inputs_same_as_cpu():
     k0, k1, R, t, _ = pixel_pair(seed=14, outliers=0.3)
     model = tiny_model()
     cpu = estimate_relative_pose(k0, k1, K, K, model=model, mode="hybrid")
-    gpu = estimate_relative_pose(torch.tensor(k0, device="cuda"), torch.tensor(k1, device="cuda"), K, K,
-                                 model=model.to("cuda"), mode="hybrid")
+    gpu = estimate_relative_pose(
+        torch.tensor(k0, device="cuda"), torch.tensor(k1, device="cuda"), K, K, model=model.to("cuda"), mode="hybrid"
+    )
     assert gpu["success"] and gpu["solver"] == "poselib"
     assert _pose_err(gpu["R"], gpu["t"], R, t) < 1.0
     assert _pose_err(gpu["R"], gpu["t"], cpu["R"], cpu["t"]) < 0.1

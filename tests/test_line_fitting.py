@@ -14,8 +14,13 @@ SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "line_fitting.py"
 
 def test_line_fitting_quick(tmp_path):
     out = tmp_path / "fig" / "lines.png"
-    proc = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--out", str(out), "--eval-sets", "20"],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), "--quick", "--out", str(out), "--eval-sets", "20"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     m = re.search(r"before ([0-9.]+)\s+after ([0-9.]+)", proc.stdout)
     assert m, proc.stdout

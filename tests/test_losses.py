@@ -38,8 +38,13 @@ def test_model_loss_hand_computed():
     second pair, t = (0, 1, 0), has vertical lines: d = 2 (p - p')^2. E's scale does not matter."""
     E = torch.tensor([[[0.0, 0, 0], [0, 0, -1], [0, 1, 0]], [[0.0, 0, 1], [0, 0, 0], [-1, 0, 0]]], dtype=torch.float64)
     E[1] *= 7.0
-    v = torch.tensor([[[0.3, 0.2, -0.4, 0.2], [0.0, 0.1, 0.5, 0.0], [0.1, -0.2, 0.2, 0.3]],
-                      [[0.2, 0.3, 0.2, -0.4], [0.1, 0.0, 0.0, 0.5], [0.0, 0.0, 0.5, 0.5]]], dtype=torch.float64)
+    v = torch.tensor(
+        [
+            [[0.3, 0.2, -0.4, 0.2], [0.0, 0.1, 0.5, 0.0], [0.1, -0.2, 0.2, 0.3]],
+            [[0.2, 0.3, 0.2, -0.4], [0.1, 0.0, 0.0, 0.5], [0.0, 0.0, 0.5, 0.5]],
+        ],
+        dtype=torch.float64,
+    )
     np.testing.assert_allclose(model_loss(E, v).numpy(), [0.04, (0.0 + 0.02 + 0.1) / 3], rtol=1e-12)
     np.testing.assert_allclose(model_loss(E, v, clamp=1e9).numpy(), [0.52 / 3, 0.52 / 3], rtol=1e-12)
     np.testing.assert_allclose(model_loss(E, v, clamp=0.01).numpy(), [0.02 / 3, 0.02 / 3], rtol=1e-12)
@@ -106,10 +111,13 @@ def test_weight_mass_adds_the_term_and_zero_is_the_papers_loss():
     conf = torch.softmax(torch.randn(B, N), -1)
     labels = torch.rand(B, N) < 0.5
     E = torch.eye(3).expand(B, 3, 3).clone()
-    pred = {"blocks": [{"logits": torch.randn(B, N), "E": E, "confidence": conf,
-                        "x_denoised": torch.zeros(B, N, 4)}]}
-    batch = {"labels": labels, "mask": torch.ones(B, N, dtype=torch.bool), "E": E.double(),
-             "x_clean": torch.zeros(B, N, 4)}
+    pred = {"blocks": [{"logits": torch.randn(B, N), "E": E, "confidence": conf, "x_denoised": torch.zeros(B, N, 4)}]}
+    batch = {
+        "labels": labels,
+        "mask": torch.ones(B, N, dtype=torch.bool),
+        "E": E.double(),
+        "x_clean": torch.zeros(B, N, 4),
+    }
     plain = NACNetLoss(blocks="last")(pred, batch)["total"]
     with_mass = NACNetLoss(blocks="last", weight_mass=2.0)(pred, batch)["total"]
     torch.testing.assert_close(with_mass - plain, 2.0 * outlier_mass_loss(conf, labels).mean())
@@ -125,8 +133,12 @@ def test_weight_prob_mass_is_the_mass_of_the_inlier_probabilities():
     conf = torch.full((1, 4), 0.25)
     E = torch.eye(3)[None]
     pred = {"blocks": [{"logits": logits, "E": E, "confidence": conf, "x_denoised": torch.zeros(1, 4, 4)}]}
-    batch = {"labels": labels, "mask": torch.ones(1, 4, dtype=torch.bool), "E": E.double(),
-             "x_clean": torch.zeros(1, 4, 4)}
+    batch = {
+        "labels": labels,
+        "mask": torch.ones(1, 4, dtype=torch.bool),
+        "E": E.double(),
+        "x_clean": torch.zeros(1, 4, 4),
+    }
     plain = NACNetLoss(blocks="last")(pred, batch)["total"]
     out = NACNetLoss(blocks="last", weight_prob_mass=0.5)(pred, batch)
     torch.testing.assert_close(out["prob_mass/0"], expected)
@@ -199,11 +211,16 @@ def test_weight_spread_adds_the_term_per_block():
     for _ in range(3):
         lg, w = torch.randn(B, N), torch.randn(B, N)
         conf = torch.softmax(torch.nn.functional.logsigmoid(-lg) + w, -1)
-        blocks.append({"logits": lg, "weight_logits": w, "E": E, "confidence": conf,
-                       "x_denoised": torch.zeros(B, N, 4)})
+        blocks.append(
+            {"logits": lg, "weight_logits": w, "E": E, "confidence": conf, "x_denoised": torch.zeros(B, N, 4)}
+        )
     pred = {"blocks": blocks}
-    batch = {"labels": labels, "mask": torch.ones(B, N, dtype=torch.bool), "E": E.double(),
-             "x_clean": torch.zeros(B, N, 4)}
+    batch = {
+        "labels": labels,
+        "mask": torch.ones(B, N, dtype=torch.bool),
+        "E": E.double(),
+        "x_clean": torch.zeros(B, N, 4),
+    }
     for which, used in (("last", blocks[-1:]), ("all", blocks)):
         plain = NACNetLoss(blocks=which)(pred, batch)
         spread = NACNetLoss(blocks=which, weight_spread=0.5)(pred, batch)
@@ -234,7 +251,7 @@ def test_inlier_concentration_loss_is_log_of_inliers_over_their_effective_number
             assert got[b].item() == 0.0
             continue
         p = c[inl] / c[inl].sum()
-        np.testing.assert_allclose(got[b].item(), np.log(inl.sum() * np.sum(p ** 2)), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(got[b].item(), np.log(inl.sum() * np.sum(p**2)), rtol=1e-5, atol=1e-6)
     # uniform on the inliers: 0, whatever the outliers carry; all on one of n inliers: log n
     lab = torch.tensor([[True, True, True, True, False]])
     assert abs(inlier_concentration_loss(torch.zeros(1, 5), torch.tensor([[0.0, 0, 0, 0, 50]]), lab).item()) < 1e-6
@@ -256,10 +273,19 @@ def test_inlier_concentration_loss_ignores_the_outliers_scores_and_adds_per_bloc
     labels = torch.rand(B, N) < 0.5
     E = torch.eye(3).expand(B, 3, 3).clone()
     lg, w = torch.randn(B, N), torch.randn(B, N)
-    blk = {"logits": lg, "weight_logits": w, "E": E, "confidence": torch.softmax(w, -1),
-           "x_denoised": torch.zeros(B, N, 4)}
-    batch = {"labels": labels, "mask": torch.ones(B, N, dtype=torch.bool), "E": E.double(),
-             "x_clean": torch.zeros(B, N, 4)}
+    blk = {
+        "logits": lg,
+        "weight_logits": w,
+        "E": E,
+        "confidence": torch.softmax(w, -1),
+        "x_denoised": torch.zeros(B, N, 4),
+    }
+    batch = {
+        "labels": labels,
+        "mask": torch.ones(B, N, dtype=torch.bool),
+        "E": E.double(),
+        "x_clean": torch.zeros(B, N, 4),
+    }
     plain = NACNetLoss(blocks="last")({"blocks": [blk]}, batch)
     ess = NACNetLoss(blocks="last", weight_inlier_ess=2.0)({"blocks": [blk]}, batch)
     torch.testing.assert_close(ess["total"] - plain["total"], 2.0 * inlier_concentration_loss(lg, w, labels).mean())

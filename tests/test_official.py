@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from conftest import SHARED_DATA, require_shared
+
 from nacnet.cli import main
 from nacnet.official import convert_checkpoint, infer_stage, load_official, official_layout, torch_load
 from nacnet.pretrained import load_pretrained, read_weights
@@ -47,7 +47,7 @@ def _batch(x: np.ndarray, offsets: np.ndarray, dtype: torch.dtype) -> tuple[torc
     xb = torch.zeros(len(sizes), int(sizes.max()), 4, dtype=dtype)
     mask = torch.zeros(len(sizes), int(sizes.max()), dtype=torch.bool)
     for i, n in enumerate(sizes):
-        xb[i, :n] = torch.as_tensor(x[offsets[i]:offsets[i + 1]], dtype=dtype)
+        xb[i, :n] = torch.as_tensor(x[offsets[i] : offsets[i + 1]], dtype=dtype)
         mask[i, :n] = True
     return xb, mask
 
@@ -125,8 +125,11 @@ def _official_block0_numpy(sd: dict, x: np.ndarray) -> tuple[np.ndarray, np.ndar
         return np.logaddexp(0.0, z)
 
     def set_layer(pre, h):
-        z = h @ g[f"{pre}.fc_0.weight"].T + g[f"{pre}.fc_0.bias"] + (h.mean(0) @ g[f"{pre}.fc_1.weight"].T
-                                                                   + g[f"{pre}.fc_1.bias"])
+        z = (
+            h @ g[f"{pre}.fc_0.weight"].T
+            + g[f"{pre}.fc_0.bias"]
+            + (h.mean(0) @ g[f"{pre}.fc_1.weight"].T + g[f"{pre}.fc_1.bias"])
+        )
         z = softplus(z)
         z = (z - z.mean(-1, keepdims=True)) / np.sqrt(z.var(-1, keepdims=True) + 1e-5)
         return z * g[f"{pre}.layer_norm.weight"] + g[f"{pre}.layer_norm.bias"]
@@ -196,8 +199,12 @@ def test_stage_and_noise_scale_inference(ref, tmp_path):
     assert (st["stage"], st["noise_scale"], st["assumed"]) == (1, 2e-3, [])
     assert any("differs" in h for h in st["hints"])
     # training args saved in the checkpoint (as a Namespace: still weights_only=True)
-    hp = dict(ck1, hyper_parameters={"args": argparse.Namespace(noise_loss_weight=100.0, stereo_geod_th=2e-3,
-                                                                 noise_norm_func="max_noise")})
+    hp = dict(
+        ck1,
+        hyper_parameters={
+            "args": argparse.Namespace(noise_loss_weight=100.0, stereo_geod_th=2e-3, noise_norm_func="max_noise")
+        },
+    )
     p = tmp_path / "hp.ckpt"
     torch.save(hp, p)
     m = load_pretrained(p, device="cpu")
@@ -209,7 +216,9 @@ def test_stage_and_noise_scale_inference(ref, tmp_path):
     exp = tmp_path / "Experiments" / "run" / "v1"
     (exp / "chckpt").mkdir(parents=True)
     (exp / "lightning_logs" / "version_0").mkdir(parents=True)
-    (exp / "lightning_logs" / "version_0" / "hparams.yaml").write_text("noise_loss_weight: 0.0\nstereo_geod_th: 0.003\n")
+    (exp / "lightning_logs" / "version_0" / "hparams.yaml").write_text(
+        "noise_loss_weight: 0.0\nstereo_geod_th: 0.003\n"
+    )
     shutil.copy(ref / "stage2.ckpt", exp / "chckpt" / "best.ckpt")
     m = load_official(exp / "chckpt" / "best.ckpt", device="cpu")
     assert m.conf["mute_noise"] and "hparams.yaml" in m.meta["stage_source"]
@@ -241,25 +250,53 @@ def _edit(ref, fn):
 
 
 ERROR_CASES = {
-    "another Lightning model": (lambda ref: {"pytorch-lightning_version": "2.4.0", "epoch": 0,
-                                              "state_dict": {"backbone.conv1.weight": torch.zeros(8, 3, 3, 3)}},
-                                "not an official NACNet checkpoint: a checkpoint of another model"),
-    "Lightning without state_dict": (lambda ref: {"pytorch-lightning_version": "2.4.0", "epoch": 0},
-                                     "without a 'state_dict'"),
-    "missing key": (lambda ref: _edit(ref, lambda c, sd: sd.pop("eor_blocks.1.noise_head.mlp.mlp_layers.2.bias")),
-                    "missing 1 key(s): 'eor_blocks.1.noise_head.mlp.mlp_layers.2.bias'"),
-    "extra key": (lambda ref: _edit(ref, lambda c, sd: sd.__setitem__(
-        "eor_blocks.0.class_head.mlp.mlp_layers.4.weight", torch.zeros(2, 32))),
-        "unexpected 1 key(s): 'eor_blocks.0.class_head.mlp.mlp_layers.4.weight'"),
-    "wrong shape": (lambda ref: _edit(ref, lambda c, sd: sd.__setitem__(
-        "eor_blocks.2.class_head.mlp.mlp_layers.2.weight", torch.zeros(3, 32))),
-        "eor_blocks.2.class_head.mlp.mlp_layers.2.weight: (3, 32), expected (2, 32)"),
-    "integer tensor": (lambda ref: _edit(ref, lambda c, sd: sd.__setitem__(
-        "eor_blocks.0.encoder.init_layer.fc_1.bias", torch.zeros(32, dtype=torch.int64))), "expected floating point"),
-    "NaN values": (lambda ref: _edit(ref, lambda c, sd: sd["eor_blocks.1.encoder.blocks.0.b2.fc_0.weight"]
-                                     .__setitem__((0, 0), float("nan"))), "non-finite values"),
-    "first layer missing": (lambda ref: _edit(ref, lambda c, sd: sd.pop("eor_blocks.0.encoder.init_layer.fc_0.weight")),
-                            "'eor_blocks.0.encoder.init_layer.fc_0.weight' (the first set layer"),
+    "another Lightning model": (
+        lambda ref: {
+            "pytorch-lightning_version": "2.4.0",
+            "epoch": 0,
+            "state_dict": {"backbone.conv1.weight": torch.zeros(8, 3, 3, 3)},
+        },
+        "not an official NACNet checkpoint: a checkpoint of another model",
+    ),
+    "Lightning without state_dict": (
+        lambda ref: {"pytorch-lightning_version": "2.4.0", "epoch": 0},
+        "without a 'state_dict'",
+    ),
+    "missing key": (
+        lambda ref: _edit(ref, lambda c, sd: sd.pop("eor_blocks.1.noise_head.mlp.mlp_layers.2.bias")),
+        "missing 1 key(s): 'eor_blocks.1.noise_head.mlp.mlp_layers.2.bias'",
+    ),
+    "extra key": (
+        lambda ref: _edit(
+            ref, lambda c, sd: sd.__setitem__("eor_blocks.0.class_head.mlp.mlp_layers.4.weight", torch.zeros(2, 32))
+        ),
+        "unexpected 1 key(s): 'eor_blocks.0.class_head.mlp.mlp_layers.4.weight'",
+    ),
+    "wrong shape": (
+        lambda ref: _edit(
+            ref, lambda c, sd: sd.__setitem__("eor_blocks.2.class_head.mlp.mlp_layers.2.weight", torch.zeros(3, 32))
+        ),
+        "eor_blocks.2.class_head.mlp.mlp_layers.2.weight: (3, 32), expected (2, 32)",
+    ),
+    "integer tensor": (
+        lambda ref: _edit(
+            ref,
+            lambda c, sd: sd.__setitem__(
+                "eor_blocks.0.encoder.init_layer.fc_1.bias", torch.zeros(32, dtype=torch.int64)
+            ),
+        ),
+        "expected floating point",
+    ),
+    "NaN values": (
+        lambda ref: _edit(
+            ref, lambda c, sd: sd["eor_blocks.1.encoder.blocks.0.b2.fc_0.weight"].__setitem__((0, 0), float("nan"))
+        ),
+        "non-finite values",
+    ),
+    "first layer missing": (
+        lambda ref: _edit(ref, lambda c, sd: sd.pop("eor_blocks.0.encoder.init_layer.fc_0.weight")),
+        "'eor_blocks.0.encoder.init_layer.fc_0.weight' (the first set layer",
+    ),
 }
 
 
@@ -282,8 +319,11 @@ def test_unreadable_files(ref, tmp_path):
     (tmp_path / "half.ckpt").write_bytes(data[: len(data) // 2])
     (tmp_path / "empty.ckpt").write_bytes(b"")
     torch.save({"state_dict": {}, "hyper_parameters": NotPlainData()}, tmp_path / "code.ckpt")
-    for name, fragment in (("half", "corrupt or truncated?"), ("empty", "the file is empty"),
-                           ("code", "NotPlainData")):  # refused, never unpickled
+    for name, fragment in (
+        ("half", "corrupt or truncated?"),
+        ("empty", "the file is empty"),
+        ("code", "NotPlainData"),
+    ):  # refused, never unpickled
         for load in (load_pretrained, load_official):
             with pytest.raises(ValueError, match="not a readable") as exc:
                 load(tmp_path / f"{name}.ckpt", device="cpu")
@@ -305,9 +345,19 @@ def test_cli_convert_writes_weights_and_card(ref, tmp_path, capsys):
     assert "stage 2 (noise head active): Adam state" in text and "tensors identical" in text
     sha = hashlib.sha256((ref / "stage2.ckpt").read_bytes()).hexdigest()
     card = (tmp_path / "w" / "yfcc.md").read_text()
-    for needed in ("stage2.ckpt", sha, "dim=32, num_res_blocks=2, num_nac_blocks=3", "**stage 2**", "Adam state",
-                   "assumed: noise_scale 3e-3", "`reg_head`, `features_head` (24 tensors", "row 1 of blocks.k.cls_head.2",
-                   "@inproceedings{moran2024consensus", "github.com/drormoran/NACNet", "Lightning 2.4.0"):
+    for needed in (
+        "stage2.ckpt",
+        sha,
+        "dim=32, num_res_blocks=2, num_nac_blocks=3",
+        "**stage 2**",
+        "Adam state",
+        "assumed: noise_scale 3e-3",
+        "`reg_head`, `features_head` (24 tensors",
+        "row 1 of blocks.k.cls_head.2",
+        "@inproceedings{moran2024consensus",
+        "github.com/drormoran/NACNet",
+        "Lightning 2.4.0",
+    ):
         assert needed in card, needed
     obj = read_weights(out)  # a plain nacnet weights file now: no conversion on load
     assert obj["format"] == "nacnet-weights" and obj["meta"]["source_sha256"] == sha
@@ -318,9 +368,11 @@ def test_cli_convert_writes_weights_and_card(ref, tmp_path, capsys):
     assert main(["convert", str(ref / "stage2.ckpt"), str(tmp_path / "s1.pt"), "--stage", "1"]) == 0
     assert "differs from the inferred one" in capsys.readouterr().out
     assert load_pretrained(tmp_path / "s1.pt", device="cpu").conf["mute_noise"] is True
-    for argv, fragment in (([str(ref / "stage2.ckpt"), str(tmp_path / "x.onnx")], "ending in .pt"),
-                           ([str(tmp_path / "gone.ckpt"), str(tmp_path / "x.pt")], "checkpoint not found"),
-                           ([str(ref / "stage2.ckpt"), str(tmp_path / "x.pt"), "--noise-scale", "-1"], "--noise-scale")):
+    for argv, fragment in (
+        ([str(ref / "stage2.ckpt"), str(tmp_path / "x.onnx")], "ending in .pt"),
+        ([str(tmp_path / "gone.ckpt"), str(tmp_path / "x.pt")], "checkpoint not found"),
+        ([str(ref / "stage2.ckpt"), str(tmp_path / "x.pt"), "--noise-scale", "-1"], "--noise-scale"),
+    ):
         assert main(["convert", *argv]) == 2
         assert fragment in capsys.readouterr().err
 
@@ -331,7 +383,9 @@ def test_weights_flag_takes_the_checkpoint_everywhere(ref, tmp_path, capsys):
 
     ckpt = ref / "stage2.ckpt"
     model, info = _load_model(BenchmarkConfig(methods=("nacnet",), weights=str(ckpt), device="cpu"))  # benchmark
-    assert model.conf["dim"] == 32 and info["weights_digest"] and info["training_data"]["official run name"] == "YFCC_SIFT"
+    assert (
+        model.conf["dim"] == 32 and info["weights_digest"] and info["training_data"]["official run name"] == "YFCC_SIFT"
+    )
     assert main(["demo", "--weights", str(ckpt), "--out", str(tmp_path / "demo"), "--device", "cpu"]) == 0
     res = json.loads((tmp_path / "demo" / "demo.json").read_text())
     assert res["nacnet"]["weights"] == "official:stage2.ckpt"
@@ -339,7 +393,18 @@ def test_weights_flag_takes_the_checkpoint_everywhere(ref, tmp_path, capsys):
     # the acceptance path: convert, then estimate with the converted file (the tiny model finds no
     # pose: exit 1 is "ran, no pose")
     assert main(["convert", str(ckpt), str(tmp_path / "x.pt")]) == 0
-    rc = main(["estimate", str(DEMO_DIR / "castle_0003.jpg"), str(DEMO_DIR / "castle_0006.jpg"), "--weights",
-               str(tmp_path / "x.pt"), "--pairs", str(DEMO_DIR / "pairs.txt"), "--device", "cpu"])
+    rc = main(
+        [
+            "estimate",
+            str(DEMO_DIR / "castle_0003.jpg"),
+            str(DEMO_DIR / "castle_0006.jpg"),
+            "--weights",
+            str(tmp_path / "x.pt"),
+            "--pairs",
+            str(DEMO_DIR / "pairs.txt"),
+            "--device",
+            "cpu",
+        ]
+    )
     out = capsys.readouterr().out
     assert rc in (0, 1) and "inliers:" in out and "pose error vs ground truth" in out

@@ -13,8 +13,8 @@ import json
 import numpy as np
 import pytest
 import torch
-
 from helpers import rotation_np, tiny_model
+
 from nacnet import NACNet, estimate_relative_pose, estimate_relative_pose_batch, load_pretrained
 from nacnet.cli import main
 from nacnet.commands.demo import DEMO_DIR
@@ -39,8 +39,11 @@ def _scene(n=300, seed=0):
 def test_resolve_precision():
     assert resolve_precision("fp32", "cpu") == "fp32"
     assert resolve_precision("BF16", "cpu") == "bf16"
-    assert resolve_precision(None, "cpu") == resolve_precision("auto", "cpu") == \
-        ("bf16" if bf16_supported("cpu") else "fp32")
+    assert (
+        resolve_precision(None, "cpu")
+        == resolve_precision("auto", "cpu")
+        == ("bf16" if bf16_supported("cpu") else "fp32")
+    )
     amx = bf16_supported("cpu")
     # auto: bf16 only where it was measured faster: compiled, or an eager model >= 256 wide
     assert resolve_precision("auto", "cpu", dim=128) == "fp32"
@@ -94,8 +97,21 @@ def test_cli_precision(tmp_path, capsys):
     kk = "919.8266667 921.8365625 506.5633333 335.4339502"
     out = {}
     for p in ("fp32", "bf16"):
-        rc = main(["estimate", str(img0), str(img1), "--weights", str(w), "--K0", kk, "--precision", p,
-                   "--json", str(tmp_path / f"{p}.json")])
+        rc = main(
+            [
+                "estimate",
+                str(img0),
+                str(img1),
+                "--weights",
+                str(w),
+                "--K0",
+                kk,
+                "--precision",
+                p,
+                "--json",
+                str(tmp_path / f"{p}.json"),
+            ]
+        )
         assert rc in (0, 1)
         out[p] = json.loads((tmp_path / f"{p}.json").read_text())
     capsys.readouterr()

@@ -7,8 +7,14 @@ import torch
 
 from nacnet import NACNet
 from nacnet.api import estimate_relative_pose
-from nacnet.pretrained import (DEFAULT_WEIGHTS, list_pretrained, load_pretrained, read_weights, resolve_weights,
-                               save_weights)
+from nacnet.pretrained import (
+    DEFAULT_WEIGHTS,
+    list_pretrained,
+    load_pretrained,
+    read_weights,
+    resolve_weights,
+    save_weights,
+)
 
 
 def test_roundtrip_keeps_config_weights_and_meta(tmp_path):
@@ -48,8 +54,11 @@ def test_default_is_the_newest_shipped_name():
 # measured (AMD EPYC, torch 2.16 CPU); the bound is 3x. A random-init model of the same size fails
 # this scene ("only 0 predicted inlier(s)" / "E does not fit its own inliers", seeds 0-2).
 SHIPPED_MEASURED_DEG = {
-    "nacnet-cpu-v1": (2.61, 14.09), "nacnet-cpu-v2": (0.084, 0.746), "nacnet-cpu-v3": (0.050, 0.107),
-    "nacnet-cpu-v4": (0.025, 0.094), "nacnet-cpu-v5": (0.012, 0.088),
+    "nacnet-cpu-v1": (2.61, 14.09),
+    "nacnet-cpu-v2": (0.084, 0.746),
+    "nacnet-cpu-v3": (0.050, 0.107),
+    "nacnet-cpu-v4": (0.025, 0.094),
+    "nacnet-cpu-v5": (0.012, 0.088),
 }
 SHIPPED_FACTOR = 3.0
 
@@ -85,14 +94,16 @@ def test_every_shipped_name_loads_and_solves_a_synthetic_scene(name):
 @pytest.fixture(scope="module")
 def readme_result():
     """The README's "Python API" path with the default weights on the bundled pair."""
-    import nacnet
     from helpers import demo_ground_truth
+
+    import nacnet
 
     gt = demo_ground_truth()
     model = nacnet.load_pretrained()
     m = nacnet.match_images(gt["img0"], gt["img1"])
-    res = nacnet.estimate_relative_pose(m["kpts0"], m["kpts1"], gt["K0"], gt["K1"], model=model,
-                                        ratios=m["ratios"], mutual=m["mutual"])
+    res = nacnet.estimate_relative_pose(
+        m["kpts0"], m["kpts1"], gt["K0"], gt["K1"], model=model, ratios=m["ratios"], mutual=m["mutual"]
+    )
     return res, gt, model
 
 

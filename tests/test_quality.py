@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from helpers import rotation_np, tiny_model
+
 from nacnet.api import estimate_relative_pose
 from nacnet.quality import QUALITY_MIN, quality_features, quality_score
 from nacnet.refine import SUPPORT_PX, support_counts
@@ -75,8 +75,12 @@ def test_support_equals_a_brute_force_sampson_count(shipped):
     # and the low-level count, at another threshold, for the true E
     E = skew(t) @ R
     x = np.column_stack([(k0 - K_A[:2, 2]) / K_A[[0, 1], [0, 1]], (k1 - K_B[:2, 2]) / K_B[[0, 1], [0, 1]]])
-    got = support_counts(torch.from_numpy(E)[None], torch.from_numpy(x)[None], torch.ones(1, len(x), dtype=torch.bool),
-                         torch.tensor([3.0 / FOCAL], dtype=torch.float64))
+    got = support_counts(
+        torch.from_numpy(E)[None],
+        torch.from_numpy(x)[None],
+        torch.ones(1, len(x), dtype=torch.bool),
+        torch.tensor([3.0 / FOCAL], dtype=torch.float64),
+    )
     assert int(got[0]) == brute_support(k0, k1, E, 3.0)
 
 
@@ -97,8 +101,9 @@ def test_pure_noise_is_not_a_success(shipped):
     for refine in (True, False):
         k0 = rng.uniform([0, 0], [640, 480], (n, 2))
         k1 = rng.uniform([0, 0], [640, 480], (n, 2))
-        res = estimate_relative_pose(k0, k1, K_A, K_B, model=shipped, ratios=rng.uniform(0.5, 1.0, n),
-                                     mutual=rng.random(n) < 0.3, refine=refine)
+        res = estimate_relative_pose(
+            k0, k1, K_A, K_B, model=shipped, ratios=rng.uniform(0.5, 1.0, n), mutual=rng.random(n) < 0.3, refine=refine
+        )
         assert not res["success"] and res["R"] is None
         assert res["quality"] < QUALITY_MIN
 
@@ -112,8 +117,9 @@ def test_a_known_wrong_E_gets_a_low_score(shipped):
     xt = torch.from_numpy(x)[None]
     m = torch.ones(1, len(x), dtype=torch.bool)
     with torch.inference_mode():
-        pred = _forward_chunked(shipped, xt.float(), m, {"ratios": torch.from_numpy(r).float()[None],
-                                                         "mutual": torch.from_numpy(mu)[None]})
+        pred = _forward_chunked(
+            shipped, xt.float(), m, {"ratios": torch.from_numpy(r).float()[None], "mutual": torch.from_numpy(mu)[None]}
+        )
     inl = pred["prob_outlier"] < 0.5
     n_in = inl.sum(1)
     Rw = rotation_np(np.random.default_rng(5), 30.0) @ R
@@ -123,9 +129,23 @@ def test_a_known_wrong_E_gets_a_low_score(shipped):
     def q(Rp, tp):
         Rt, tt = torch.from_numpy(Rp)[None], torch.from_numpy(tp)[None]
         E = torch.from_numpy(skew(tp) @ Rp)[None]
-        f = quality_features(xt, m, m, n_in, n_in, 1.0 - pred["prob_outlier"].double(), pred["confidence"].double(),
-                             E, pred["E"].double(), pred["E_prev"].double(), Rt, tt, Rt, tt,
-                             torch.tensor([FOCAL], dtype=torch.float64))
+        f = quality_features(
+            xt,
+            m,
+            m,
+            n_in,
+            n_in,
+            1.0 - pred["prob_outlier"].double(),
+            pred["confidence"].double(),
+            E,
+            pred["E"].double(),
+            pred["E_prev"].double(),
+            Rt,
+            tt,
+            Rt,
+            tt,
+            torch.tensor([FOCAL], dtype=torch.float64),
+        )
         return float(quality_score(f, torch.tensor([True]))[0])
 
     good, bad = q(R, t), q(Rw, tw)

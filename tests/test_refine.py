@@ -12,8 +12,8 @@ import numpy as np
 import poselib
 import pytest
 import torch
-
 from helpers import rotation_np, tiny_model
+
 from nacnet.api import estimate_relative_pose, estimate_relative_pose_batch
 from nacnet.geometry import pose_errors
 from nacnet.refine import REFINE_LOSS, REFINE_SCALE_PX, refine_poses, select_trusted
@@ -63,21 +63,36 @@ def test_refinement_from_a_perturbed_start_approaches_the_truth_and_equals_posel
     n = len(x)
     focal = 0.25 * (K_A[0, 0] + K_A[1, 1] + K_B[0, 0] + K_B[1, 1])
     sel = torch.from_numpy(inl)[None]  # refine on the true inliers
-    out = refine_poses(torch.from_numpy(x)[None], torch.from_numpy(R0)[None], torch.from_numpy(t0)[None], sel,
-                       torch.tensor([True]), torch.ones(1, n, dtype=torch.bool), torch.tensor([focal]))
+    out = refine_poses(
+        torch.from_numpy(x)[None],
+        torch.from_numpy(R0)[None],
+        torch.from_numpy(t0)[None],
+        sel,
+        torch.tensor([True]),
+        torch.ones(1, n, dtype=torch.bool),
+        torch.tensor([focal]),
+    )
     Rr, tr = out["R"][0].numpy(), out["t"][0].numpy()
     assert bool(out["refined"][0]) and out["fallback"] == [""]
     assert err(Rr, tr, R, t) < 0.5 * err(R0, t0, R, t)
     assert err(Rr, tr, R, t) < 1.0
     # independent reference: PoseLib on pixels with the real cameras; it divides the pixel loss
     # scale by the mean of the two focal lengths, as the module does with the pair's mean focal
-    cams = [{"model": "PINHOLE", "width": 640, "height": 480, "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
-            for K in (K_A, K_B)]
+    cams = [
+        {"model": "PINHOLE", "width": 640, "height": 480, "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+        for K in (K_A, K_B)
+    ]
     pose = poselib.CameraPose()
     pose.R, pose.t = R0, t0
     f_pl = 2.0 / (1.0 / (0.5 * (K_A[0, 0] + K_A[1, 1])) + 1.0 / (0.5 * (K_B[0, 0] + K_B[1, 1])))
-    ref, _ = poselib.refine_relative_pose(k0[inl], k1[inl], pose, cams[0], cams[1],
-                                          {"loss_type": REFINE_LOSS, "loss_scale": REFINE_SCALE_PX * f_pl / focal})
+    ref, _ = poselib.refine_relative_pose(
+        k0[inl],
+        k1[inl],
+        pose,
+        cams[0],
+        cams[1],
+        {"loss_type": REFINE_LOSS, "loss_scale": REFINE_SCALE_PX * f_pl / focal},
+    )
     t_ref = np.asarray(ref.t) / np.linalg.norm(ref.t)
     assert np.abs(Rr - np.asarray(ref.R)).max() < 1e-7
     assert np.abs(tr - t_ref).max() < 1e-7
@@ -89,8 +104,9 @@ def test_select_trusted_top_fraction_matches_a_numpy_argsort():
     conf = rng.random((B, N)).astype(np.float32)
     mask = np.ones((B, N), bool)
     mask[1, 40:] = False  # a shorter pair (padding)
-    sel = select_trusted(torch.from_numpy(conf), torch.zeros(B, N, dtype=torch.bool), torch.from_numpy(mask),
-                         "top", 0.3).numpy()
+    sel = select_trusted(
+        torch.from_numpy(conf), torch.zeros(B, N, dtype=torch.bool), torch.from_numpy(mask), "top", 0.3
+    ).numpy()
     for b in range(B):
         n = int(mask[b].sum())
         k = int(np.ceil(0.3 * n))
@@ -98,8 +114,9 @@ def test_select_trusted_top_fraction_matches_a_numpy_argsort():
         expect[np.argsort(-conf[b, :n], kind="stable")[:k]] = True
         assert (sel[b] == expect).all()
     inl = torch.from_numpy(rng.random((B, N)) < 0.5)
-    assert (select_trusted(torch.from_numpy(conf), inl, torch.from_numpy(mask), "inliers").numpy()
-            == (inl.numpy() & mask)).all()
+    assert (
+        select_trusted(torch.from_numpy(conf), inl, torch.from_numpy(mask), "inliers").numpy() == (inl.numpy() & mask)
+    ).all()
     with pytest.raises(ValueError, match="top_fraction"):
         select_trusted(torch.from_numpy(conf), inl, torch.from_numpy(mask), "top", 0.0)
 
@@ -128,8 +145,9 @@ def test_api_keeps_the_linear_pose_and_the_switch_gives_the_papers_output(oracle
 
 def test_batched_equals_single(oracle):
     pairs = [noisy_pair(seed=s, n=n, outliers=0.0) for s, n in ((4, 120), (5, 300), (6, 200))]
-    batch = estimate_relative_pose_batch([p[0] for p in pairs], [p[1] for p in pairs], K_A, K_B, model=oracle,
-                                         min_quality=0)
+    batch = estimate_relative_pose_batch(
+        [p[0] for p in pairs], [p[1] for p in pairs], K_A, K_B, model=oracle, min_quality=0
+    )
     for p, b in zip(pairs, batch):
         s = estimate_relative_pose(p[0], p[1], K_A, K_B, model=oracle, min_quality=0)
         assert s["success"] == b["success"] and s["refined"] == b["refined"]
@@ -254,9 +272,15 @@ def test_refinement_on_true_inliers_reaches_the_float64_optimum(seed):
     R0, t0 = perturb(R, t, rng, 8.0)
     x = np.column_stack([normalized(k0, K_A), normalized(k1, K_B)])
     focal = 0.25 * (K_A[0, 0] + K_A[1, 1] + K_B[0, 0] + K_B[1, 1])
-    out = refine_poses(torch.from_numpy(x)[None], torch.from_numpy(R0)[None], torch.from_numpy(t0)[None],
-                       torch.from_numpy(inl)[None], torch.tensor([True]), torch.ones(1, len(x), dtype=torch.bool),
-                       torch.tensor([focal], dtype=torch.float64))
+    out = refine_poses(
+        torch.from_numpy(x)[None],
+        torch.from_numpy(R0)[None],
+        torch.from_numpy(t0)[None],
+        torch.from_numpy(inl)[None],
+        torch.tensor([True]),
+        torch.ones(1, len(x), dtype=torch.bool),
+        torch.tensor([focal], dtype=torch.float64),
+    )
     assert bool(out["refined"][0])
     Rr, tr = out["R"][0].numpy(), out["t"][0].numpy()
     s = REFINE_SCALE_PX / focal

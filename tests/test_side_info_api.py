@@ -14,8 +14,8 @@ import json
 import numpy as np
 import pytest
 import torch
-
 from helpers import scene_np, tiny_model
+
 from nacnet import NACNet, load_pretrained, match_images
 from nacnet.api import estimate_relative_pose, estimate_relative_pose_batch
 from nacnet.cli import main
@@ -52,8 +52,9 @@ def reference_scores(model: NACNet, k0, k1, ratios, mutual) -> np.ndarray:
     h1 = np.c_[k1, np.ones(len(k1))] @ Ki.T
     x = torch.tensor(np.c_[h0[:, :2], h1[:, :2]], dtype=torch.float32)[None]
     with torch.inference_mode():
-        out = model({"x": x, "ratios": torch.tensor(ratios, dtype=torch.float32)[None],
-                     "mutual": torch.tensor(mutual)[None]})
+        out = model(
+            {"x": x, "ratios": torch.tensor(ratios, dtype=torch.float32)[None], "mutual": torch.tensor(mutual)[None]}
+        )
     return 1.0 - out["prob_outlier"][0].numpy()
 
 
@@ -71,8 +72,9 @@ def test_api_passes_side_info_to_the_model(smodel):
     perm = estimate_relative_pose(k0[p], k1[p], K, K, model=smodel, ratios=r[p], mutual=mu[p])
     np.testing.assert_allclose(perm["scores"], res["scores"][p], atol=1e-5)
     # torch tensors, lists and 0 / 1 flags are the same input
-    same = estimate_relative_pose(k0, k1, K, K, model=smodel, ratios=torch.tensor(r).float(),
-                                  mutual=mu.astype(np.int64).tolist())
+    same = estimate_relative_pose(
+        k0, k1, K, K, model=smodel, ratios=torch.tensor(r).float(), mutual=mu.astype(np.int64).tolist()
+    )
     np.testing.assert_allclose(same["scores"], res["scores"], atol=1e-6)
 
 
@@ -94,21 +96,33 @@ def test_missing_side_info_is_a_clear_error(smodel):
         estimate_relative_pose(k0, k1, K, K, model=only_mutual, ratios=r)
 
 
-@pytest.mark.parametrize("kw, match", [
-    (dict(ratios="r5"), r"ratios: expected \(30,\) Lowe ratios"),
-    (dict(mutual="m5"), r"mutual: expected \(30,\) bool"),
-    (dict(ratios="r2d"), r"ratios: expected \(30,\)"),
-    (dict(ratios="nan"), "NaN or inf"),
-    (dict(ratios="above"), r"above 1 .*d2 / d1"),
-    (dict(ratios="negative"), "negative"),
-    (dict(ratios="bool"), "expected real numbers"),
-    (dict(mutual="two"), r"bool flags .*got 2"),
-    (dict(mutual="text"), "bool flags"),
-])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(ratios="r5"), r"ratios: expected \(30,\) Lowe ratios"),
+        (dict(mutual="m5"), r"mutual: expected \(30,\) bool"),
+        (dict(ratios="r2d"), r"ratios: expected \(30,\)"),
+        (dict(ratios="nan"), "NaN or inf"),
+        (dict(ratios="above"), r"above 1 .*d2 / d1"),
+        (dict(ratios="negative"), "negative"),
+        (dict(ratios="bool"), "expected real numbers"),
+        (dict(mutual="two"), r"bool flags .*got 2"),
+        (dict(mutual="text"), "bool flags"),
+    ],
+)
 def test_bad_side_info(smodel, kw, match):
     k0, k1, r, mu = pair(30)
-    bad = {"r5": r[:5], "m5": mu[:5], "r2d": r[:, None], "nan": np.where(np.arange(30) == 7, np.nan, r),
-           "above": r + 1.0, "negative": -r, "bool": r > 0.5, "two": mu * 2, "text": np.array(["yes"] * 30)}
+    bad = {
+        "r5": r[:5],
+        "m5": mu[:5],
+        "r2d": r[:, None],
+        "nan": np.where(np.arange(30) == 7, np.nan, r),
+        "above": r + 1.0,
+        "negative": -r,
+        "bool": r > 0.5,
+        "two": mu * 2,
+        "text": np.array(["yes"] * 30),
+    }
     args = {"ratios": r, "mutual": mu}
     args.update({k: bad[v] for k, v in kw.items()})
     with pytest.raises(ValueError, match=match):
@@ -145,8 +159,15 @@ def test_four_channel_model_ignores_side_info():
 def test_batch_agrees_with_single_calls(smodel):
     pairs = [pair(n, seed=s) for s, n in ((0, 120), (1, 45), (2, 5), (3, 77))]  # pair 2: too few to run
     singles = [estimate_relative_pose(k0, k1, K, K, model=smodel, ratios=r, mutual=mu) for k0, k1, r, mu in pairs]
-    listed = estimate_relative_pose_batch([p[0] for p in pairs], [p[1] for p in pairs], K, K, model=smodel,
-                                          ratios=[p[2] for p in pairs], mutual=[p[3] for p in pairs])
+    listed = estimate_relative_pose_batch(
+        [p[0] for p in pairs],
+        [p[1] for p in pairs],
+        K,
+        K,
+        model=smodel,
+        ratios=[p[2] for p in pairs],
+        mutual=[p[3] for p in pairs],
+    )
     # padded input: garbage (NaN ratios, True flags) at the padding must not matter
     B, N = len(pairs), 120
     P0, P1 = np.zeros((B, N, 2)), np.zeros((B, N, 2))
@@ -163,12 +184,25 @@ def test_batch_agrees_with_single_calls(smodel):
         np.testing.assert_allclose(b["scores"][:n], s["scores"], atol=1e-5)
         assert not b["inliers"][n:].any()
     with pytest.raises(ValueError, match=r"pair 1: ratios: expected \(45,\)"):
-        estimate_relative_pose_batch([p[0] for p in pairs], [p[1] for p in pairs], K, K, model=smodel,
-                                     ratios=[p[2][:10] if i == 1 else p[2] for i, p in enumerate(pairs)],
-                                     mutual=[p[3] for p in pairs])
+        estimate_relative_pose_batch(
+            [p[0] for p in pairs],
+            [p[1] for p in pairs],
+            K,
+            K,
+            model=smodel,
+            ratios=[p[2][:10] if i == 1 else p[2] for i, p in enumerate(pairs)],
+            mutual=[p[3] for p in pairs],
+        )
     with pytest.raises(ValueError, match="a list of 4"):
-        estimate_relative_pose_batch([p[0] for p in pairs], [p[1] for p in pairs], K, K, model=smodel,
-                                     ratios=[p[2] for p in pairs[:2]], mutual=[p[3] for p in pairs])
+        estimate_relative_pose_batch(
+            [p[0] for p in pairs],
+            [p[1] for p in pairs],
+            K,
+            K,
+            model=smodel,
+            ratios=[p[2] for p in pairs[:2]],
+            mutual=[p[3] for p in pairs],
+        )
     with pytest.raises(ValueError, match=r"pair 1, match 3"):
         R_bad = R_.copy()
         R_bad[1, 3] = 2.0

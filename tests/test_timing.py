@@ -129,8 +129,15 @@ def test_estimation_path_stages() -> None:
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     with record() as rec:
         estimate_relative_pose(k0, k1, K, K, model=model)
-    for name in ("input checks", "network", "weighted eight-point", "pose: decompose E + cheirality",
-                 "Sampson distances", "degeneracy checks", "result building"):
+    for name in (
+        "input checks",
+        "network",
+        "weighted eight-point",
+        "pose: decompose E + cheirality",
+        "Sampson distances",
+        "degeneracy checks",
+        "result building",
+    ):
         assert name in rec, name
     assert rec.calls["weighted eight-point"] == 2  # one per NAC block
     assert sum(rec.values()) <= rec.total_ms + 1e-6
@@ -140,8 +147,7 @@ def test_cli_verbose_prints_stages(tmp_path, capsys) -> None:
     torch.manual_seed(0)
     w = save_weights(NACNet(dim=16, num_res_blocks=1, num_nac_blocks=2), tmp_path / "tiny.pt")
     img0, img1 = DEMO_DIR / "castle_0003.jpg", DEMO_DIR / "castle_0006.jpg"
-    rc = main(["estimate", str(img0), str(img1), "--weights", str(w), "--K0", "919.8 921.8 506.6 335.4",
-               "--verbose"])
+    rc = main(["estimate", str(img0), str(img1), "--weights", str(w), "--K0", "919.8 921.8 506.6 335.4", "--verbose"])
     out = capsys.readouterr().out
     assert rc in (0, 1)
     assert "time per stage" in out and "SIFT matching" in out and "network" in out and "total" in out

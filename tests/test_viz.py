@@ -85,8 +85,11 @@ def test_plot_with_epilines_and_big_image(tmp_path):
 @pytest.mark.parametrize("kind", ["gray", "rgba", "16bit"])
 def test_load_rgb_files(tmp_path, kind):
     base = (np.arange(60 * 80).reshape(60, 80) % 256).astype(np.uint8)
-    img = {"gray": base, "rgba": np.dstack([base, base, base, np.full_like(base, 255)]),
-           "16bit": base.astype(np.uint16) * 257}[kind]
+    img = {
+        "gray": base,
+        "rgba": np.dstack([base, base, base, np.full_like(base, 255)]),
+        "16bit": base.astype(np.uint16) * 257,
+    }[kind]
     p = tmp_path / f"{kind}.png"
     cv2.imwrite(str(p), img)
     rgb = load_rgb(p)
@@ -104,5 +107,10 @@ def test_load_rgb_errors(tmp_path):
     with pytest.raises(ValueError, match="shape"):
         load_rgb(np.zeros((4, 4, 2), np.uint8))
     with pytest.raises(ValueError, match="lengths differ"):
-        plot_pair(np.zeros((10, 10), np.uint8), np.zeros((10, 10), np.uint8), np.zeros((3, 2)), np.zeros((2, 2)),
-                  np.ones(3, bool))
+        plot_pair(
+            np.zeros((10, 10), np.uint8),
+            np.zeros((10, 10), np.uint8),
+            np.zeros((3, 2)),
+            np.zeros((2, 2)),
+            np.ones(3, bool),
+        )

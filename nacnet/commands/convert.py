@@ -23,12 +23,22 @@ HELP = "convert an official NACNet checkpoint (PyTorch Lightning .ckpt) to a nac
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("ckpt", metavar="OFFICIAL.ckpt", help="the authors' checkpoint (github.com/drormoran/NACNet)")
     parser.add_argument("out", metavar="OUT.pt", help="nacnet weights file to write (its model card goes to OUT.md)")
-    parser.add_argument("--stage", type=int, choices=(1, 2), default=None,
-                        help="1: noise-free stage (noise head muted), 2: noise head active (default: inferred "
-                             "from the file, else 2 as the published models)")
-    parser.add_argument("--noise-scale", type=float, default=None, metavar="S",
-                        help="noise-head output scale, the official stereo_geod_th (default: inferred, else 3e-3 "
-                             "as every official conf)")
+    parser.add_argument(
+        "--stage",
+        type=int,
+        choices=(1, 2),
+        default=None,
+        help="1: noise-free stage (noise head muted), 2: noise head active (default: inferred "
+        "from the file, else 2 as the published models)",
+    )
+    parser.add_argument(
+        "--noise-scale",
+        type=float,
+        default=None,
+        metavar="S",
+        help="noise-head output scale, the official stereo_geod_th (default: inferred, else 3e-3 "
+        "as every official conf)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -60,18 +70,26 @@ def run(args: argparse.Namespace) -> int:
     back = load_pretrained(out, device="cpu")
     same = all(torch.equal(back.state_dict()[k], v) for k, v in obj["state_dict"].items())
     d = meta["dropped"]
-    print(f"read {src} (sha256 {meta['source_sha256'][:16]}..., {meta['source_bytes'] / 1e6:.1f} MB, "
-          f"Lightning {meta.get('lightning_version', '?')}, epoch {meta.get('epoch', '?')}, "
-          f"step {meta.get('global_step', '?')})")
-    print(f"model: NACNet(dim={conf['dim']}, num_res_blocks={conf['num_res_blocks']}, "
-          f"num_nac_blocks={conf['num_nac_blocks']}), {meta['num_parameters']:,} parameters (sizes from the shapes)")
-    print(f"stage {meta['stage']} ({'noise head muted' if meta['stage'] == 1 else 'noise head active'}): "
-          f"{meta['stage_source']}")
+    print(
+        f"read {src} (sha256 {meta['source_sha256'][:16]}..., {meta['source_bytes'] / 1e6:.1f} MB, "
+        f"Lightning {meta.get('lightning_version', '?')}, epoch {meta.get('epoch', '?')}, "
+        f"step {meta.get('global_step', '?')})"
+    )
+    print(
+        f"model: NACNet(dim={conf['dim']}, num_res_blocks={conf['num_res_blocks']}, "
+        f"num_nac_blocks={conf['num_nac_blocks']}), {meta['num_parameters']:,} parameters (sizes from the shapes)"
+    )
+    print(
+        f"stage {meta['stage']} ({'noise head muted' if meta['stage'] == 1 else 'noise head active'}): "
+        f"{meta['stage_source']}"
+    )
     print(f"noise scale {meta['noise_scale']:g}: {meta['noise_scale_source']}")
     for h in meta.get("hints", []):
         print(f"note: {h}")
-    print(f"dropped: {', '.join(d['heads']) or 'nothing'} ({d['keys']} tensors, {d['values']:,} values; unused by "
-          "the published models); row 1 of each classification head's last layer negated (weight-logit sign)")
+    print(
+        f"dropped: {', '.join(d['heads']) or 'nothing'} ({d['keys']} tensors, {d['values']:,} values; unused by "
+        "the published models); row 1 of each classification head's last layer negated (weight-logit sign)"
+    )
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) and the model card {card}")
     print(f"check: {out} reloaded, {len(obj['state_dict'])} tensors " + ("identical" if same else "DIFFER"))
     return 0 if same else 1

@@ -35,8 +35,9 @@ DEMO_DIR = Path(__file__).resolve().parent.parent / "assets" / "demo"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", metavar="DIR", default="outputs/demo",
-                        help="folder for demo.png and demo.json (default: outputs/demo)")
+    parser.add_argument(
+        "--out", metavar="DIR", default="outputs/demo", help="folder for demo.png and demo.json (default: outputs/demo)"
+    )
     add_model_arguments(parser)
     parser.add_argument("--no-cache", action="store_true", help="do not read or write the SIFT cache")
 
@@ -60,9 +61,18 @@ def run(args: argparse.Namespace) -> int:
     m = timing.stage("SIFT matching")(match_images)(pair.path0, pair.path1, cache=not args.no_cache)
     t_match = time.perf_counter() - t0
     t0 = time.perf_counter()
-    res = estimate_relative_pose(m["kpts0"], m["kpts1"], pair.K0, pair.K1, model=model, seed=args.seed,
-                                 ratios=m["ratios"], mutual=m["mutual"],  # read by side-information models
-                                 refine=not args.no_refine, min_quality=args.min_quality)
+    res = estimate_relative_pose(
+        m["kpts0"],
+        m["kpts1"],
+        pair.K0,
+        pair.K1,
+        model=model,
+        seed=args.seed,
+        ratios=m["ratios"],
+        mutual=m["mutual"],  # read by side-information models
+        refine=not args.no_refine,
+        min_quality=args.min_quality,
+    )
     t_nac = time.perf_counter() - t0
     # the hybrid mode on the same network output (what mode="hybrid" runs after the forward pass)
     hyb = apply_hybrid(res, m["kpts0"], m["kpts1"], pair.K0, pair.K1, m["ratios"], HybridOptions(), args.seed)
@@ -74,17 +84,26 @@ def run(args: argparse.Namespace) -> int:
     cv = estimate("opencv-ransac", m["kpts0"][keep], m["kpts1"][keep], pair.K0, pair.K1, threshold_px=th)
 
     err_nac = pose_error_vs_gt(res, R_gt, t_gt)
-    lin = {"success": res["success"], "R": res["R_linear"], "t": res["t_linear"], "reason": res["reason"],
-           "num_inliers": res["num_inliers"]}
+    lin = {
+        "success": res["success"],
+        "R": res["R_linear"],
+        "t": res["t_linear"],
+        "reason": res["reason"],
+        "num_inliers": res["num_inliers"],
+    }
     err_lin = pose_error_vs_gt(lin, R_gt, t_gt)
     err_cv = pose_error_vs_gt(cv, R_gt, t_gt)
     err_hyb = pose_error_vs_gt(hyb, R_gt, t_gt)
     name = getattr(model, "meta", {}).get("name") or (args.weights or "shipped weights")
-    print(f"demo pair: {pair.path0.name} -> {pair.path1.name} (Strecha castle-P30, ground-truth rotation "
-          f"{np.degrees(np.arccos(np.clip((np.trace(R_gt) - 1) / 2, -1, 1))):.1f} deg; "
-          f"source and licence: {DEMO_DIR / 'README.md'})")
-    print(f"matches: {len(keep)} SIFT nearest neighbours ({int(keep.sum())} pass the ratio test < 0.8); "
-          f"matching {t_match:.2f} s")
+    print(
+        f"demo pair: {pair.path0.name} -> {pair.path1.name} (Strecha castle-P30, ground-truth rotation "
+        f"{np.degrees(np.arccos(np.clip((np.trace(R_gt) - 1) / 2, -1, 1))):.1f} deg; "
+        f"source and licence: {DEMO_DIR / 'README.md'})"
+    )
+    print(
+        f"matches: {len(keep)} SIFT nearest neighbours ({int(keep.sum())} pass the ratio test < 0.8); "
+        f"matching {t_match:.2f} s"
+    )
     print("pose error vs ground truth (deg)                   rotation  translation  inliers      time")
     rows = [
         (f"nacnet ({name}, all matches)" if not res["refined"] else "nacnet refined (default)", err_nac, res, t_nac),
@@ -99,10 +118,11 @@ def run(args: argparse.Namespace) -> int:
         status = "" if r["success"] else f"   failed: {r['reason']}"
         print(f"  {label:<48} {eR:9.3f} {et:12.3f} {r['num_inliers']:8d} {ts * 1e3:7.1f} ms{status}")
     if res["refined"]:
-        print(f"  (nacnet: {name}, all matches; both nacnet rows come from one call, its time includes the "
-              "refinement)")
-    print(f"  (hybrid: the same network call, then PoseLib on its ranking, {hyb['num_selected']} matches, "
-          f"{hyb['ransac_iterations']} iterations; --mode hybrid of nacnet estimate)")
+        print(f"  (nacnet: {name}, all matches; both nacnet rows come from one call, its time includes the refinement)")
+    print(
+        f"  (hybrid: the same network call, then PoseLib on its ranking, {hyb['num_selected']} matches, "
+        f"{hyb['ransac_iterations']} iterations; --mode hybrid of nacnet estimate)"
+    )
     if res["warning"]:
         print(f"nacnet warning: {res['warning']}")
     if hyb["warning"]:
@@ -113,25 +133,61 @@ def run(args: argparse.Namespace) -> int:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     png = out_dir / "demo.png"
-    title = (f"nacnet: {res['num_inliers']} / {res['num_matches']} inliers; error R {err_nac[0]:.2f} deg, "
-             f"t {err_nac[1]:.2f} deg (hybrid: {err_hyb[0]:.2f} / {err_hyb[1]:.2f}; OpenCV RANSAC: "
-             f"{err_cv[0]:.2f} / {err_cv[1]:.2f})")
-    save_pair_figure(png, pair.path0, pair.path1, m["kpts0"], m["kpts1"], res["inliers"],
-                     E=res["E"], K0=pair.K0, K1=pair.K1, title=title)
+    title = (
+        f"nacnet: {res['num_inliers']} / {res['num_matches']} inliers; error R {err_nac[0]:.2f} deg, "
+        f"t {err_nac[1]:.2f} deg (hybrid: {err_hyb[0]:.2f} / {err_hyb[1]:.2f}; OpenCV RANSAC: "
+        f"{err_cv[0]:.2f} / {err_cv[1]:.2f})"
+    )
+    save_pair_figure(
+        png,
+        pair.path0,
+        pair.path1,
+        m["kpts0"],
+        m["kpts1"],
+        res["inliers"],
+        E=res["E"],
+        K0=pair.K0,
+        K1=pair.K1,
+        title=title,
+    )
     summary = {
         "pair": [pair.path0.name, pair.path1.name],
-        "num_matches": int(len(keep)), "num_ratio_filtered": int(keep.sum()),
-        "nacnet": {"weights": str(name), "success": res["success"], "reason": res["reason"],
-                   "err_R_deg": err_nac[0], "err_t_deg": err_nac[1], "num_inliers": res["num_inliers"],
-                   "time_s": t_nac, "refined": res["refined"], "quality": res["quality"],
-                   "support": res["support"], "err_R_linear_deg": err_lin[0], "err_t_linear_deg": err_lin[1]},
-        "nacnet_hybrid": {"solver": hyb["solver"], "success": hyb["success"], "reason": hyb["reason"],
-                          "err_R_deg": err_hyb[0], "err_t_deg": err_hyb[1], "num_inliers": hyb["num_inliers"],
-                          "num_selected": hyb["num_selected"], "ransac_iterations": hyb["ransac_iterations"],
-                          "time_s": t_hyb},
-        "opencv_ransac": {"threshold_px": th, "success": cv["success"], "reason": cv["reason"],
-                          "err_R_deg": err_cv[0], "err_t_deg": err_cv[1], "num_inliers": cv["num_inliers"],
-                          "time_s": cv["time_s"]},
+        "num_matches": int(len(keep)),
+        "num_ratio_filtered": int(keep.sum()),
+        "nacnet": {
+            "weights": str(name),
+            "success": res["success"],
+            "reason": res["reason"],
+            "err_R_deg": err_nac[0],
+            "err_t_deg": err_nac[1],
+            "num_inliers": res["num_inliers"],
+            "time_s": t_nac,
+            "refined": res["refined"],
+            "quality": res["quality"],
+            "support": res["support"],
+            "err_R_linear_deg": err_lin[0],
+            "err_t_linear_deg": err_lin[1],
+        },
+        "nacnet_hybrid": {
+            "solver": hyb["solver"],
+            "success": hyb["success"],
+            "reason": hyb["reason"],
+            "err_R_deg": err_hyb[0],
+            "err_t_deg": err_hyb[1],
+            "num_inliers": hyb["num_inliers"],
+            "num_selected": hyb["num_selected"],
+            "ransac_iterations": hyb["ransac_iterations"],
+            "time_s": t_hyb,
+        },
+        "opencv_ransac": {
+            "threshold_px": th,
+            "success": cv["success"],
+            "reason": cv["reason"],
+            "err_R_deg": err_cv[0],
+            "err_t_deg": err_cv[1],
+            "num_inliers": cv["num_inliers"],
+            "time_s": cv["time_s"],
+        },
     }
     atomic_write_text(out_dir / "demo.json", json.dumps(summary, indent=1) + "\n")
     print(f"wrote {png} and {out_dir / 'demo.json'}")

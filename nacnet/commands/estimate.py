@@ -55,18 +55,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("img0", help="first image (view 0)")
     parser.add_argument("img1", help="second image (view 1)")
     add_model_arguments(parser)
-    parser.add_argument("--K0", metavar="K", help='intrinsics of image 0: "fx fy cx cy", 9 numbers (3x3 row-major) '
-                        "or a text file with either")
+    parser.add_argument(
+        "--K0",
+        metavar="K",
+        help='intrinsics of image 0: "fx fy cx cy", 9 numbers (3x3 row-major) or a text file with either',
+    )
     parser.add_argument("--K1", metavar="K", help="intrinsics of image 1 (default: --K0)")
-    parser.add_argument("--pairs", metavar="FILE", help="SuperGlue-format pairs file listing IMG0 IMG1: its K0/K1 "
-                        "(unless --K0 is given) and its ground-truth pose, to report the pose error")
+    parser.add_argument(
+        "--pairs",
+        metavar="FILE",
+        help="SuperGlue-format pairs file listing IMG0 IMG1: its K0/K1 "
+        "(unless --K0 is given) and its ground-truth pose, to report the pose error",
+    )
     parser.add_argument("--max-keypoints", type=int, default=2000, help="SIFT keypoints per image (default 2000)")
-    parser.add_argument("--max-size", type=int, default=None, metavar="PX",
-                        help="images with a longer side are downscaled for SIFT (default 4096); keypoints stay "
-                        "in original pixels")
+    parser.add_argument(
+        "--max-size",
+        type=int,
+        default=None,
+        metavar="PX",
+        help="images with a longer side are downscaled for SIFT (default 4096); keypoints stay in original pixels",
+    )
     parser.add_argument("--json", metavar="FILE", help="write the result (pose, matches, inliers, scores) as JSON")
-    parser.add_argument("--viz", metavar="FILE.png", help="write the pair side by side: inliers green, outliers "
-                        "red, epipolar lines of a few inliers")
+    parser.add_argument(
+        "--viz",
+        metavar="FILE.png",
+        help="write the pair side by side: inliers green, outliers red, epipolar lines of a few inliers",
+    )
     parser.add_argument("--no-cache", action="store_true", help="do not read or write the SIFT cache")
     add_mode_argument(parser)
 
@@ -77,7 +91,8 @@ MODE_HELP = (
     "RANSAC-free pose with a warning where PoseLib finds no model). Today hybrid is the more accurate: on 127 "
     "validation pairs mAP@5 92.9 %% against 62.2 %% (nacnet, refined) and 39.4 %% (--no-refine), about "
     "PoseLib alone on ratio-test matches (92.1 %%); it costs the network plus PoseLib, 373 + 78 ms per pair "
-    "against 373 + 14 ms for nacnet on a loaded 2-core CPU (benchmarks/RESULTS.md, Issue 24)")
+    "against 373 + 14 ms for nacnet on a loaded 2-core CPU (benchmarks/RESULTS.md, Issue 24)"
+)
 
 
 def add_mode_argument(parser: argparse.ArgumentParser) -> None:
@@ -89,22 +104,41 @@ def add_mode_argument(parser: argparse.ArgumentParser) -> None:
 
 def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     """``--weights`` / ``--device`` / ``--seed`` / ``--precision`` (shared with ``nacnet demo``)."""
-    parser.add_argument("--weights", metavar="NAME_OR_PATH", default=None,
-                        help="shipped weights name, a weights file or an official NACNet .ckpt "
-                             "(default: the shipped model)")
+    parser.add_argument(
+        "--weights",
+        metavar="NAME_OR_PATH",
+        default=None,
+        help="shipped weights name, a weights file or an official NACNet .ckpt (default: the shipped model)",
+    )
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1, ... (default: CUDA if available)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the subsampling of very large match sets")
-    parser.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
-                        help="network precision (default auto: bf16 where the CPU / GPU has bf16 matrix "
-                             "instructions, else fp32; the pose is computed in float64 either way)")
-    parser.add_argument("--no-refine", action="store_true",
-                        help="the paper's raw output: the weighted eight-point's pose, without the default "
-                             "RANSAC-free refinement on the trusted matches (nacnet.refine, beyond the paper)")
-    parser.add_argument("--min-quality", type=float, default=None, metavar="Q",
-                        help="poses with a quality score below Q (0..1) are reported as not trusted, no pose "
-                             "(default: nacnet.quality.QUALITY_MIN; 0 returns every pose that passes the checks)")
-    parser.add_argument("--verbose", action="store_true", help="print the time of each stage (matching, input "
-                        "checks, network, eight-point, pose, checks, result); see nacnet.timing")
+    parser.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "bf16"),
+        default="auto",
+        help="network precision (default auto: bf16 where the CPU / GPU has bf16 matrix "
+        "instructions, else fp32; the pose is computed in float64 either way)",
+    )
+    parser.add_argument(
+        "--no-refine",
+        action="store_true",
+        help="the paper's raw output: the weighted eight-point's pose, without the default "
+        "RANSAC-free refinement on the trusted matches (nacnet.refine, beyond the paper)",
+    )
+    parser.add_argument(
+        "--min-quality",
+        type=float,
+        default=None,
+        metavar="Q",
+        help="poses with a quality score below Q (0..1) are reported as not trusted, no pose "
+        "(default: nacnet.quality.QUALITY_MIN; 0 returns every pose that passes the checks)",
+    )
+    parser.add_argument(
+        "--verbose",
+        action="store_true",
+        help="print the time of each stage (matching, input "
+        "checks, network, eight-point, pose, checks, result); see nacnet.timing",
+    )
 
 
 def quality_text(res: dict[str, Any]) -> str:
@@ -185,12 +219,16 @@ def approximate_intrinsics(path: str | os.PathLike, size: tuple[int, int]) -> tu
     f35 = exif_focal_35mm(path)
     if f35 is not None:
         f = f35 / 36.0 * max(w, h)
-        note = (f"from EXIF: 35 mm-equivalent focal {f35:g} mm -> f = {f:.1f} px (approximation "
-                "f_px = f35 / 36 * max(w, h)), principal point at the image centre")
+        note = (
+            f"from EXIF: 35 mm-equivalent focal {f35:g} mm -> f = {f:.1f} px (approximation "
+            "f_px = f35 / 36 * max(w, h)), principal point at the image centre"
+        )
     else:
         f = EXIF_FALLBACK_FACTOR * max(w, h)
-        note = (f"no EXIF focal length: assumed f = {EXIF_FALLBACK_FACTOR} * max(w, h) = {f:.1f} px, principal "
-                "point at the image centre (approximate; pass --K0/--K1 for an accurate pose)")
+        note = (
+            f"no EXIF focal length: assumed f = {EXIF_FALLBACK_FACTOR} * max(w, h) = {f:.1f} px, principal "
+            "point at the image centre (approximate; pass --K0/--K1 for an accurate pose)"
+        )
     K = np.array([[f, 0.0, (w - 1) / 2.0], [0.0, f, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
     return K, note
 
@@ -289,8 +327,12 @@ def pose_error_vs_gt(result: dict[str, Any], R_gt: np.ndarray, t_gt: np.ndarray)
 
     if not result["success"]:
         return 180.0, 90.0
-    eR, et = pose_errors(torch.as_tensor(result["R"]), torch.as_tensor(result["t"]),
-                         torch.as_tensor(R_gt, dtype=torch.float64), torch.as_tensor(t_gt, dtype=torch.float64))
+    eR, et = pose_errors(
+        torch.as_tensor(result["R"]),
+        torch.as_tensor(result["t"]),
+        torch.as_tensor(R_gt, dtype=torch.float64),
+        torch.as_tensor(t_gt, dtype=torch.float64),
+    )
     return float(eR), float(et)
 
 
@@ -309,6 +351,7 @@ def run(args: argparse.Namespace) -> int:
     from nacnet import timing
     from nacnet.api import estimate_relative_pose
     from nacnet.data import matching
+
     K0 = parse_intrinsics(args.K0, "--K0") if args.K0 is not None else None
     K1 = parse_intrinsics(args.K1, "--K1") if args.K1 is not None else K0
     gt = None
@@ -317,8 +360,11 @@ def run(args: argparse.Namespace) -> int:
         pair, swapped = find_pair(args.pairs, args.img0, args.img1)
         T = pair.T_0to1 if not swapped else np.linalg.inv(pair.T_0to1)
         pK0, pK1 = (pair.K0, pair.K1) if not swapped else (pair.K1, pair.K0)
-        gt = {"R": T[:3, :3], "t": T[:3, 3] / np.linalg.norm(T[:3, 3]),
-              "source": f"{pair.source}, line {pair.line}" + (" (listed swapped; pose inverted)" if swapped else "")}
+        gt = {
+            "R": T[:3, :3],
+            "t": T[:3, 3] / np.linalg.norm(T[:3, 3]),
+            "source": f"{pair.source}, line {pair.line}" + (" (listed swapped; pose inverted)" if swapped else ""),
+        }
         if K0 is None:
             K0, K1 = pK0, pK1
             k_note = f"from {pair.source}, line {pair.line}"
@@ -328,14 +374,17 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     max_size = matching.MAX_IMAGE_SIZE if args.max_size is None else args.max_size
     m = timing.stage("SIFT matching")(matching.match_images)(
-        args.img0, args.img1, max_keypoints=args.max_keypoints, max_size=max_size, cache=not args.no_cache)
+        args.img0, args.img1, max_keypoints=args.max_keypoints, max_size=max_size, cache=not args.no_cache
+    )
     t_match = time.perf_counter() - t0
     sizes = [tuple(int(v) for v in m["image_size0"]), tuple(int(v) for v in m["image_size1"])]
     notes = []
-    for i, (img, (w, h)) in enumerate(zip((args.img0, args.img1), sizes)):
+    for i, (w, h) in enumerate(sizes):
         if max(w, h) > max_size:
-            notes.append(f"image{i} is {w}x{h} px: SIFT ran on a copy resized to {max_size} px long side "
-                         "(keypoints are reported in original pixels)")
+            notes.append(
+                f"image{i} is {w}x{h} px: SIFT ran on a copy resized to {max_size} px long side "
+                "(keypoints are reported in original pixels)"
+            )
     k_notes = [k_note] * 2
     if K0 is None:
         K0, n0 = approximate_intrinsics(args.img0, sizes[0])
@@ -344,9 +393,19 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     # the matcher's Lowe ratios and mutual-NN flags: read by a side-information model, ignored otherwise
-    res = estimate_relative_pose(m["kpts0"], m["kpts1"], K0, K1, model=model, seed=args.seed,
-                                 ratios=m["ratios"], mutual=m["mutual"], refine=not args.no_refine,
-                                 min_quality=args.min_quality, mode=args.mode)
+    res = estimate_relative_pose(
+        m["kpts0"],
+        m["kpts1"],
+        K0,
+        K1,
+        model=model,
+        seed=args.seed,
+        ratios=m["ratios"],
+        mutual=m["mutual"],
+        refine=not args.no_refine,
+        min_quality=args.min_quality,
+        mode=args.mode,
+    )
     t_pose = time.perf_counter() - t0
     if rec is not None:
         timing.end(rec)
@@ -358,12 +417,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"intrinsics: {k_notes[0]}")
     else:
         print(f"intrinsics image0: {k_notes[0]}\nintrinsics image1: {k_notes[1]}")
-    print(f"matches: {res['num_matches']} SIFT nearest-neighbour matches (unfiltered, max {args.max_keypoints} "
-          "keypoints per image)")
+    print(
+        f"matches: {res['num_matches']} SIFT nearest-neighbour matches (unfiltered, max {args.max_keypoints} "
+        "keypoints per image)"
+    )
     if args.mode == "hybrid":
-        print(f"mode: hybrid, solver {res['solver']} ({res['num_selected']} matches selected by the network's "
-              f"scores" + (f", {res['ransac_iterations']} RANSAC iterations" if res["ransac_iterations"] else "")
-              + ")")
+        print(
+            f"mode: hybrid, solver {res['solver']} ({res['num_selected']} matches selected by the network's "
+            f"scores" + (f", {res['ransac_iterations']} RANSAC iterations" if res["ransac_iterations"] else "") + ")"
+        )
     print(f"inliers: {res['num_inliers']} / {res['num_matches']} (in front of both cameras: {res['num_cheirality']})")
     if res["success"]:
         print("E =\n" + _fmt_matrix(res["E"]))
@@ -372,13 +434,21 @@ def run(args: argparse.Namespace) -> int:
         if args.mode == "hybrid" and res["solver"] in ("poselib", "opencv"):
             print(f"pose: {res['solver']} LO-RANSAC on the matches the network ranks highest (--mode hybrid)")
         else:
-            print("pose: " + ("refined on the trusted matches (nacnet.refine; --no-refine for the paper's linear "
-                              "pose)" if res["refined"] else "the weighted eight-point's (linear, the paper's)"))
+            print(
+                "pose: "
+                + (
+                    "refined on the trusted matches (nacnet.refine; --no-refine for the paper's linear pose)"
+                    if res["refined"]
+                    else "the weighted eight-point's (linear, the paper's)"
+                )
+            )
     else:
         print(f"no pose: {res['reason']}")
     if args.mode == "hybrid" and res["solver"] in ("poselib", "opencv"):
-        print(f"network quality score of its RANSAC-free pose: {res['quality']:.2f} (nacnet.quality; the hybrid's "
-              f"pose is {res['solver']}'s, not scored)")
+        print(
+            f"network quality score of its RANSAC-free pose: {res['quality']:.2f} (nacnet.quality; the hybrid's "
+            f"pose is {res['solver']}'s, not scored)"
+        )
     else:
         print(quality_text(res))
     if res["warning"]:
@@ -387,43 +457,94 @@ def run(args: argparse.Namespace) -> int:
     if gt is not None:
         err = pose_error_vs_gt(res, gt["R"], gt["t"])
         tail = "" if res["success"] else " (failure: counted as 180 / 90 deg)"
-        print(f"pose error vs ground truth ({gt['source']}): rotation {err[0]:.3f} deg, translation "
-              f"{err[1]:.3f} deg{tail}")
+        print(
+            f"pose error vs ground truth ({gt['source']}): rotation {err[0]:.3f} deg, translation "
+            f"{err[1]:.3f} deg{tail}"
+        )
         if res["success"] and res["refined"]:
             el = pose_error_vs_gt({"success": True, "R": res["R_linear"], "t": res["t_linear"]}, gt["R"], gt["t"])
             print(f"  linear pose before refinement: rotation {el[0]:.3f} deg, translation {el[1]:.3f} deg")
-    print(f"time: matching {t_match:.2f} s, network + pose {t_pose:.3f} s"
-          + (f" (of which PoseLib {res['time_ransac_s']:.3f} s)" if args.mode == "hybrid" else ""))
+    print(
+        f"time: matching {t_match:.2f} s, network + pose {t_pose:.3f} s"
+        + (f" (of which PoseLib {res['time_ransac_s']:.3f} s)" if args.mode == "hybrid" else "")
+    )
     if rec is not None:
         print(timing.summary(rec, "time per stage (ms; --verbose)"))
 
     if viz_path is not None:
         from nacnet.viz import save_pair_figure
 
-        title = (f"nacnet{' hybrid' if args.mode == 'hybrid' else ''}: {res['num_inliers']} / {res['num_matches']} inliers"
-                 + (f", error R {err[0]:.2f} deg, t {err[1]:.2f} deg" if err is not None and res["success"] else "")
-                 + ("" if res["success"] else f" - no pose: {res['reason']}"))
-        save_pair_figure(viz_path, args.img0, args.img1, m["kpts0"], m["kpts1"], res["inliers"],
-                         E=res["E"], K0=K0, K1=K1, title=title)
+        title = (
+            f"nacnet{' hybrid' if args.mode == 'hybrid' else ''}: {res['num_inliers']} / {res['num_matches']} inliers"
+            + (f", error R {err[0]:.2f} deg, t {err[1]:.2f} deg" if err is not None and res["success"] else "")
+            + ("" if res["success"] else f" - no pose: {res['reason']}")
+        )
+        save_pair_figure(
+            viz_path,
+            args.img0,
+            args.img1,
+            m["kpts0"],
+            m["kpts1"],
+            res["inliers"],
+            E=res["E"],
+            K0=K0,
+            K1=K1,
+            title=title,
+        )
         print(f"wrote {viz_path}")
     if json_path is not None:
         out = {
-            "image0": str(args.img0), "image1": str(args.img1),
-            "image_size0": list(sizes[0]), "image_size1": list(sizes[1]),
-            "K0": np.asarray(K0).tolist(), "K1": np.asarray(K1).tolist(), "intrinsics": k_notes, "notes": notes,
-            **{k: _jsonable(res[k]) for k in ("success", "reason", "warning", "num_matches", "num_inliers",
-                                              "num_cheirality", "E", "R", "t", "E_raw", "E_linear", "R_linear",
-                                              "t_linear", "refined", "support", "quality")},
+            "image0": str(args.img0),
+            "image1": str(args.img1),
+            "image_size0": list(sizes[0]),
+            "image_size1": list(sizes[1]),
+            "K0": np.asarray(K0).tolist(),
+            "K1": np.asarray(K1).tolist(),
+            "intrinsics": k_notes,
+            "notes": notes,
+            **{
+                k: _jsonable(res[k])
+                for k in (
+                    "success",
+                    "reason",
+                    "warning",
+                    "num_matches",
+                    "num_inliers",
+                    "num_cheirality",
+                    "E",
+                    "R",
+                    "t",
+                    "E_raw",
+                    "E_linear",
+                    "R_linear",
+                    "t_linear",
+                    "refined",
+                    "support",
+                    "quality",
+                )
+            },
             "mode": args.mode,
-            **({k: _jsonable(res[k]) for k in ("solver", "num_selected", "ransac_iterations", "time_ransac_s")}
-               if args.mode == "hybrid" else {}),
-            "matches": {"kpts0": m["kpts0"].tolist(), "kpts1": m["kpts1"].tolist(),
-                        "inliers": res["inliers"].tolist(), "scores": res["scores"].round(6).tolist()},
+            **(
+                {k: _jsonable(res[k]) for k in ("solver", "num_selected", "ransac_iterations", "time_ransac_s")}
+                if args.mode == "hybrid"
+                else {}
+            ),
+            "matches": {
+                "kpts0": m["kpts0"].tolist(),
+                "kpts1": m["kpts1"].tolist(),
+                "inliers": res["inliers"].tolist(),
+                "scores": res["scores"].round(6).tolist(),
+            },
             "time_s": {"matching": t_match, "pose": t_pose},
         }
         if gt is not None:
-            out["ground_truth"] = {"source": gt["source"], "R": gt["R"].tolist(), "t": gt["t"].tolist(),
-                                   "err_R_deg": err[0], "err_t_deg": err[1]}
+            out["ground_truth"] = {
+                "source": gt["source"],
+                "R": gt["R"].tolist(),
+                "t": gt["t"].tolist(),
+                "err_R_deg": err[0],
+                "err_t_deg": err[1],
+            }
         atomic_write_text(json_path, json.dumps(out, indent=1) + "\n")
         print(f"wrote {json_path}")
     if not res["success"]:

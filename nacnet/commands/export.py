@@ -18,9 +18,12 @@ CHECK_TOL = 1e-4
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", metavar="OUT.onnx", help="file to write")
     parser.add_argument("--format", choices=["onnx"], default="onnx", help="export format (only onnx)")
-    parser.add_argument("--weights", metavar="NAME_OR_PATH", default=None,
-                        help="shipped weights name, a weights file or an official NACNet .ckpt "
-                             "(default: the shipped model)")
+    parser.add_argument(
+        "--weights",
+        metavar="NAME_OR_PATH",
+        default=None,
+        help="shipped weights name, a weights file or an official NACNet .ckpt (default: the shipped model)",
+    )
     parser.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     parser.add_argument("--no-check", action="store_true", help="skip the onnxruntime vs torch check")
 
@@ -65,8 +68,10 @@ def run(args: argparse.Namespace) -> int:
     conf = {k: model.conf[k] for k in ("dim", "num_res_blocks", "num_nac_blocks")}
     side = {"ratios": ", ratios (B, N) float32 Lowe ratios", "mutual": ", mutual (B, N) bool mutual-NN flags"}
     inputs = "input x (B, N, 4) normalized matches" + "".join(side[k] for k in input_names(model)[1:])
-    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB; model {conf}, opset {args.opset}; {inputs}; "
-          "outputs logits (B, N), confidence (B, N), x_denoised (B, N, 4))")
+    print(
+        f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB; model {conf}, opset {args.opset}; {inputs}; "
+        "outputs logits (B, N), confidence (B, N), x_denoised (B, N, 4))"
+    )
     if not args.no_check:
         diff = check_export(model, out)
         verdict = "ok" if diff <= CHECK_TOL else "MISMATCH"

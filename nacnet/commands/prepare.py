@@ -24,79 +24,174 @@ from __future__ import annotations
 
 import argparse
 
-HELP = ("write an OANet-layout HDF5 training/test file from an image-pair folder or a COLMAP reconstruction, "
-        "or an image-pair set (pseudo-GT, checked) from a folder of photos")
+HELP = (
+    "write an OANet-layout HDF5 training/test file from an image-pair folder or a COLMAP reconstruction, "
+    "or an image-pair set (pseudo-GT, checked) from a folder of photos"
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from nacnet.data.matching import DEFAULT_MAX_KEYPOINTS, MAX_IMAGE_SIZE
 
-    parser.add_argument("--from", dest="source", choices=("pairs", "colmap", "photos", "registry"),
-                        required=True,
-                        help="'pairs': a folder with pairs.txt (SuperGlue format: path0 path1 rot0 rot1 K0 K1 "
-                             "T_0to1) and the images; 'colmap': a COLMAP model folder (cameras, images, points3D); "
-                             "'photos': a folder of photos (DIR/images/ if present), reconstructed with pycolmap; "
-                             "'registry': the scene registry folder (datasets/): builds every set, no SfM")
-    parser.add_argument("input", metavar="PATH", help="the image-pair folder, the COLMAP model folder, the photo folder or the registry folder")
-    parser.add_argument("--out", required=True, metavar="FILE.hdf5|SET",
-                        help="output file; --from photos: the set folder (a second run resumes it); --from registry: "
-                             "the folder that receives one set folder per scene")
+    parser.add_argument(
+        "--from",
+        dest="source",
+        choices=("pairs", "colmap", "photos", "registry"),
+        required=True,
+        help="'pairs': a folder with pairs.txt (SuperGlue format: path0 path1 rot0 rot1 K0 K1 "
+        "T_0to1) and the images; 'colmap': a COLMAP model folder (cameras, images, points3D); "
+        "'photos': a folder of photos (DIR/images/ if present), reconstructed with pycolmap; "
+        "'registry': the scene registry folder (datasets/): builds every set, no SfM",
+    )
+    parser.add_argument(
+        "input",
+        metavar="PATH",
+        help="the image-pair folder, the COLMAP model folder, the photo folder or the registry folder",
+    )
+    parser.add_argument(
+        "--out",
+        required=True,
+        metavar="FILE.hdf5|SET",
+        help="output file; --from photos: the set folder (a second run resumes it); --from registry: "
+        "the folder that receives one set folder per scene",
+    )
     parser.add_argument("--images", metavar="DIR", help="--from colmap: folder the model's image names are relative to")
-    parser.add_argument("--pairs-file", metavar="FILE",
-                        help="--from pairs: a pairs file other than PATH/pairs.txt (image paths relative to PATH)")
-    parser.add_argument("--max-keypoints", type=int, default=DEFAULT_MAX_KEYPOINTS,
-                        help="SIFT keypoints per image (default: %(default)s, the lineage's SIFT-2000)")
-    parser.add_argument("--min-covisibility", type=int, default=50,
-                        help="--from colmap: minimum number of 3D points seen by both images (default: %(default)s)")
-    parser.add_argument("--max-pairs-per-image", type=int, default=None,
-                        help="--from colmap / photos: at most this many pairs per image, most co-visible first; "
-                             "0 = no limit (default: 20 for --from colmap, no limit for --from photos)")
-    parser.add_argument("--max-size", type=int, default=MAX_IMAGE_SIZE,
-                        help="downscale images whose long side exceeds this for SIFT (default: %(default)s px)")
-    parser.add_argument("--cache-dir", metavar="DIR", help="feature/match cache (default: $NACNET_CACHE or ~/.cache/nacnet)")
+    parser.add_argument(
+        "--pairs-file",
+        metavar="FILE",
+        help="--from pairs: a pairs file other than PATH/pairs.txt (image paths relative to PATH)",
+    )
+    parser.add_argument(
+        "--max-keypoints",
+        type=int,
+        default=DEFAULT_MAX_KEYPOINTS,
+        help="SIFT keypoints per image (default: %(default)s, the lineage's SIFT-2000)",
+    )
+    parser.add_argument(
+        "--min-covisibility",
+        type=int,
+        default=50,
+        help="--from colmap: minimum number of 3D points seen by both images (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--max-pairs-per-image",
+        type=int,
+        default=None,
+        help="--from colmap / photos: at most this many pairs per image, most co-visible first; "
+        "0 = no limit (default: 20 for --from colmap, no limit for --from photos)",
+    )
+    parser.add_argument(
+        "--max-size",
+        type=int,
+        default=MAX_IMAGE_SIZE,
+        help="downscale images whose long side exceeds this for SIFT (default: %(default)s px)",
+    )
+    parser.add_argument(
+        "--cache-dir", metavar="DIR", help="feature/match cache (default: $NACNET_CACHE or ~/.cache/nacnet)"
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace FILE.hdf5 if it exists")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     g = parser.add_argument_group("--from photos")
-    g.add_argument("--format", choices=("pairs", "hdf5"), default="pairs",
-                   help="'pairs': the set folder only (default); 'hdf5': also SET/<name>-sift-<k>.hdf5 (OANet layout)")
-    g.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
-                   help="exhaustive (unordered photos, default) or sequential (video frames, by name order)")
-    g.add_argument("--max-side", type=int, default=1024,
-                   help="long side (px) for SIFT and of the stored undistorted images (default: %(default)s)")
-    g.add_argument("--camera", choices=("shared", "per-image"), default="shared",
-                   help="shared: one camera per device (EXIF make/model/focal, else image size; default); "
-                        "per-image: one each (internet photos)")
-    g.add_argument("--max-rotation", type=float, default=30.0, metavar="DEG",
-                   help="largest relative rotation of a pair (default: %(default)s)")
-    g.add_argument("--min-baseline", type=float, default=0.01,
-                   help="smallest baseline / scene depth of a pair (default: %(default)s)")
-    g.add_argument("--min-covis", type=float, default=0.3,
-                   help="smallest covisibility (share of one view's 3D points inside the other, min over both; "
-                        "default: %(default)s)")
-    g.add_argument("--check-min-support", type=float, default=None, metavar="RATIO",
-                   help="pseudo-GT check: smallest support ratio (default: the measured rule, see docs/data.md)")
-    g.add_argument("--check-max-rot-err", type=float, default=None, metavar="DEG",
-                   help="pseudo-GT check: also require the rotation to agree with PoseLib's within DEG "
-                        "(default: not checked; the measured rule uses the support ratio alone)")
+    g.add_argument(
+        "--format",
+        choices=("pairs", "hdf5"),
+        default="pairs",
+        help="'pairs': the set folder only (default); 'hdf5': also SET/<name>-sift-<k>.hdf5 (OANet layout)",
+    )
+    g.add_argument(
+        "--matcher",
+        choices=("exhaustive", "sequential"),
+        default="exhaustive",
+        help="exhaustive (unordered photos, default) or sequential (video frames, by name order)",
+    )
+    g.add_argument(
+        "--max-side",
+        type=int,
+        default=1024,
+        help="long side (px) for SIFT and of the stored undistorted images (default: %(default)s)",
+    )
+    g.add_argument(
+        "--camera",
+        choices=("shared", "per-image"),
+        default="shared",
+        help="shared: one camera per device (EXIF make/model/focal, else image size; default); "
+        "per-image: one each (internet photos)",
+    )
+    g.add_argument(
+        "--max-rotation",
+        type=float,
+        default=30.0,
+        metavar="DEG",
+        help="largest relative rotation of a pair (default: %(default)s)",
+    )
+    g.add_argument(
+        "--min-baseline",
+        type=float,
+        default=0.01,
+        help="smallest baseline / scene depth of a pair (default: %(default)s)",
+    )
+    g.add_argument(
+        "--min-covis",
+        type=float,
+        default=0.3,
+        help="smallest covisibility (share of one view's 3D points inside the other, min over both; "
+        "default: %(default)s)",
+    )
+    g.add_argument(
+        "--check-min-support",
+        type=float,
+        default=None,
+        metavar="RATIO",
+        help="pseudo-GT check: smallest support ratio (default: the measured rule, see docs/data.md)",
+    )
+    g.add_argument(
+        "--check-max-rot-err",
+        type=float,
+        default=None,
+        metavar="DEG",
+        help="pseudo-GT check: also require the rotation to agree with PoseLib's within DEG "
+        "(default: not checked; the measured rule uses the support ratio alone)",
+    )
     g.add_argument("--seed", type=int, default=0, help="random seed of the mapper and the check (default 0)")
-    g.add_argument("--mapper-option", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a pycolmap IncrementalMapperOptions field (repeatable), e.g. for driving "
-                        "sequences init_min_tri_angle=4 init_max_forward_motion=1")
-    g.add_argument("--sfm-max-features", type=int, default=None, metavar="N",
-                   help="SIFT keypoints per image of the reconstruction (default: pycolmap's 8192); exhaustive "
-                        "matching costs about N^2 per pair")
-    g.add_argument("--model", metavar="ENTRY",
-                   help="reuse a committed registry entry (datasets/scenes/<name>): no SfM, the entry's poses and "
-                        "pairs exactly (the selection and check options are then not used)")
-    g.add_argument("--export-entry", metavar="NAME",
-                   help="after the SfM build, write the registry entry datasets/scenes/NAME (see --registry)")
-    g.add_argument("--registry", metavar="DIR", help="registry folder for --export-entry (default: the repository's "
-                   "datasets/)")
+    g.add_argument(
+        "--mapper-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a pycolmap IncrementalMapperOptions field (repeatable), e.g. for driving "
+        "sequences init_min_tri_angle=4 init_max_forward_motion=1",
+    )
+    g.add_argument(
+        "--sfm-max-features",
+        type=int,
+        default=None,
+        metavar="N",
+        help="SIFT keypoints per image of the reconstruction (default: pycolmap's 8192); exhaustive "
+        "matching costs about N^2 per pair",
+    )
+    g.add_argument(
+        "--model",
+        metavar="ENTRY",
+        help="reuse a committed registry entry (datasets/scenes/<name>): no SfM, the entry's poses and "
+        "pairs exactly (the selection and check options are then not used)",
+    )
+    g.add_argument(
+        "--export-entry",
+        metavar="NAME",
+        help="after the SfM build, write the registry entry datasets/scenes/NAME (see --registry)",
+    )
+    g.add_argument(
+        "--registry", metavar="DIR", help="registry folder for --export-entry (default: the repository's datasets/)"
+    )
     r = parser.add_argument_group("--from registry")
-    r.add_argument("--scenes", metavar="NAMES", help="comma-separated scene names (default: every scene and the "
-                   "wide-baseline set)")
-    r.add_argument("--shared-data", metavar="DIR", help="the shared data root (default: $NACNET_SHARED_DATA or "
-                   "../shared/data beside the repository)")
+    r.add_argument(
+        "--scenes", metavar="NAMES", help="comma-separated scene names (default: every scene and the wide-baseline set)"
+    )
+    r.add_argument(
+        "--shared-data",
+        metavar="DIR",
+        help="the shared data root (default: $NACNET_SHARED_DATA or ../shared/data beside the repository)",
+    )
 
 
 def _run_photos(args: argparse.Namespace) -> int:
@@ -117,8 +212,9 @@ def _run_photos(args: argparse.Namespace) -> int:
 
         entry = Path(args.model)
         if not (entry / "entry.json").is_file():
-            raise FileNotFoundError(f"--model: no registry entry at {entry} (expected datasets/scenes/<name> with "
-                                    "entry.json)")
+            raise FileNotFoundError(
+                f"--model: no registry entry at {entry} (expected datasets/scenes/<name> with entry.json)"
+            )
         if args.export_entry is not None:
             raise ValueError("--export-entry writes an entry from an SfM build; with --model nothing is rebuilt")
         out = build_scene(entry.name, args.out, registry=entry.parent.parent, photo_folder=args.input)
@@ -126,8 +222,12 @@ def _run_photos(args: argparse.Namespace) -> int:
         return 0
     if args.max_pairs_per_image is not None and args.max_pairs_per_image < 0:
         raise ValueError(f"--max-pairs-per-image must be >= 0 (0 = no limit), got {args.max_pairs_per_image}")
-    selection = PairSelection(max_rotation_deg=args.max_rotation, min_baseline=args.min_baseline,
-                              min_covisibility=args.min_covis, max_pairs_per_image=args.max_pairs_per_image or None)
+    selection = PairSelection(
+        max_rotation_deg=args.max_rotation,
+        min_baseline=args.min_baseline,
+        min_covisibility=args.min_covis,
+        max_pairs_per_image=args.max_pairs_per_image or None,
+    )
     rule = CheckRule()
     if args.check_min_support is not None:
         rule = replace(rule, min_support_ratio=args.check_min_support)
@@ -142,11 +242,22 @@ def _run_photos(args: argparse.Namespace) -> int:
             sep = ""
         if not sep or not key.strip():
             raise ValueError(f"--mapper-option: expected KEY=NUMBER, got {item!r}")
-    summary = build_photo_set(args.input, args.out, matcher=args.matcher, max_side=args.max_side, camera=args.camera,
-                              selection=selection, rule=rule, seed=args.seed, cache_dir=args.cache_dir,
-                              progress=not args.no_progress, hdf5=args.format == "hdf5",
-                              max_keypoints=args.max_keypoints, mapper_options=mapper or None,
-                              sift_max_features=args.sfm_max_features)
+    summary = build_photo_set(
+        args.input,
+        args.out,
+        matcher=args.matcher,
+        max_side=args.max_side,
+        camera=args.camera,
+        selection=selection,
+        rule=rule,
+        seed=args.seed,
+        cache_dir=args.cache_dir,
+        progress=not args.no_progress,
+        hdf5=args.format == "hdf5",
+        max_keypoints=args.max_keypoints,
+        mapper_options=mapper or None,
+        sift_max_features=args.sfm_max_features,
+    )
     for line in summary.lines():
         print(line)
     if args.export_entry is not None:
@@ -161,8 +272,9 @@ def _run_registry(args: argparse.Namespace) -> int:
     from nacnet.data.registry import build_registry
 
     scenes = [s.strip() for s in args.scenes.split(",") if s.strip()] if args.scenes else None
-    done = build_registry(args.out, registry=args.input, shared_data=args.shared_data, scenes=scenes,
-                          progress=not args.no_progress)
+    done = build_registry(
+        args.out, registry=args.input, shared_data=args.shared_data, scenes=scenes, progress=not args.no_progress
+    )
     for name, path in done.items():
         print(f"{name}: {path}")
     return 0
@@ -179,8 +291,13 @@ def run(args: argparse.Namespace) -> int:
         return _run_photos(args)
     if args.source == "registry":
         return _run_registry(args)
-    common = dict(max_keypoints=args.max_keypoints, max_size=args.max_size, cache_dir=args.cache_dir,
-                  progress=not args.no_progress, overwrite=args.overwrite)
+    common = dict(
+        max_keypoints=args.max_keypoints,
+        max_size=args.max_size,
+        cache_dir=args.cache_dir,
+        progress=not args.no_progress,
+        overwrite=args.overwrite,
+    )
     if args.source == "pairs":
         if args.images is not None:
             raise ValueError("--images is for --from colmap; image paths of --from pairs come from the pairs file")
@@ -195,8 +312,14 @@ def run(args: argparse.Namespace) -> int:
         per_image = 20 if args.max_pairs_per_image is None else args.max_pairs_per_image
         if per_image < 0:
             raise ValueError(f"--max-pairs-per-image must be >= 0 (0 = no limit), got {per_image}")
-        summary = prepare_from_colmap(args.input, args.images, args.out, min_covisibility=args.min_covisibility,
-                                      max_pairs_per_image=per_image or None, **common)
+        summary = prepare_from_colmap(
+            args.input,
+            args.images,
+            args.out,
+            min_covisibility=args.min_covisibility,
+            max_pairs_per_image=per_image or None,
+            **common,
+        )
     for line in summary.lines():
         print(line)
     return 0

@@ -34,22 +34,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = _EPILOG + f"\nShipped configs: {', '.join(list_configs()) or 'none'}.\n"
-    parser.add_argument("--config", "-c", required=False, default=None, metavar="CONFIG",
-                        help="YAML config file or shipped config name (e.g. cpu-stage1)")
-    parser.add_argument("overrides", nargs="*", metavar="key=value",
-                        help="config overrides with dotted keys (e.g. train.lr=3e-4)")
-    parser.add_argument("--out", default=None, metavar="DIR",
-                        help="run folder (overrides train.out_dir)")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue the run in the output folder from its last.pt")
-    parser.add_argument("--print-config", action="store_true",
-                        help="print the resolved config as YAML and exit")
-    parser.add_argument("--nproc", type=int, default=1, metavar="N",
-                        help="train with N DistributedDataParallel processes on this machine (starts "
-                             "torchrun --standalone --nproc_per_node=N; sets OMP_WAIT_POLICY=PASSIVE "
-                             "unless set). On a dedicated 2-core CPU, --nproc 2 with the CPU configs' "
-                             "one thread per process is the fastest layout measured (docs/training.md); "
-                             "default 1")
+    parser.add_argument(
+        "--config",
+        "-c",
+        required=False,
+        default=None,
+        metavar="CONFIG",
+        help="YAML config file or shipped config name (e.g. cpu-stage1)",
+    )
+    parser.add_argument(
+        "overrides", nargs="*", metavar="key=value", help="config overrides with dotted keys (e.g. train.lr=3e-4)"
+    )
+    parser.add_argument("--out", default=None, metavar="DIR", help="run folder (overrides train.out_dir)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in the output folder from its last.pt")
+    parser.add_argument("--print-config", action="store_true", help="print the resolved config as YAML and exit")
+    parser.add_argument(
+        "--nproc",
+        type=int,
+        default=1,
+        metavar="N",
+        help="train with N DistributedDataParallel processes on this machine (starts "
+        "torchrun --standalone --nproc_per_node=N; sets OMP_WAIT_POLICY=PASSIVE "
+        "unless set). On a dedicated 2-core CPU, --nproc 2 with the CPU configs' "
+        "one thread per process is the fastest layout measured (docs/training.md); "
+        "default 1",
+    )
 
 
 def _launch_ddp(args: argparse.Namespace) -> int:
@@ -59,10 +68,20 @@ def _launch_ddp(args: argparse.Namespace) -> int:
     import sys
 
     if "RANK" in os.environ or "LOCAL_RANK" in os.environ:
-        raise ValueError(f"--nproc {args.nproc}: this process already runs under torchrun "
-                         f"(RANK={os.environ.get('RANK')}); use either torchrun or --nproc, not both")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={args.nproc}",
-           "-m", "nacnet", "train"]
+        raise ValueError(
+            f"--nproc {args.nproc}: this process already runs under torchrun "
+            f"(RANK={os.environ.get('RANK')}); use either torchrun or --nproc, not both"
+        )
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        f"--nproc_per_node={args.nproc}",
+        "-m",
+        "nacnet",
+        "train",
+    ]
     if args.config is not None:
         cmd += ["--config", str(args.config)]
     if args.out is not None:

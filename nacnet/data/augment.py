@@ -56,19 +56,30 @@ stays float64); the transforms are computed in float64.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, Sequence
+from typing import Any, Literal
 
 import numpy as np
 import torch
 
-from nacnet.geometry import essential_from_pose, inlier_labels, virtual_points
 from nacnet.data.sample import INLIER_THRESHOLD
+from nacnet.geometry import essential_from_pose, inlier_labels, virtual_points
 
 # per-match keys indexed by subsets (first dimension = number of matches N). The last three
 # are extras of the synthetic source (nacnet.data.synthetic).
-PER_MATCH_KEYS: tuple[str, ...] = ("x", "x_clean", "labels", "ratios", "mutual", "kpts0", "kpts1",
-                                   "gen_inlier", "gen_kind", "points3d")
+PER_MATCH_KEYS: tuple[str, ...] = (
+    "x",
+    "x_clean",
+    "labels",
+    "ratios",
+    "mutual",
+    "kpts0",
+    "kpts1",
+    "gen_inlier",
+    "gen_kind",
+    "points3d",
+)
 
 RotationMode = Literal["independent", "shared", "one"]
 
@@ -86,8 +97,10 @@ def _check_sample(sample: Any, needs: Sequence[str], what: str) -> int:
     n = int(x.shape[0])
     for k in PER_MATCH_KEYS:
         if k in sample and torch.is_tensor(sample[k]) and (sample[k].dim() == 0 or sample[k].shape[0] != n):
-            raise ValueError(f"{what}: sample['{k}'] has shape {tuple(sample[k].shape)}, expected first "
-                             f"dimension N = {n} like sample['x']")
+            raise ValueError(
+                f"{what}: sample['{k}'] has shape {tuple(sample[k].shape)}, expected first "
+                f"dimension N = {n} like sample['x']"
+            )
     return n
 
 
@@ -106,12 +119,15 @@ def subset_matches(sample: dict[str, Any], indices: Any) -> dict[str, Any]:
     elif idx.numel() == 0:
         idx = idx.reshape(0).long()
     elif idx.is_floating_point() or idx.is_complex() or idx.dim() != 1:
-        raise ValueError(f"subset_matches: indices must be a 1-D integer array or a bool mask, got "
-                         f"{idx.dtype} of shape {tuple(idx.shape)}")
+        raise ValueError(
+            f"subset_matches: indices must be a 1-D integer array or a bool mask, got "
+            f"{idx.dtype} of shape {tuple(idx.shape)}"
+        )
     idx = idx.long()
     if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= n):
-        raise ValueError(f"subset_matches: indices must lie in [0, {n - 1}], got range "
-                         f"[{int(idx.min())}, {int(idx.max())}]")
+        raise ValueError(
+            f"subset_matches: indices must lie in [0, {n - 1}], got range [{int(idx.min())}, {int(idx.max())}]"
+        )
     out = dict(sample)
     for k in PER_MATCH_KEYS:
         if k in out and torch.is_tensor(out[k]):
@@ -119,8 +135,9 @@ def subset_matches(sample: dict[str, Any], indices: Any) -> dict[str, Any]:
     return out
 
 
-def random_subset(sample: dict[str, Any], rng: np.random.Generator, min_matches: int,
-                  max_matches: int) -> dict[str, Any]:
+def random_subset(
+    sample: dict[str, Any], rng: np.random.Generator, min_matches: int, max_matches: int
+) -> dict[str, Any]:
     """Keep ``k`` random matches, ``k`` uniform in ``[min_matches, max_matches]`` (capped at N).
 
     The kept matches stay in their original order. When ``k >= N`` the sample is returned as a
@@ -194,8 +211,7 @@ def _turn_pairs(v: torch.Tensor, A0: torch.Tensor, A1: torch.Tensor) -> torch.Te
     return torch.cat([_apply_homography(v[:, :2], A0), _apply_homography(v[:, 2:], A1)], dim=-1)
 
 
-def _map_keypoints(out: dict[str, Any], sample: dict[str, Any], A0: torch.Tensor, A1: torch.Tensor,
-                   what: str) -> None:
+def _map_keypoints(out: dict[str, Any], sample: dict[str, Any], A0: torch.Tensor, A1: torch.Tensor, what: str) -> None:
     """Pixel keypoints of ``out`` (already subset) mapped by ``K A_v K^-1`` (``K`` from ``sample``)."""
     for kk, KK, A in (("kpts0", "K0", A0), ("kpts1", "K1", A1)):
         if kk in out and torch.is_tensor(out[kk]):
@@ -258,8 +274,14 @@ def _check_rotation(Rv: Any, name: str) -> torch.Tensor:
     return R
 
 
-def rotate_cameras(sample: dict[str, Any], R0: Any, R1: Any, min_z: float = 0.2, relabel: bool = False,
-                   threshold: float = INLIER_THRESHOLD) -> dict[str, Any]:
+def rotate_cameras(
+    sample: dict[str, Any],
+    R0: Any,
+    R1: Any,
+    min_z: float = 0.2,
+    relabel: bool = False,
+    threshold: float = INLIER_THRESHOLD,
+) -> dict[str, Any]:
     """Turn camera 0 by ``R0`` and camera 1 by ``R1`` about their centres (module docstring):
     ``x_v' ~ R_v (x_v, 1)``, ``R' = R1 R R0^T``, ``t' = R1 t``; matches whose turned unit ray
     has ``z <= min_z`` in either view are dropped (``min_z = 0.2``: at most ~78 deg off the new
@@ -360,13 +382,15 @@ class Augment:
         if isinstance(m, bool) or not isinstance(m, (int, float)) or not math.isfinite(m) or not 0.0 <= m <= 60.0:
             raise ValueError(f"Augment.max_tilt_deg: expected degrees in [0, 60], got {m!r}")
         if self.rotation_mode not in ("independent", "shared", "one"):
-            raise ValueError(f"Augment.rotation_mode: expected 'independent', 'shared' or 'one', "
-                             f"got {self.rotation_mode!r}")
+            raise ValueError(
+                f"Augment.rotation_mode: expected 'independent', 'shared' or 'one', got {self.rotation_mode!r}"
+            )
 
     def __call__(self, sample: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
         if not isinstance(rng, np.random.Generator):
-            raise ValueError(f"Augment: rng must be a numpy.random.Generator (np.random.default_rng(seed)), "
-                             f"got {type(rng).__name__}")
+            raise ValueError(
+                f"Augment: rng must be a numpy.random.Generator (np.random.default_rng(seed)), got {type(rng).__name__}"
+            )
         out = dict(sample)
         if self.subset is not None:
             out = random_subset(out, rng, *self.subset)

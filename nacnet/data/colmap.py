@@ -34,8 +34,9 @@ def import_pycolmap() -> Any:
     try:
         import pycolmap
     except ImportError as exc:
-        raise ImportError("reading COLMAP reconstructions needs pycolmap: pip install 'nacnet[colmap]' "
-                          "(or pip install pycolmap)") from exc
+        raise ImportError(
+            "reading COLMAP reconstructions needs pycolmap: pip install 'nacnet[colmap]' (or pip install pycolmap)"
+        ) from exc
     return pycolmap
 
 
@@ -64,12 +65,16 @@ def load_reconstruction(model_dir: str | os.PathLike) -> Any:
     have = {p.name for p in model_dir.iterdir()}
     for base in ("cameras", "images", "points3D"):
         if f"{base}.bin" not in have and f"{base}.txt" not in have:
-            raise ValueError(f"{model_dir}: not a COLMAP model folder (no {base}.bin or {base}.txt; expected the "
-                             "output of COLMAP's mapper, e.g. sparse/0)")
+            raise ValueError(
+                f"{model_dir}: not a COLMAP model folder (no {base}.bin or {base}.txt; expected the "
+                "output of COLMAP's mapper, e.g. sparse/0)"
+            )
     try:
         return pycolmap.Reconstruction(str(model_dir))
     except Exception as exc:  # pycolmap raises RuntimeError / ValueError from C++
-        raise ValueError(f"{model_dir}: pycolmap could not read the reconstruction ({type(exc).__name__}: {exc})") from None
+        raise ValueError(
+            f"{model_dir}: pycolmap could not read the reconstruction ({type(exc).__name__}: {exc})"
+        ) from None
 
 
 def posed_views(rec: Any) -> dict[int, ColmapView]:
@@ -85,8 +90,11 @@ def posed_views(rec: Any) -> dict[int, ColmapView]:
         T = image.cam_from_world
         T = T() if callable(T) else T
         views[int(image_id)] = ColmapView(
-            image_id=int(image_id), name=str(image.name), camera=image.camera,
-            R=np.asarray(T.rotation.matrix(), dtype=np.float64), t=np.asarray(T.translation, dtype=np.float64),
+            image_id=int(image_id),
+            name=str(image.name),
+            camera=image.camera,
+            R=np.asarray(T.rotation.matrix(), dtype=np.float64),
+            t=np.asarray(T.translation, dtype=np.float64),
         )
     return views
 
@@ -110,13 +118,21 @@ def select_pairs(covis: Counter, min_covisibility: int, max_pairs_per_image: int
     are in fewer than ``max_pairs_per_image`` taken pairs (``None``: no limit). Returned in that
     order (deterministic).
     """
-    if isinstance(min_covisibility, bool) or not isinstance(min_covisibility, (int, np.integer)) or min_covisibility < 1:
+    if (
+        isinstance(min_covisibility, bool)
+        or not isinstance(min_covisibility, (int, np.integer))
+        or min_covisibility < 1
+    ):
         raise ValueError(f"min_covisibility: expected a positive integer (shared 3D points), got {min_covisibility!r}")
-    if max_pairs_per_image is not None and (isinstance(max_pairs_per_image, bool)
-                                            or not isinstance(max_pairs_per_image, (int, np.integer))
-                                            or max_pairs_per_image < 1):
+    if max_pairs_per_image is not None and (
+        isinstance(max_pairs_per_image, bool)
+        or not isinstance(max_pairs_per_image, (int, np.integer))
+        or max_pairs_per_image < 1
+    ):
         raise ValueError(f"max_pairs_per_image: expected a positive integer or None, got {max_pairs_per_image!r}")
-    cands = sorted(((c, i, j) for (i, j), c in covis.items() if c >= min_covisibility), key=lambda v: (-v[0], v[1], v[2]))
+    cands = sorted(
+        ((c, i, j) for (i, j), c in covis.items() if c >= min_covisibility), key=lambda v: (-v[0], v[1], v[2])
+    )
     used: Counter = Counter()
     out = []
     for c, i, j in cands:

@@ -22,9 +22,10 @@ from SIFT nearest-neighbour matches (:func:`nacnet.data.matching.match_images`),
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from torch.utils.data import DataLoader, Dataset
@@ -83,8 +84,10 @@ def _check_T(T: np.ndarray) -> tuple[str | None, np.ndarray]:
     orth = np.abs(R @ R.T - np.eye(3)).max()
     det = np.linalg.det(R)
     if orth > ROTATION_TOL or abs(det - 1.0) > ROTATION_TOL:
-        return (f"T_0to1's rotation is not a rotation matrix (max |R R^T - I| = {orth:.2e}, det = {det:.6f}; "
-                f"tolerance {ROTATION_TOL})"), T
+        return (
+            f"T_0to1's rotation is not a rotation matrix (max |R R^T - I| = {orth:.2e}, det = {det:.6f}; "
+            f"tolerance {ROTATION_TOL})"
+        ), T
     norm_t = np.linalg.norm(T[:3, 3])
     if norm_t < 1e-9:
         return f"T_0to1 has zero translation (|t| = {norm_t:.1e}); the epipolar geometry is undefined", T
@@ -129,8 +132,10 @@ def read_pairs_file(path: str | os.PathLike, image_root: str | os.PathLike | Non
         where = f"{path}, line {lineno}"
         cols = line.split()
         if len(cols) != NUM_COLUMNS:
-            raise ValueError(f"{where}: expected {NUM_COLUMNS} columns (path0 path1 rot0 rot1 K0(9) K1(9) "
-                             f"T_0to1(16)), got {len(cols)}")
+            raise ValueError(
+                f"{where}: expected {NUM_COLUMNS} columns (path0 path1 rot0 rot1 K0(9) K1(9) "
+                f"T_0to1(16)), got {len(cols)}"
+            )
         try:
             values = np.array([float(c) for c in cols[2:]], dtype=np.float64)
         except ValueError:
@@ -143,8 +148,10 @@ def read_pairs_file(path: str | os.PathLike, image_root: str | os.PathLike | Non
         if np.any(rot != np.round(rot)):
             raise ValueError(f"{where}: rot0/rot1 must be integers (90-degree steps), got {cols[2]} {cols[3]}")
         if np.any(rot != 0):
-            raise ValueError(f"{where}: nonzero EXIF rotation flags rot0={cols[2]}, rot1={cols[3]} are not "
-                             "supported; store upright images with matching K and T_0to1 and set them to 0")
+            raise ValueError(
+                f"{where}: nonzero EXIF rotation flags rot0={cols[2]}, rot1={cols[3]} are not "
+                "supported; store upright images with matching K and T_0to1 and set them to 0"
+            )
         K0 = values[2:11].reshape(3, 3)
         K1 = values[11:20].reshape(3, 3)
         T = values[20:36].reshape(4, 4)
@@ -156,11 +163,19 @@ def read_pairs_file(path: str | os.PathLike, image_root: str | os.PathLike | Non
         if msg:
             raise ValueError(f"{where}: {msg}")
         p0, p1 = Path(cols[0]), Path(cols[1])
-        pairs.append(PairInfo(
-            path0=p0 if p0.is_absolute() else root / p0,
-            path1=p1 if p1.is_absolute() else root / p1,
-            K0=K0.copy(), K1=K1.copy(), T_0to1=T, rot0=0, rot1=0, line=lineno, source=str(path),
-        ))
+        pairs.append(
+            PairInfo(
+                path0=p0 if p0.is_absolute() else root / p0,
+                path1=p1 if p1.is_absolute() else root / p1,
+                K0=K0.copy(),
+                K1=K1.copy(),
+                T_0to1=T,
+                rot0=0,
+                rot1=0,
+                line=lineno,
+                source=str(path),
+            )
+        )
     return pairs
 
 
@@ -243,8 +258,9 @@ class ImagePairDataset(Dataset):
             missing = sorted(str(f) for f in files if not f.is_file())
             if missing:
                 more = f" (and {len(missing) - 3} more)" if len(missing) > 3 else ""
-                raise FileNotFoundError(f"{len(missing)} image(s) of {self.root} not found: "
-                                        + ", ".join(missing[:3]) + more)
+                raise FileNotFoundError(
+                    f"{len(missing)} image(s) of {self.root} not found: " + ", ".join(missing[:3]) + more
+                )
 
     def __len__(self) -> int:
         return len(self.pairs)
@@ -257,8 +273,9 @@ class ImagePairDataset(Dataset):
     def matches(self, index: int) -> dict[str, np.ndarray]:
         """The raw :func:`~nacnet.data.matching.match_images` result of pair ``index``."""
         p = self.pairs[index]
-        return match_images(p.path0, p.path1, self.max_keypoints, max_size=self.max_size,
-                            cache=self.cache, cache_dir=self.cache_dir)
+        return match_images(
+            p.path0, p.path1, self.max_keypoints, max_size=self.max_size, cache=self.cache, cache_dir=self.cache_dir
+        )
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         if not -len(self) <= index < len(self):
@@ -267,10 +284,15 @@ class ImagePairDataset(Dataset):
         p = self.pairs[index]
         m = self.matches(index)
         return make_sample(
-            p.R, p.t,
-            kpts0=m["kpts0"], kpts1=m["kpts1"], K0=p.K0, K1=p.K1,
+            p.R,
+            p.t,
+            kpts0=m["kpts0"],
+            kpts1=m["kpts1"],
+            K0=p.K0,
+            K1=p.K1,
             name=self.pair_name(index),
-            ratios=m["ratios"], mutual=m["mutual"],
+            ratios=m["ratios"],
+            mutual=m["mutual"],
             image_size0=tuple(float(v) for v in m["image_size0"]),
             image_size1=tuple(float(v) for v in m["image_size1"]),
         )
@@ -292,8 +314,7 @@ class ImagePairDataset(Dataset):
         total = 0
         for stage, desc in ((_Precompute(self, images), "SIFT features"), (_Precompute(self, None), "NN matches")):
             loader = DataLoader(stage, batch_size=None, shuffle=False, num_workers=num_workers)
-            counts = [int(n) for n in tqdm(loader, total=len(stage), desc=f"{desc} {self.name}",
-                                           disable=not progress)]
+            counts = [int(n) for n in tqdm(loader, total=len(stage), desc=f"{desc} {self.name}", disable=not progress)]
             total = sum(counts)
         return total
 
@@ -310,7 +331,12 @@ class _Precompute(Dataset):
 
     def __getitem__(self, index: int) -> int:
         if self.images is not None:
-            f = extract_features(self.images[index], self.ds.max_keypoints, max_size=self.ds.max_size,
-                                 cache=True, cache_dir=self.ds.cache_dir)
+            f = extract_features(
+                self.images[index],
+                self.ds.max_keypoints,
+                max_size=self.ds.max_size,
+                cache=True,
+                cache_dir=self.ds.cache_dir,
+            )
             return int(f["kpts"].shape[0])
         return int(self.ds.matches(index)["kpts0"].shape[0])

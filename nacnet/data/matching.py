@@ -27,8 +27,9 @@ import os
 import re
 import sys
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator, Literal, Union
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -41,7 +42,7 @@ SIFT_CONTRAST_THRESHOLD = 1e-5  # OANet's dump setting (OpenCV default is 0.04)
 _CACHE_VERSION = 1  # bump when what is cached, or how it is computed, changes
 _CACHE_NAMESPACE = "sift"
 
-ImageInput = Union[str, os.PathLike, np.ndarray]
+ImageInput = str | os.PathLike | np.ndarray
 ColorOrder = Literal["bgr", "rgb"]
 
 
@@ -50,8 +51,9 @@ ColorOrder = Literal["bgr", "rgb"]
 
 
 def _check_max_size(max_size: int | None) -> None:
-    if max_size is not None and (isinstance(max_size, bool) or not isinstance(max_size, (int, np.integer))
-                                 or max_size < 1):
+    if max_size is not None and (
+        isinstance(max_size, bool) or not isinstance(max_size, (int, np.integer)) or max_size < 1
+    ):
         raise ValueError(f"max_size: expected a positive integer (long side in px) or None, got {max_size!r}")
 
 
@@ -72,8 +74,11 @@ def _read_file(path: Path) -> np.ndarray:
     text = "".join(chatter)
     if img is None:
         fmt = next((name for sig, name in _SIGNATURES if data.startswith(sig)), None)
-        what = (f"corrupt or truncated {fmt} file" if fmt
-                else "could not decode image (not an image, unsupported format or corrupt)")
+        what = (
+            f"corrupt or truncated {fmt} file"
+            if fmt
+            else "could not decode image (not an image, unsupported format or corrupt)"
+        )
         detail = _codec_message(text)
         raise ValueError(f"{what}: {path}" + (f" ({detail})" if detail else ""))
     if data[:2] == b"\xff\xd8":
@@ -90,8 +95,14 @@ def _read_file(path: Path) -> np.ndarray:
 
 # leading bytes of the formats OpenCV reads, to name the format of a file it cannot decode
 _SIGNATURES = (
-    (b"\xff\xd8", "JPEG"), (b"\x89PNG\r\n\x1a\n", "PNG"), (b"II*\x00", "TIFF"), (b"MM\x00*", "TIFF"),
-    (b"BM", "BMP"), (b"RIFF", "WebP"), (b"\x00\x00\x00\x0cjP  ", "JPEG 2000"), (b"\xffO\xffQ", "JPEG 2000"),
+    (b"\xff\xd8", "JPEG"),
+    (b"\x89PNG\r\n\x1a\n", "PNG"),
+    (b"II*\x00", "TIFF"),
+    (b"MM\x00*", "TIFF"),
+    (b"BM", "BMP"),
+    (b"RIFF", "WebP"),
+    (b"\x00\x00\x00\x0cjP  ", "JPEG 2000"),
+    (b"\xffO\xffQ", "JPEG 2000"),
 )
 
 
@@ -146,8 +157,9 @@ def _to_gray_uint8(img: np.ndarray, color_order: ColorOrder, what: str) -> np.nd
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]
     if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (3, 4)):
-        raise ValueError(f"{what}: expected an image of shape (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), "
-                         f"got {img.shape}")
+        raise ValueError(
+            f"{what}: expected an image of shape (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got {img.shape}"
+        )
     if img.shape[0] == 0 or img.shape[1] == 0:
         raise ValueError(f"{what}: image has zero size {img.shape[:2]}")
     if img.dtype == np.uint8:
@@ -158,16 +170,22 @@ def _to_gray_uint8(img: np.ndarray, color_order: ColorOrder, what: str) -> np.nd
         if not np.isfinite(img).all():
             raise ValueError(f"{what}: floating-point image has non-finite values")
         if img.min() < 0.0 or img.max() > 1.0:
-            raise ValueError(f"{what}: floating-point images must hold values in [0, 1]; "
-                             f"got range [{img.min()}, {img.max()}] (convert to uint8 first)")
+            raise ValueError(
+                f"{what}: floating-point images must hold values in [0, 1]; "
+                f"got range [{img.min()}, {img.max()}] (convert to uint8 first)"
+            )
         img = img.astype(np.float32)
     else:
         raise ValueError(f"{what}: unsupported image dtype {img.dtype} (expected uint8, uint16 or float in [0, 1])")
     if color_order not in ("bgr", "rgb"):
         raise ValueError(f"color_order: expected 'bgr' or 'rgb', got {color_order!r}")
     if img.ndim == 3:
-        code = {("bgr", 3): cv2.COLOR_BGR2GRAY, ("rgb", 3): cv2.COLOR_RGB2GRAY,
-                ("bgr", 4): cv2.COLOR_BGRA2GRAY, ("rgb", 4): cv2.COLOR_RGBA2GRAY}[(color_order, img.shape[2])]
+        code = {
+            ("bgr", 3): cv2.COLOR_BGR2GRAY,
+            ("rgb", 3): cv2.COLOR_RGB2GRAY,
+            ("bgr", 4): cv2.COLOR_BGRA2GRAY,
+            ("rgb", 4): cv2.COLOR_RGBA2GRAY,
+        }[(color_order, img.shape[2])]
         img = cv2.cvtColor(np.ascontiguousarray(img), code)
     if img.dtype == np.uint16:
         img = np.round(img.astype(np.float32) * (255.0 / 65535.0)).astype(np.uint8)
@@ -245,9 +263,10 @@ def detect_sift(gray: np.ndarray, max_keypoints: int = DEFAULT_MAX_KEYPOINTS) ->
     """
     _check_max_keypoints(max_keypoints)
     if not isinstance(gray, np.ndarray) or gray.ndim != 2 or gray.dtype != np.uint8:
-        raise ValueError("gray: expected a (H, W) uint8 array, got "
-                         + (f"{gray.dtype} array of shape {gray.shape}" if isinstance(gray, np.ndarray)
-                            else type(gray).__name__))
+        raise ValueError(
+            "gray: expected a (H, W) uint8 array, got "
+            + (f"{gray.dtype} array of shape {gray.shape}" if isinstance(gray, np.ndarray) else type(gray).__name__)
+        )
     if gray.shape[0] == 0 or gray.shape[1] == 0:
         raise ValueError(f"gray: image has zero size {gray.shape}")
     sift = cv2.SIFT_create(nfeatures=int(max_keypoints), contrastThreshold=SIFT_CONTRAST_THRESHOLD)
@@ -274,12 +293,12 @@ def _exact_in_float32(d0: np.ndarray, d1: np.ndarray) -> bool:
     """True when all dot products are exact in float32: integer entries with every partial sum
     below 2**24 (the case for OpenCV SIFT descriptors, integers in [0, 255], D = 128)."""
     m = max(np.abs(d0).max(initial=0.0), np.abs(d1).max(initial=0.0))
-    return (d0.shape[1] * m * m < 2.0**24 and np.array_equal(d0, np.round(d0))
-            and np.array_equal(d1, np.round(d1)))
+    return d0.shape[1] * m * m < 2.0**24 and np.array_equal(d0, np.round(d0)) and np.array_equal(d1, np.round(d1))
 
 
-def _nearest(q: np.ndarray, db: np.ndarray, chunk: int, second: bool, f32: bool
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def _nearest(
+    q: np.ndarray, db: np.ndarray, chunk: int, second: bool, f32: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """For each row of ``q``: index of the nearest row of ``db`` (lowest on ties), its squared L2
     distance and (if ``second``) the second-smallest squared distance (inf if ``len(db) < 2``)."""
     n = q.shape[0]
@@ -334,8 +353,9 @@ def match_descriptors(
     n0, n1 = d0.shape[0], d1.shape[0]
     if n0 == 0 or n1 == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros(0, bool)
-    if chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer))
-                                   or chunk_size < 1):
+    if chunk_size is not None and (
+        isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1
+    ):
         raise ValueError(f"chunk_size: expected a positive integer or None, got {chunk_size!r}")
     f32 = _exact_in_float32(d0, d1)
     idx1, best, second = _nearest(d0, d1, chunk_size or max(1, (1 << 23) // n1), True, f32)
@@ -360,13 +380,24 @@ def _feature_key(image: ImageInput, max_keypoints: int, max_size: int | None) ->
         raise FileNotFoundError(f"image not found: {path}")
     if not path.is_file():
         raise ValueError(f"image path is not a file: {path}")
-    return hash_key("features", _CACHE_VERSION, cv2.__version__, SIFT_CONTRAST_THRESHOLD,
-                    int(max_keypoints), max_size, file_digest(path))
+    return hash_key(
+        "features",
+        _CACHE_VERSION,
+        cv2.__version__,
+        SIFT_CONTRAST_THRESHOLD,
+        int(max_keypoints),
+        max_size,
+        file_digest(path),
+    )
 
 
 def _image_features(
-    image: ImageInput, max_keypoints: int, max_size: int | None, color_order: ColorOrder,
-    root: Path | None, key: str | None,
+    image: ImageInput,
+    max_keypoints: int,
+    max_size: int | None,
+    color_order: ColorOrder,
+    root: Path | None,
+    key: str | None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(kpts (N, 2) original px, desc (N, 128) float32, size (2,) int64 (w, h))``, from the
     cache when ``root`` and ``key`` are given and the entry exists (else computed and stored)."""

@@ -24,7 +24,8 @@ Per-sample randomness (augmentation, match subsets) must come from :meth:`MixSch
 from __future__ import annotations
 
 from collections import OrderedDict
-from typing import Any, Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 from torch.utils.data import Dataset, Sampler
@@ -45,8 +46,9 @@ class MixSchedule:
 
     def __init__(self, sizes: Sequence[int], weights: Sequence[float], seed: int = 0) -> None:
         if len(sizes) == 0 or len(sizes) != len(weights):
-            raise ValueError(f"MixSchedule: need one weight per source, got {len(sizes)} sizes and "
-                             f"{len(weights)} weights")
+            raise ValueError(
+                f"MixSchedule: need one weight per source, got {len(sizes)} sizes and {len(weights)} weights"
+            )
         sizes = [int(n) for n in sizes]
         w = np.asarray(weights, dtype=np.float64)
         if any(n < 1 for n, wi in zip(sizes, w) if wi > 0):
@@ -118,9 +120,15 @@ class MixedDataset(Dataset):
         length: ``len()`` of the dataset (the stream is unbounded; a sampler picks the ks).
     """
 
-    def __init__(self, sources: Sequence[Dataset], weights: Sequence[float], seed: int = 0,
-                 transform: Callable[[dict[str, Any], np.random.Generator], dict[str, Any]] | None = None,
-                 names: Sequence[str] | None = None, length: int = 2**62) -> None:
+    def __init__(
+        self,
+        sources: Sequence[Dataset],
+        weights: Sequence[float],
+        seed: int = 0,
+        transform: Callable[[dict[str, Any], np.random.Generator], dict[str, Any]] | None = None,
+        names: Sequence[str] | None = None,
+        length: int = 2**62,
+    ) -> None:
         self.sources = list(sources)
         self.schedule = MixSchedule([len(s) for s in self.sources], weights, seed)
         self.transform = transform
@@ -154,11 +162,14 @@ class MixBatchSampler(Sampler[list[int]]):
         rank, world_size: DDP rank and number of processes.
     """
 
-    def __init__(self, batch_size: int, num_steps: int, start_step: int = 0, rank: int = 0,
-                 world_size: int = 1) -> None:
+    def __init__(
+        self, batch_size: int, num_steps: int, start_step: int = 0, rank: int = 0, world_size: int = 1
+    ) -> None:
         if batch_size < 1 or world_size < 1 or batch_size % world_size:
-            raise ValueError(f"MixBatchSampler: the global batch size ({batch_size}) must be a positive "
-                             f"multiple of the number of processes ({world_size})")
+            raise ValueError(
+                f"MixBatchSampler: the global batch size ({batch_size}) must be a positive "
+                f"multiple of the number of processes ({world_size})"
+            )
         if not 0 <= rank < world_size:
             raise ValueError(f"MixBatchSampler: rank {rank} not in [0, {world_size})")
         if not 0 <= start_step <= num_steps:

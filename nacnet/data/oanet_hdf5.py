@@ -52,8 +52,20 @@ from torch.utils.data import DataLoader, Dataset
 from nacnet.data.cache import cache_root, hash_key
 from nacnet.data.sample import INLIER_THRESHOLD, make_sample
 
-OANET_KEYS: tuple[str, ...] = ("xs", "ys", "Rs", "ts", "ratios", "mutuals",
-                               "cx1s", "cy1s", "cx2s", "cy2s", "f1s", "f2s")
+OANET_KEYS: tuple[str, ...] = (
+    "xs",
+    "ys",
+    "Rs",
+    "ts",
+    "ratios",
+    "mutuals",
+    "cx1s",
+    "cy1s",
+    "cx2s",
+    "cy2s",
+    "f1s",
+    "f2s",
+)
 REQUIRED_KEYS: tuple[str, ...] = ("xs", "Rs", "ts")
 _INTRINSIC_KEYS = ("cx1s", "cy1s", "f1s", "cx2s", "cy2s", "f2s")
 _CACHE_VERSION = 1  # bump when what is cached, or how labels are computed, changes
@@ -81,8 +93,10 @@ def open_hdf5(path: str | os.PathLike) -> Any:
     try:
         return h5py.File(path, "r")
     except OSError as exc:
-        raise ValueError(f"{path}: cannot open as HDF5 ({exc}); the file is truncated (incomplete download "
-                         "or write) or not an HDF5 file") from None
+        raise ValueError(
+            f"{path}: cannot open as HDF5 ({exc}); the file is truncated (incomplete download "
+            "or write) or not an HDF5 file"
+        ) from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -126,8 +140,12 @@ class LabelCache:
 
     def _disable(self, exc: BaseException) -> None:
         if not self._disabled:
-            warnings.warn(f"label cache {self.path} disabled in process {os.getpid()} ({exc}); ground truth "
-                          "will be recomputed. Delete the file if it is corrupt.", RuntimeWarning, stacklevel=3)
+            warnings.warn(
+                f"label cache {self.path} disabled in process {os.getpid()} ({exc}); ground truth "
+                "will be recomputed. Delete the file if it is corrupt.",
+                RuntimeWarning,
+                stacklevel=3,
+            )
         self._disabled = True
         self._conn = None
 
@@ -146,8 +164,10 @@ class LabelCache:
             conn.execute("PRAGMA journal_mode=WAL")
             conn.execute("PRAGMA synchronous=NORMAL")
             conn.execute("CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
-            conn.execute("CREATE TABLE IF NOT EXISTS pairs (idx INTEGER PRIMARY KEY, n INTEGER NOT NULL, "
-                         "inliers BLOB NOT NULL, x_clean BLOB NOT NULL)")
+            conn.execute(
+                "CREATE TABLE IF NOT EXISTS pairs (idx INTEGER PRIMARY KEY, n INTEGER NOT NULL, "
+                "inliers BLOB NOT NULL, x_clean BLOB NOT NULL)"
+            )
             conn.executemany("INSERT OR IGNORE INTO meta VALUES (?, ?)", sorted(self.meta.items()))
         except (sqlite3.Error, OSError) as exc:
             self._disable(exc)
@@ -273,9 +293,15 @@ class OANetHDF5Dataset(Dataset):
     ) -> None:
         self.path = Path(path)
         if ratio_threshold is not None:
-            if isinstance(ratio_threshold, bool) or not isinstance(ratio_threshold, (int, float)) \
-                    or not math.isfinite(ratio_threshold) or ratio_threshold <= 0:
-                raise ValueError(f"ratio_threshold: expected a positive number (e.g. 0.8) or None, got {ratio_threshold!r}")
+            if (
+                isinstance(ratio_threshold, bool)
+                or not isinstance(ratio_threshold, (int, float))
+                or not math.isfinite(ratio_threshold)
+                or ratio_threshold <= 0
+            ):
+                raise ValueError(
+                    f"ratio_threshold: expected a positive number (e.g. 0.8) or None, got {ratio_threshold!r}"
+                )
             ratio_threshold = float(ratio_threshold)
         if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not threshold > 0:
             raise ValueError(f"threshold: expected a positive label threshold in normalized units, got {threshold!r}")
@@ -294,10 +320,17 @@ class OANetHDF5Dataset(Dataset):
             st = self.path.stat()
             resolved = str(self.path.resolve())
             key = hash_key("oanet-labels", _CACHE_VERSION, resolved, st.st_size, st.st_mtime_ns, self.threshold)
-            meta = {"source": resolved, "size": str(st.st_size), "mtime_ns": str(st.st_mtime_ns),
-                    "threshold": repr(self.threshold), "version": str(_CACHE_VERSION), "num_pairs": str(len(self))}
-            self.label_cache = LabelCache(cache_root(cache_dir) / _CACHE_NAMESPACE / f"{self.path.stem}-{key}.sqlite",
-                                          meta)
+            meta = {
+                "source": resolved,
+                "size": str(st.st_size),
+                "mtime_ns": str(st.st_mtime_ns),
+                "threshold": repr(self.threshold),
+                "version": str(_CACHE_VERSION),
+                "num_pairs": str(len(self)),
+            }
+            self.label_cache = LabelCache(
+                cache_root(cache_dir) / _CACHE_NAMESPACE / f"{self.path.stem}-{key}.sqlite", meta
+            )
 
     # -- layout ---------------------------------------------------------------------------
 
@@ -307,23 +340,30 @@ class OANetHDF5Dataset(Dataset):
         for k in OANET_KEYS:
             if k in f:
                 if not isinstance(f[k], h5py.Group):
-                    raise ValueError(f"{self.path}: '{k}' must be a group of per-pair datasets (OANet layout), "
-                                     f"found a {type(f[k]).__name__}")
+                    raise ValueError(
+                        f"{self.path}: '{k}' must be a group of per-pair datasets (OANet layout), "
+                        f"found a {type(f[k]).__name__}"
+                    )
                 present.add(k)
         missing = [k for k in REQUIRED_KEYS if k not in present]
         if missing:
-            raise ValueError(f"{self.path}: missing group(s) {missing}; an OANet-layout file has top-level groups "
-                             f"{list(OANET_KEYS)} (at least {list(REQUIRED_KEYS)}), found {sorted(f.keys())}")
+            raise ValueError(
+                f"{self.path}: missing group(s) {missing}; an OANet-layout file has top-level groups "
+                f"{list(OANET_KEYS)} (at least {list(REQUIRED_KEYS)}), found {sorted(f.keys())}"
+            )
         n = len(f["xs"])
         if n == 0:
             raise ValueError(f"{self.path}: group 'xs' holds no pairs")
         for k in sorted(present):
             if len(f[k]) != n:
-                raise ValueError(f"{self.path}: group '{k}' holds {len(f[k])} pairs but 'xs' holds {n}; "
-                                 "every group needs one dataset per pair (truncated or inconsistent file)")
+                raise ValueError(
+                    f"{self.path}: group '{k}' holds {len(f[k])} pairs but 'xs' holds {n}; "
+                    "every group needs one dataset per pair (truncated or inconsistent file)"
+                )
         if self.ratio_threshold is not None and "ratios" not in present:
-            raise ValueError(f"{self.path}: ratio_threshold={self.ratio_threshold} needs the 'ratios' group, "
-                             "which the file lacks")
+            raise ValueError(
+                f"{self.path}: ratio_threshold={self.ratio_threshold} needs the 'ratios' group, which the file lacks"
+            )
         if self.mutual_only and "mutuals" not in present:
             raise ValueError(f"{self.path}: mutual_only=True needs the 'mutuals' group, which the file lacks")
         self._len = n
@@ -359,7 +399,7 @@ class OANetHDF5Dataset(Dataset):
         if self.label_cache is not None:
             self.label_cache.close()
 
-    def __enter__(self) -> "OANetHDF5Dataset":
+    def __enter__(self) -> OANetHDF5Dataset:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -373,8 +413,10 @@ class OANetHDF5Dataset(Dataset):
         try:
             ds = self._groups[key][str(index)]
         except KeyError:
-            raise ValueError(f"{self.path}: group '{key}' has no dataset '{index}' (every group must hold "
-                             f"datasets '0'..'{len(self) - 1}', one per pair)") from None
+            raise ValueError(
+                f"{self.path}: group '{key}' has no dataset '{index}' (every group must hold "
+                f"datasets '0'..'{len(self) - 1}', one per pair)"
+            ) from None
         except (OSError, RuntimeError) as exc:
             raise ValueError(f"{where}: cannot read ({exc}); the file may be truncated or corrupt") from None
         if not isinstance(ds, _h5py().Dataset):
@@ -383,16 +425,17 @@ class OANetHDF5Dataset(Dataset):
             a = np.asarray(ds[()])
         except (OSError, RuntimeError, TypeError) as exc:
             raise ValueError(f"{where}: cannot read ({exc}); the file may be truncated or corrupt") from None
-        if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)
-                or a.dtype == np.bool_):
+        if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer) or a.dtype == np.bool_):
             raise ValueError(f"{where}: expected numbers, got dtype {a.dtype}")
         return a
 
     def _vector(self, key: str, index: int, n: int) -> np.ndarray:
         a = self._read(key, index)
         if a.size != n or sum(d != 1 for d in a.shape) > 1:
-            raise ValueError(f"{self.path}: '{key}/{index}' has shape {a.shape}; expected ({n},), ({n}, 1) "
-                             f"or (1, {n}) for the pair's {n} matches")
+            raise ValueError(
+                f"{self.path}: '{key}/{index}' has shape {a.shape}; expected ({n},), ({n}, 1) "
+                f"or (1, {n}) for the pair's {n} matches"
+            )
         return a.reshape(n)
 
     def read_pair(self, index: int) -> dict[str, Any]:
@@ -442,8 +485,10 @@ class OANetHDF5Dataset(Dataset):
                     raise ValueError(f"{p}'{kf}/{index}' has {f.size} values; expected (fx, fy) or one focal length")
                 fx, fy = (f[0], f[0]) if f.size == 1 else (f[0], f[1])
                 if not (np.isfinite(vals).all() and fx > 0 and fy > 0 and np.isfinite([fx, fy]).all()):
-                    raise ValueError(f"{p}pair {index}: invalid intrinsics of view {view} (cx, cy, fx, fy) = "
-                                     f"({vals[0]}, {vals[1]}, {fx}, {fy}); focal lengths must be positive")
+                    raise ValueError(
+                        f"{p}pair {index}: invalid intrinsics of view {view} (cx, cy, fx, fy) = "
+                        f"({vals[0]}, {vals[1]}, {fx}, {fy}); focal lengths must be positive"
+                    )
                 out[f"K{view}"] = np.array([[fx, 0.0, vals[0]], [0.0, fy, vals[1]], [0.0, 0.0, 1.0]])
         return out
 
@@ -506,8 +551,15 @@ class OANetHDF5Dataset(Dataset):
         try:
             # per-pair fields (E, virtual, K, ...) from make_sample; the per-match ground truth,
             # which is independent per match, comes from the cache
-            sample = make_sample(pair["R"], pair["t"], x=np.zeros((0, 4)), K0=pair["K0"], K1=pair["K1"],
-                                 name=f"{self.name}/{index}", threshold=self.threshold)
+            sample = make_sample(
+                pair["R"],
+                pair["t"],
+                x=np.zeros((0, 4)),
+                K0=pair["K0"],
+                K1=pair["K1"],
+                name=f"{self.name}/{index}",
+                threshold=self.threshold,
+            )
         except ValueError as exc:
             raise ValueError(f"{self.path}: pair {index}: {exc}") from None
         sample.update(
@@ -526,7 +578,9 @@ class OANetHDF5Dataset(Dataset):
             raise ValueError("precompute needs the ground-truth cache (cache=True)")
         if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 0:
             raise ValueError(f"num_workers: expected a non-negative integer, got {num_workers!r}")
-        from tqdm import tqdm  # not tqdm.auto: its asyncio class calls iter() in __init__, which starts a DataLoader twice
+        from tqdm import (
+            tqdm,  # not tqdm.auto: its asyncio class calls iter() in __init__, which starts a DataLoader twice
+        )
 
         self.close()  # no open handles in the parent when workers fork
         loader = DataLoader(_GroundTruthJob(self), batch_size=None, shuffle=False, num_workers=num_workers)

@@ -39,9 +39,10 @@ import os
 import shutil
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -82,10 +83,14 @@ class PairSelection:
             raise ValueError(f"min_baseline: expected a non-negative ratio, got {self.min_baseline!r}")
         if not 0 <= self.min_covisibility <= 1:
             raise ValueError(f"min_covisibility: expected a share in [0, 1], got {self.min_covisibility!r}")
-        if self.max_pairs_per_image is not None and (isinstance(self.max_pairs_per_image, bool)
-                                                     or int(self.max_pairs_per_image) != self.max_pairs_per_image
-                                                     or self.max_pairs_per_image < 1):
-            raise ValueError(f"max_pairs_per_image: expected a positive integer or None, got {self.max_pairs_per_image!r}")
+        if self.max_pairs_per_image is not None and (
+            isinstance(self.max_pairs_per_image, bool)
+            or int(self.max_pairs_per_image) != self.max_pairs_per_image
+            or self.max_pairs_per_image < 1
+        ):
+            raise ValueError(
+                f"max_pairs_per_image: expected a positive integer or None, got {self.max_pairs_per_image!r}"
+            )
 
 
 @dataclass
@@ -106,18 +111,24 @@ class PhotoSetSummary:
 
     def lines(self) -> list[str]:
         """Human-readable summary lines."""
-        out = [f"wrote {self.out}: {self.registered} of {self.images} images registered, "
-               f"{self.kept} of {self.candidates} candidate pairs kept"]
+        out = [
+            f"wrote {self.out}: {self.registered} of {self.images} images registered, "
+            f"{self.kept} of {self.candidates} candidate pairs kept"
+        ]
         for reason, n in sorted(self.dropped.items(), key=lambda kv: -kv[1]):
             out.append(f"  dropped {n}: {reason}")
         if self.unregistered:
-            out.append(f"  not registered: {', '.join(self.unregistered[:10])}"
-                       + (f" (and {len(self.unregistered) - 10} more)" if len(self.unregistered) > 10 else ""))
+            out.append(
+                f"  not registered: {', '.join(self.unregistered[:10])}"
+                + (f" (and {len(self.unregistered) - 10} more)" if len(self.unregistered) > 10 else "")
+            )
         if self.null_test:
             nt = self.null_test
-            out.append(f"  null test: {nt['gt_inliers']} matches within 1 px of the pseudo-GT epipolar lines vs "
-                       f"{nt['wrong_mean']} +- {nt['wrong_sd']} (max {nt['wrong_max']}) under wrong poses, z = {nt['z']} "
-                       f"({'ok' if nt['passed'] else 'FAILED'})")
+            out.append(
+                f"  null test: {nt['gt_inliers']} matches within 1 px of the pseudo-GT epipolar lines vs "
+                f"{nt['wrong_mean']} +- {nt['wrong_sd']} (max {nt['wrong_max']}) under wrong poses, z = {nt['z']} "
+                f"({'ok' if nt['passed'] else 'FAILED'})"
+            )
         if self.reused:
             out.append(f"  reused from a previous run: {', '.join(self.reused)}")
         out.append("  time: " + ", ".join(f"{k} {v:.1f} s" for k, v in self.times.items()))
@@ -147,16 +158,22 @@ def find_images(folder: str | os.PathLike, exclude: str | os.PathLike | None = N
         raise NotADirectoryError(f"photo folder expected, got a file: {folder}")
     root = folder / "images" if (folder / "images").is_dir() else folder
     skip = Path(exclude).resolve() if exclude is not None else None
-    names = sorted(p.relative_to(root).as_posix() for p in root.rglob("*")
-                   if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
-                   and not any(part.startswith(".") for part in p.relative_to(root).parts)
-                   and WORK_DIR not in p.relative_to(root).parts[:-1]
-                   and (skip is None or not p.resolve().is_relative_to(skip)))
+    names = sorted(
+        p.relative_to(root).as_posix()
+        for p in root.rglob("*")
+        if p.is_file()
+        and p.suffix.lower() in IMAGE_SUFFIXES
+        and not any(part.startswith(".") for part in p.relative_to(root).parts)
+        and WORK_DIR not in p.relative_to(root).parts[:-1]
+        and (skip is None or not p.resolve().is_relative_to(skip))
+    )
     if not names:
         raise ValueError(f"no images found in {root} (expected files ending in {', '.join(IMAGE_SUFFIXES)})")
     if len(names) < 2:
-        raise ValueError(f"only one image in {root} ({names[0]}): a reconstruction needs at least 2 overlapping "
-                         "photos of the scene (better 5 or more)")
+        raise ValueError(
+            f"only one image in {root} ({names[0]}): a reconstruction needs at least 2 overlapping "
+            "photos of the scene (better 5 or more)"
+        )
     return root, names
 
 
@@ -235,10 +252,20 @@ def _largest_model(sparse: Path) -> Path | None:
 
 
 def reconstruct(
-    root: Path, names: list[str], work: Path, *, matcher: Matcher = "exhaustive", max_side: int = DEFAULT_MAX_SIDE,
-    camera: CameraMode = "shared", seed: int = 0, progress: bool = True, log: Callable[[str], None] = print,
-    times: dict[str, float] | None = None, reused: list[str] | None = None,
-    mapper_options: dict[str, float] | None = None, sift_max_features: int | None = None,
+    root: Path,
+    names: list[str],
+    work: Path,
+    *,
+    matcher: Matcher = "exhaustive",
+    max_side: int = DEFAULT_MAX_SIDE,
+    camera: CameraMode = "shared",
+    seed: int = 0,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+    times: dict[str, float] | None = None,
+    reused: list[str] | None = None,
+    mapper_options: dict[str, float] | None = None,
+    sift_max_features: int | None = None,
 ) -> Path:
     """Run (or resume) pycolmap SfM of ``names`` under ``root`` in ``work`` and undistort;
     returns the undistorted model folder (``work/undistorted/sparse``). ``mapper_options``:
@@ -274,15 +301,27 @@ def reconstruct(
     ext.max_image_size = int(max_side)
     if sift_max_features is not None:
         ext.sift.max_num_features = int(sift_max_features)
-    with tqdm(total=len(names), initial=len(names) - sum(len(g) for g, _ in todo), desc="SIFT features", unit="img",
-              disable=not progress) as bar:
+    with tqdm(
+        total=len(names),
+        initial=len(names) - sum(len(g) for g, _ in todo),
+        desc="SIFT features",
+        unit="img",
+        disable=not progress,
+    ) as bar:
         for g, cam in todo:
             reader = pycolmap.ImageReaderOptions()
             reader.camera_model = "SIMPLE_RADIAL"
             if cam is not None:  # an interrupted extraction: the rest of the group joins its camera
                 reader.existing_camera_id = cam
-            pycolmap.extract_features(str(db_path), str(root), image_names=g, camera_mode=pycolmap.CameraMode.SINGLE,
-                                      reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
+            pycolmap.extract_features(
+                str(db_path),
+                str(root),
+                image_names=g,
+                camera_mode=pycolmap.CameraMode.SINGLE,
+                reader_options=reader,
+                extraction_options=ext,
+                device=pycolmap.Device.cpu,
+            )
             bar.update(len(g))
     missing = sorted(set(names) - set(_db_cameras(db_path)))
     if len(missing) == len(names):
@@ -309,8 +348,10 @@ def reconstruct(
         with pycolmap.Database.open(str(db_path)) as db:
             verified = db.num_verified_image_pairs()
         if verified == 0:
-            raise ValueError(f"no two images of {root} share enough geometrically verified SIFT matches to start a "
-                             "reconstruction: are they photos of one scene, with overlap?")
+            raise ValueError(
+                f"no two images of {root} share enough geometrically verified SIFT matches to start a "
+                "reconstruction: are they photos of one scene, with overlap?"
+            )
         opts = pycolmap.IncrementalPipelineOptions()
         opts.random_seed = int(seed)
         for key, value in (mapper_options or {}).items():
@@ -322,13 +363,20 @@ def reconstruct(
             shutil.rmtree(tmp)
         tmp.mkdir()
         with tqdm(total=len(names), desc="registering", unit="img", disable=not progress) as bar:
-            recs = pycolmap.incremental_mapping(str(db_path), str(root), str(tmp), opts,
-                                                initial_image_pair_callback=lambda: bar.update(2),
-                                                next_image_callback=lambda: bar.update(1))
+            recs = pycolmap.incremental_mapping(
+                str(db_path),
+                str(root),
+                str(tmp),
+                opts,
+                initial_image_pair_callback=lambda: bar.update(2),
+                next_image_callback=lambda: bar.update(1),
+            )
         if not recs or max(r.num_reg_images() for r in recs.values()) < 2:
             shutil.rmtree(tmp, ignore_errors=True)
-            raise ValueError(f"the mapper could not reconstruct {root} ({verified} verified image pair(s), no "
-                             "model with 2 or more images): are they photos of one scene, with overlap?")
+            raise ValueError(
+                f"the mapper could not reconstruct {root} ({verified} verified image pair(s), no "
+                "model with 2 or more images): are they photos of one scene, with overlap?"
+            )
         if sparse.exists():
             shutil.rmtree(sparse)
         os.replace(tmp, sparse)
@@ -386,8 +434,15 @@ def _views(rec: Any) -> dict[int, _View]:
         image = rec.images[image_id]
         ids = [int(p.point3D_id) for p in image.points2D if p.has_point3D()]
         pts = np.array([rec.points3D[i].xyz for i in ids], np.float64).reshape(-1, 3)
-        out[image_id] = _View(name=v.name, K=pinhole_K(v.camera), size=(int(v.camera.width), int(v.camera.height)),
-                              R=v.R, t=v.t, points=pts, point_ids=set(ids))
+        out[image_id] = _View(
+            name=v.name,
+            K=pinhole_K(v.camera),
+            size=(int(v.camera.width), int(v.camera.height)),
+            R=v.R,
+            t=v.t,
+            points=pts,
+            point_ids=set(ids),
+        )
     return out
 
 
@@ -420,7 +475,7 @@ def select_candidates(views: dict[int, _View], sel: PairSelection) -> tuple[list
     out = []
     depth = {i: _median_depth(views[i]) for i in ids}
     for a, i in enumerate(ids):
-        for j in ids[a + 1:]:
+        for j in ids[a + 1 :]:
             v0, v1 = views[i], views[j]
             log["candidates"] += 1
             R = v1.R @ v0.R.T
@@ -437,8 +492,16 @@ def select_candidates(views: dict[int, _View], sel: PairSelection) -> tuple[list
             if cov < sel.min_covisibility:
                 log["covis"] += 1
                 continue
-            out.append({"i": i, "j": j, "rot_deg": rot, "baseline_over_depth": base, "covisibility": cov,
-                        "shared_points": len(v0.point_ids & v1.point_ids)})
+            out.append(
+                {
+                    "i": i,
+                    "j": j,
+                    "rot_deg": rot,
+                    "baseline_over_depth": base,
+                    "covisibility": cov,
+                    "shared_points": len(v0.point_ids & v1.point_ids),
+                }
+            )
     if sel.max_pairs_per_image is not None:
         used: dict[int, int] = defaultdict(int)
         keep = []
@@ -478,24 +541,24 @@ def clear_exif_orientation(path: str | os.PathLike) -> bool:
         marker = data[i + 1]
         if marker in (0xD9, 0xDA):  # end of image / start of scan: no more metadata segments
             return False
-        seg_end = i + 2 + int.from_bytes(data[i + 2:i + 4], "big")
-        if marker == 0xE1 and data[i + 4:i + 10] == b"Exif\x00\x00":
+        seg_end = i + 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+        if marker == 0xE1 and data[i + 4 : i + 10] == b"Exif\x00\x00":
             t = i + 10  # TIFF header
-            order = {b"II": "little", b"MM": "big"}.get(bytes(data[t:t + 2]))
+            order = {b"II": "little", b"MM": "big"}.get(bytes(data[t : t + 2]))
             if order is None:
                 return False
-            ifd = t + int.from_bytes(data[t + 4:t + 8], order)
+            ifd = t + int.from_bytes(data[t + 4 : t + 8], order)
             if ifd + 2 > seg_end:
                 return False
-            for k in range(int.from_bytes(data[ifd:ifd + 2], order)):
+            for k in range(int.from_bytes(data[ifd : ifd + 2], order)):
                 e = ifd + 2 + 12 * k
                 if e + 12 > seg_end:
                     return False
-                if int.from_bytes(data[e:e + 2], order) != 0x0112:
+                if int.from_bytes(data[e : e + 2], order) != 0x0112:
                     continue
-                if int.from_bytes(data[e + 2:e + 4], order) != 3 or int.from_bytes(data[e + 8:e + 10], order) == 1:
+                if int.from_bytes(data[e + 2 : e + 4], order) != 3 or int.from_bytes(data[e + 8 : e + 10], order) == 1:
                     return False  # not a SHORT (malformed), or already 1
-                data[e + 8:e + 10] = (1).to_bytes(2, order)
+                data[e + 8 : e + 10] = (1).to_bytes(2, order)
                 tmp = path.with_name(f".{path.name}.orient.tmp")
                 tmp.write_bytes(bytes(data))
                 os.replace(tmp, path)
@@ -515,8 +578,10 @@ def _check_out(out: Path, folder: Path) -> None:
     if out.resolve() == folder.resolve():
         raise ValueError(f"--out must differ from the photo folder ({folder})")
     if out.is_dir() and any(out.iterdir()) and not (out / WORK_DIR / SETTINGS_FILE).is_file():
-        raise ValueError(f"output folder {out} exists and is not a set built by nacnet prepare --from photos "
-                         "(no colmap/settings.json): give a new or empty folder")
+        raise ValueError(
+            f"output folder {out} exists and is not a set built by nacnet prepare --from photos "
+            "(no colmap/settings.json): give a new or empty folder"
+        )
     if not out.parent.exists():
         raise FileNotFoundError(f"parent folder of the output does not exist: {out.parent}")
 
@@ -580,8 +645,14 @@ def build_photo_set(
     root, names = find_images(folder, exclude=out)
     _check_out(out, folder)
     work = out / WORK_DIR
-    settings = {"version": _SETTINGS_VERSION, "images": names, "matcher": matcher, "max_side": int(max_side),
-                "camera": camera, "seed": int(seed)}
+    settings = {
+        "version": _SETTINGS_VERSION,
+        "images": names,
+        "matcher": matcher,
+        "max_side": int(max_side),
+        "camera": camera,
+        "seed": int(seed),
+    }
     if mapper_options:  # recorded only when given, so sets built before the option still resume
         settings["mapper"] = {str(k): float(v) for k, v in sorted(mapper_options.items())}
     if sift_max_features is not None:
@@ -592,16 +663,30 @@ def build_photo_set(
         old = json.loads((work / SETTINGS_FILE).read_text())
         diff = sorted(k for k in set(settings) | set(old) if old.get(k) != settings.get(k))
         if diff:
-            raise ValueError(f"{out} was built with other settings ({', '.join(diff)} differ): give another --out, "
-                             "or delete the folder to rebuild")
+            raise ValueError(
+                f"{out} was built with other settings ({', '.join(diff)} differ): give another --out, "
+                "or delete the folder to rebuild"
+            )
     work.mkdir(parents=True, exist_ok=True)
     atomic_write_text(work / SETTINGS_FILE, json.dumps(settings, indent=1))
 
     summary = PhotoSetSummary(out=out, images=len(names))
     t_start = time.perf_counter()
-    und_model = reconstruct(root, names, work, matcher=matcher, max_side=max_side, camera=camera, seed=seed,
-                            progress=progress, log=log, times=summary.times, reused=summary.reused,
-                            mapper_options=mapper_options, sift_max_features=sift_max_features)
+    und_model = reconstruct(
+        root,
+        names,
+        work,
+        matcher=matcher,
+        max_side=max_side,
+        camera=camera,
+        seed=seed,
+        progress=progress,
+        log=log,
+        times=summary.times,
+        reused=summary.reused,
+        mapper_options=mapper_options,
+        sift_max_features=sift_max_features,
+    )
     pycolmap = _pycolmap()
     rec = pycolmap.Reconstruction(str(und_model))
     views = _views(rec)
@@ -645,9 +730,11 @@ def build_photo_set(
     summary.kept = len(kept)
     if not kept:
         reasons = "; ".join(f"{n} x {r}" for r, n in sorted(summary.dropped.items())) or "no candidate pair"
-        raise ValueError(f"no pair of {folder} passed the selection and the pseudo-GT check "
-                         f"({len(views)} images registered, {len(cands)} candidate pairs: {reasons}); selection log "
-                         f"{sel_log}")
+        raise ValueError(
+            f"no pair of {folder} passed the selection and the pseudo-GT check "
+            f"({len(views)} images registered, {len(cands)} candidate pairs: {reasons}); selection log "
+            f"{sel_log}"
+        )
     summary.null_test = pose_check.null_test(checked, seed=seed)
 
     # files
@@ -658,52 +745,83 @@ def build_photo_set(
         T[:3, :3], T[:3, 3] = e["R"], e["t"]
         lines.append(f"images/{v0.name} images/{v1.name} 0 0 {_fmt(v0.K)} {_fmt(v1.K)} {_fmt(T)}")
         ch = e["check"]
-        meta.append({"index": k, "image0": f"images/{v0.name}", "image1": f"images/{v1.name}",
-                     "gt_rot_deg": round(e["rot_deg"], 3), "baseline_over_depth": round(e["baseline_over_depth"], 4),
-                     "covisibility": round(e["covisibility"], 3), "shared_points": e["shared_points"],
-                     "check_err_R": round(ch["err_R"], 3), "check_err_t": round(ch["err_t"], 3),
-                     "check_support_ratio": round(ch["support_ratio"], 3)})
-        per_pair.append({"pair": [v0.name, v1.name], "n_matches": ch["matches"], "gt_rot_deg": round(e["rot_deg"], 2),
-                         "gt_inliers_1px": ch["support"], "gt_inlier_ratio_1px": ch["support"] / max(ch["matches"], 1),
-                         "poselib_inliers": ch["num_inliers"], "poselib_support_1px": ch["support_est"],
-                         "support_ratio": ch["support_ratio"], "err_R": ch["err_R"], "err_t": ch["err_t"],
-                         "err": max(ch["err_R"], ch["err_t"])})
+        meta.append(
+            {
+                "index": k,
+                "image0": f"images/{v0.name}",
+                "image1": f"images/{v1.name}",
+                "gt_rot_deg": round(e["rot_deg"], 3),
+                "baseline_over_depth": round(e["baseline_over_depth"], 4),
+                "covisibility": round(e["covisibility"], 3),
+                "shared_points": e["shared_points"],
+                "check_err_R": round(ch["err_R"], 3),
+                "check_err_t": round(ch["err_t"], 3),
+                "check_support_ratio": round(ch["support_ratio"], 3),
+            }
+        )
+        per_pair.append(
+            {
+                "pair": [v0.name, v1.name],
+                "n_matches": ch["matches"],
+                "gt_rot_deg": round(e["rot_deg"], 2),
+                "gt_inliers_1px": ch["support"],
+                "gt_inlier_ratio_1px": ch["support"] / max(ch["matches"], 1),
+                "poselib_inliers": ch["num_inliers"],
+                "poselib_support_1px": ch["support_est"],
+                "support_ratio": ch["support_ratio"],
+                "err_R": ch["err_R"],
+                "err_t": ch["err_t"],
+                "err": max(ch["err_R"], ch["err_t"]),
+            }
+        )
     errs = np.array([p["err"] for p in per_pair])
     nt = summary.null_test
-    verdict = (f"null test: {nt['gt_inliers']} matches within 1 px of the pseudo-GT epipolar lines vs {nt['wrong_mean']} "
-               f"+- {nt['wrong_sd']} (max {nt['wrong_max']}) under 40 wrong poses, z = {nt['z']} "
-               f"({'ok' if nt['passed'] else 'FAILED'}, need > max and z >= 3); pair rule: {rule.describe()}")
+    verdict = (
+        f"null test: {nt['gt_inliers']} matches within 1 px of the pseudo-GT epipolar lines vs {nt['wrong_mean']} "
+        f"+- {nt['wrong_sd']} (max {nt['wrong_max']}) under 40 wrong poses, z = {nt['z']} "
+        f"({'ok' if nt['passed'] else 'FAILED'}, need > max and z >= 3); pair rule: {rule.describe()}"
+    )
     verify = {
         "summary": {
-            "pairs": len(kept), "candidates": len(cands),
+            "pairs": len(kept),
+            "candidates": len(cands),
             "median_matches": float(np.median([p["n_matches"] for p in per_pair])),
             "mean_gt_inlier_ratio_1px": round(float(np.mean([p["gt_inlier_ratio_1px"] for p in per_pair])), 4),
             "median_err_R": round(float(np.median([p["err_R"] for p in per_pair])), 3),
             "median_err_t": round(float(np.median([p["err_t"] for p in per_pair])), 3),
             "median_err": round(float(np.median(errs)), 3),
-            "share_err_lt5": round(float((errs < 5).mean()), 4), "share_err_lt10": round(float((errs < 10).mean()), 4),
+            "share_err_lt5": round(float((errs < 5).mean()), 4),
+            "share_err_lt10": round(float((errs < 10).mean()), 4),
             "null_test": {k: v for k, v in nt.items() if k != "passed"},
         },
         "verdict": verdict,
         "passed": bool(nt["passed"]),
         "rule": rule.to_dict(),
-        "dropped": [{"pair": [views[e["i"]].name, views[e["j"]].name], "reason": why,
-                     **{k: e["check"].get(k) for k in ("err_R", "err_t", "support_ratio", "num_inliers", "matches")}}
-                    for e, why in dropped],
+        "dropped": [
+            {
+                "pair": [views[e["i"]].name, views[e["j"]].name],
+                "reason": why,
+                **{k: e["check"].get(k) for k in ("err_R", "err_t", "support_ratio", "num_inliers", "matches")},
+            }
+            for e, why in dropped
+        ],
         "pairs": per_pair,
     }
     atomic_write_text(out / "pairs.txt", "\n".join(lines) + "\n")
     atomic_write_text(out / "pairs_meta.jsonl", "".join(json.dumps(m) + "\n" for m in meta))
     atomic_write_text(out / "verify.json", json.dumps(verify, indent=1))
     summary.times["total"] = time.perf_counter() - t_start
-    atomic_write_text(out / "README.md", _readme(folder, out, root, names, views, summary, sel_log, selection, rule,
-                                                 verify, dropped, settings, rec))
+    atomic_write_text(
+        out / "README.md",
+        _readme(folder, out, root, names, views, summary, sel_log, selection, rule, verify, dropped, settings, rec),
+    )
     if hdf5:
         from nacnet.data.prepare import prepare_from_pairs
 
         summary.hdf5 = out / f"{out.name}-sift-{int(max_keypoints)}.hdf5"
-        prepare_from_pairs(out, summary.hdf5, max_keypoints=max_keypoints, cache_dir=cache_dir, progress=progress,
-                           overwrite=True)
+        prepare_from_pairs(
+            out, summary.hdf5, max_keypoints=max_keypoints, cache_dir=cache_dir, progress=progress, overwrite=True
+        )
     return summary
 
 
@@ -722,65 +840,100 @@ def _reason_class(why: str) -> str:
     return why
 
 
-def _readme(folder: Path, out: Path, root: Path, names: list[str], views: dict[int, _View], s: PhotoSetSummary,
-            sel_log: dict[str, int], sel: PairSelection, rule: CheckRule, verify: dict[str, Any],
-            dropped: list[tuple[dict[str, Any], str]], settings: dict[str, Any], rec: Any) -> str:
+def _readme(
+    folder: Path,
+    out: Path,
+    root: Path,
+    names: list[str],
+    views: dict[int, _View],
+    s: PhotoSetSummary,
+    sel_log: dict[str, int],
+    sel: PairSelection,
+    rule: CheckRule,
+    verify: dict[str, Any],
+    dropped: list[tuple[dict[str, Any], str]],
+    settings: dict[str, Any],
+    rec: Any,
+) -> str:
     src_readme = folder / "README.md"
     sizes = sorted({v.size for v in views.values()})
     vs = verify["summary"]
     rots = [m for m in (e["gt_rot_deg"] for e in verify["pairs"])]
-    L = [f"# {out.name} (from photos)", "",
-         f"Set folder `{out.name}`, built by `nacnet prepare --from photos` on "
-         f"{datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}.", "",
-         f"- **Source**: `{folder.resolve()}` ({len(names)} images under `{root.resolve()}`)"
-         + (", its README is copied at the end." if src_readme.is_file() else "."),
-         "- **GT**: none; pseudo-GT from a pycolmap incremental reconstruction (SIFT, "
-         f"{settings['matcher']} matching, cameras: {settings['camera']}, SIMPLE_RADIAL with EXIF focal priors where "
-         f"present; {rec.num_cameras()} camera(s)), undistorted to pinhole; model in `colmap/undistorted/sparse`. "
-         "Poses are up to a similarity: only rotations and translation directions are meaningful.",
-         f"- **Images**: {s.registered} of {len(names)} registered (undistorted, long side <= {settings['max_side']} px, "
-         f"JPEG quality {JPEG_QUALITY}); sizes {sizes}.",
-         f"- **Pairs**: {s.kept} kept of {s.candidates} candidates; relative rotation {min(rots):.1f}-{max(rots):.1f} deg "
-         f"(median {np.median(rots):.1f}).",
-         f"- **How pairs were chosen**: all registered image pairs with relative rotation <= {sel.max_rotation_deg:g} deg, "
-         f"baseline / scene depth >= {sel.min_baseline:g} and covisibility >= {sel.min_covisibility:g} (min over both "
-         "directions of the share of one view's reconstructed 3D points that project inside the other view)"
-         + (f", at most {sel.max_pairs_per_image} pairs per image" if sel.max_pairs_per_image else "")
-         + f". Selection log: {json.dumps(sel_log)}.",
-         f"- **Pseudo-GT check per pair** (independent of the reconstruction's matches): SIFT-4000 ratio-test (0.8) matches "
-         f"of the two stored images, PoseLib 5-point LO-RANSAC at 1 px; kept when {rule.describe()}. "
-         "Thresholds measured on sets with true GT: nacnet's `benchmarks/RESULTS.md`, section *Pseudo-GT check*.",
-         "", "## Format", "",
-         "`pairs.txt`: one pair per line, 38 columns: `path0 path1 rot0 rot1 K0(9) K1(9) T_0to1(16)` (row-major), paths "
-         "relative to this folder, rot flags 0. `T_0to1` maps camera-0 coordinates to camera-1 coordinates "
-         "(X1 = R X0 + t). K in pixels of the stored images, integer coordinates at pixel centres (OpenCV; COLMAP's "
-         "principal point - 0.5). Images are undistorted (pinhole). `pairs_meta.jsonl`: per pair rotation, baseline, "
-         "covisibility, shared 3D points and the check's numbers. `colmap/`: database, model, undistorted images "
-         "(a second run of the same command resumes from them).",
-         "", "## Check of this build", "",
-         "| pairs | median matches | mean pseudo-GT-inlier ratio (1 px) | median err R / t vs PoseLib (deg) | "
-         "share max-err < 5 / < 10 deg | null test: pseudo-GT vs wrong poses (z) |",
-         "|---|---|---|---|---|---|",
-         f"| {vs['pairs']} | {vs['median_matches']:.0f} | {vs['mean_gt_inlier_ratio_1px']:.3f} | {vs['median_err_R']:.2f} / "
-         f"{vs['median_err_t']:.2f} | {vs['share_err_lt5']:.2f} / {vs['share_err_lt10']:.2f} | "
-         f"{vs['null_test']['gt_inliers']} vs {vs['null_test']['wrong_mean']} (z = {vs['null_test']['z']}) |",
-         "", f"Verdict: {verify['verdict']}. Per-pair results: `verify.json`.", "",
-         f"Time: {', '.join(f'{k} {v:.0f} s' for k, v in s.times.items())}"
-         + (f" (reused: {', '.join(s.reused)})" if s.reused else "") + ".", "",
-         "## Images not registered", ""]
-    L += [f"- `{n}`: not registered by the mapper (too few verified matches to the model)" for n in s.unregistered] or ["None."]
+    L = [
+        f"# {out.name} (from photos)",
+        "",
+        f"Set folder `{out.name}`, built by `nacnet prepare --from photos` on "
+        f"{datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}.",
+        "",
+        f"- **Source**: `{folder.resolve()}` ({len(names)} images under `{root.resolve()}`)"
+        + (", its README is copied at the end." if src_readme.is_file() else "."),
+        "- **GT**: none; pseudo-GT from a pycolmap incremental reconstruction (SIFT, "
+        f"{settings['matcher']} matching, cameras: {settings['camera']}, SIMPLE_RADIAL with EXIF focal priors where "
+        f"present; {rec.num_cameras()} camera(s)), undistorted to pinhole; model in `colmap/undistorted/sparse`. "
+        "Poses are up to a similarity: only rotations and translation directions are meaningful.",
+        f"- **Images**: {s.registered} of {len(names)} registered (undistorted, long side <= {settings['max_side']} px, "
+        f"JPEG quality {JPEG_QUALITY}); sizes {sizes}.",
+        f"- **Pairs**: {s.kept} kept of {s.candidates} candidates; relative rotation {min(rots):.1f}-{max(rots):.1f} deg "
+        f"(median {np.median(rots):.1f}).",
+        f"- **How pairs were chosen**: all registered image pairs with relative rotation <= {sel.max_rotation_deg:g} deg, "
+        f"baseline / scene depth >= {sel.min_baseline:g} and covisibility >= {sel.min_covisibility:g} (min over both "
+        "directions of the share of one view's reconstructed 3D points that project inside the other view)"
+        + (f", at most {sel.max_pairs_per_image} pairs per image" if sel.max_pairs_per_image else "")
+        + f". Selection log: {json.dumps(sel_log)}.",
+        f"- **Pseudo-GT check per pair** (independent of the reconstruction's matches): SIFT-4000 ratio-test (0.8) matches "
+        f"of the two stored images, PoseLib 5-point LO-RANSAC at 1 px; kept when {rule.describe()}. "
+        "Thresholds measured on sets with true GT: nacnet's `benchmarks/RESULTS.md`, section *Pseudo-GT check*.",
+        "",
+        "## Format",
+        "",
+        "`pairs.txt`: one pair per line, 38 columns: `path0 path1 rot0 rot1 K0(9) K1(9) T_0to1(16)` (row-major), paths "
+        "relative to this folder, rot flags 0. `T_0to1` maps camera-0 coordinates to camera-1 coordinates "
+        "(X1 = R X0 + t). K in pixels of the stored images, integer coordinates at pixel centres (OpenCV; COLMAP's "
+        "principal point - 0.5). Images are undistorted (pinhole). `pairs_meta.jsonl`: per pair rotation, baseline, "
+        "covisibility, shared 3D points and the check's numbers. `colmap/`: database, model, undistorted images "
+        "(a second run of the same command resumes from them).",
+        "",
+        "## Check of this build",
+        "",
+        "| pairs | median matches | mean pseudo-GT-inlier ratio (1 px) | median err R / t vs PoseLib (deg) | "
+        "share max-err < 5 / < 10 deg | null test: pseudo-GT vs wrong poses (z) |",
+        "|---|---|---|---|---|---|",
+        f"| {vs['pairs']} | {vs['median_matches']:.0f} | {vs['mean_gt_inlier_ratio_1px']:.3f} | {vs['median_err_R']:.2f} / "
+        f"{vs['median_err_t']:.2f} | {vs['share_err_lt5']:.2f} / {vs['share_err_lt10']:.2f} | "
+        f"{vs['null_test']['gt_inliers']} vs {vs['null_test']['wrong_mean']} (z = {vs['null_test']['z']}) |",
+        "",
+        f"Verdict: {verify['verdict']}. Per-pair results: `verify.json`.",
+        "",
+        f"Time: {', '.join(f'{k} {v:.0f} s' for k, v in s.times.items())}"
+        + (f" (reused: {', '.join(s.reused)})" if s.reused else "")
+        + ".",
+        "",
+        "## Images not registered",
+        "",
+    ]
+    L += [f"- `{n}`: not registered by the mapper (too few verified matches to the model)" for n in s.unregistered] or [
+        "None."
+    ]
     L += ["", "## Dropped pairs", ""]
     if dropped:
         L += ["| image0 | image1 | reason |", "|---|---|---|"]
         L += [f"| {views[e['i']].name} | {views[e['j']].name} | {why} |" for e, why in dropped]
     else:
         L.append("None (of the candidates).")
-    L += ["", f"Candidates not formed: {sel_log['rot']} pairs over the rotation window, {sel_log['baseline']} below the "
-          f"baseline, {sel_log['covis']} below the covisibility"
-          + (f", {sel_log['per_image_limit']} over the per-image limit" if "per_image_limit" in sel_log else "") + "."]
+    L += [
+        "",
+        f"Candidates not formed: {sel_log['rot']} pairs over the rotation window, {sel_log['baseline']} below the "
+        f"baseline, {sel_log['covis']} below the covisibility"
+        + (f", {sel_log['per_image_limit']} over the per-image limit" if "per_image_limit" in sel_log else "")
+        + ".",
+    ]
     if src_readme.is_file():
-        L += ["", "## Source README (copied)", "", "> " + src_readme.read_text(encoding="utf-8", errors="replace")
-              .strip().replace("\n", "\n> ")]
+        L += [
+            "",
+            "## Source README (copied)",
+            "",
+            "> " + src_readme.read_text(encoding="utf-8", errors="replace").strip().replace("\n", "\n> "),
+        ]
     return "\n".join(L) + "\n"
 
 
@@ -789,5 +942,13 @@ def settings_of(out: str | os.PathLike) -> dict[str, Any]:
     return json.loads((Path(out) / WORK_DIR / SETTINGS_FILE).read_text())
 
 
-__all__ = ["PairSelection", "PhotoSetSummary", "build_photo_set", "camera_groups", "find_images", "reconstruct",
-           "select_candidates", "settings_of"]
+__all__ = [
+    "PairSelection",
+    "PhotoSetSummary",
+    "build_photo_set",
+    "camera_groups",
+    "find_images",
+    "reconstruct",
+    "select_candidates",
+    "settings_of",
+]

@@ -71,8 +71,10 @@ class CheckRule:
         """One line stating the rule."""
         r = f", err_R <= {self.max_err_R:g} deg" if self.max_err_R is not None else ""
         t = f", err_t <= {self.max_err_t:g} deg" if self.max_err_t is not None else ""
-        return (f"support ratio >= {self.min_support_ratio:g} (matches within {SUPPORT_PX:g} px of the pseudo-GT's "
-                f"epipolar lines / of PoseLib's){r}{t}, PoseLib inliers >= {self.min_inliers}")
+        return (
+            f"support ratio >= {self.min_support_ratio:g} (matches within {SUPPORT_PX:g} px of the pseudo-GT's "
+            f"epipolar lines / of PoseLib's){r}{t}, PoseLib inliers >= {self.min_inliers}"
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -105,13 +107,23 @@ def pose_angles(R: np.ndarray, t: np.ndarray, R_ref: np.ndarray, t_ref: np.ndarr
 
     from nacnet.geometry.pose import pose_errors
 
-    eR, et = pose_errors(torch.as_tensor(np.asarray(R, np.float64)), torch.as_tensor(np.asarray(t, np.float64)),
-                         torch.as_tensor(np.asarray(R_ref, np.float64)), torch.as_tensor(np.asarray(t_ref, np.float64)))
+    eR, et = pose_errors(
+        torch.as_tensor(np.asarray(R, np.float64)),
+        torch.as_tensor(np.asarray(t, np.float64)),
+        torch.as_tensor(np.asarray(R_ref, np.float64)),
+        torch.as_tensor(np.asarray(t_ref, np.float64)),
+    )
     return float(eR), float(et)
 
 
-def ratio_matches(path0: str | os.PathLike, path1: str | os.PathLike, *, cache_dir: str | os.PathLike | None = None,
-                  max_keypoints: int = CHECK_KEYPOINTS, ratio: float = CHECK_RATIO) -> tuple[np.ndarray, np.ndarray]:
+def ratio_matches(
+    path0: str | os.PathLike,
+    path1: str | os.PathLike,
+    *,
+    cache_dir: str | os.PathLike | None = None,
+    max_keypoints: int = CHECK_KEYPOINTS,
+    ratio: float = CHECK_RATIO,
+) -> tuple[np.ndarray, np.ndarray]:
     """Ratio-test SIFT matches ``(kpts0 (M, 2), kpts1 (M, 2))`` of two image files (pixels, cached)."""
     from nacnet.data.matching import match_images
 
@@ -120,34 +132,54 @@ def ratio_matches(path0: str | os.PathLike, path1: str | os.PathLike, *, cache_d
     return m["kpts0"][keep].astype(np.float64), m["kpts1"][keep].astype(np.float64)
 
 
-def estimate_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
-                  seed: int = CHECK_SEED) -> dict[str, Any]:
+def estimate_pose(
+    kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray, seed: int = CHECK_SEED
+) -> dict[str, Any]:
     """PoseLib 5-point LO-RANSAC at :data:`CHECK_THRESHOLD_PX`: ``{"success", "R", "t",
     "num_inliers", "reason"}`` (R, t: ``T_0to1``, unit t)."""
     from nacnet.eval.baselines import estimate
 
     if len(kpts0) < MIN_CHECK_MATCHES:
-        return {"success": False, "R": None, "t": None, "num_inliers": 0,
-                "reason": f"{len(kpts0)} ratio-test matches (< {MIN_CHECK_MATCHES})"}
+        return {
+            "success": False,
+            "R": None,
+            "t": None,
+            "num_inliers": 0,
+            "reason": f"{len(kpts0)} ratio-test matches (< {MIN_CHECK_MATCHES})",
+        }
     res = estimate("poselib", kpts0, kpts1, K0, K1, threshold_px=CHECK_THRESHOLD_PX, seed=seed)
-    return {"success": bool(res["success"]), "R": res["R"], "t": res["t"], "num_inliers": int(res["num_inliers"]),
-            "reason": res.get("reason") or ""}
+    return {
+        "success": bool(res["success"]),
+        "R": res["R"],
+        "t": res["t"],
+        "num_inliers": int(res["num_inliers"]),
+        "reason": res.get("reason") or "",
+    }
 
 
-def support(R: np.ndarray, t: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray,
-            K1: np.ndarray) -> int:
+def support(R: np.ndarray, t: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> int:
     """Number of matches within :data:`SUPPORT_PX` px (Sampson) of the epipolar geometry of (R, t)."""
     if len(kpts0) == 0:
         return 0
     return int((sampson_px(fundamental(R, t, K0, K1), kpts0, kpts1) < SUPPORT_PX).sum())
 
 
-def compare(R: np.ndarray, t: np.ndarray, est: dict[str, Any], kpts0: np.ndarray, kpts1: np.ndarray,
-            K0: np.ndarray, K1: np.ndarray) -> dict[str, Any]:
+def compare(
+    R: np.ndarray,
+    t: np.ndarray,
+    est: dict[str, Any],
+    kpts0: np.ndarray,
+    kpts1: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+) -> dict[str, Any]:
     """Agreement numbers of a candidate pose ``(R, t)`` with a :func:`estimate_pose` result:
     ``err_R``, ``err_t`` (deg), ``support``, ``support_est``, ``support_ratio``, ``num_inliers``."""
-    out: dict[str, Any] = {"matches": int(len(kpts0)), "num_inliers": int(est["num_inliers"]),
-                           "support": support(R, t, kpts0, kpts1, K0, K1)}
+    out: dict[str, Any] = {
+        "matches": int(len(kpts0)),
+        "num_inliers": int(est["num_inliers"]),
+        "support": support(R, t, kpts0, kpts1, K0, K1),
+    }
     if not est["success"]:
         out.update(err_R=None, err_t=None, support_est=0, support_ratio=None, reason=est["reason"] or "RANSAC failed")
         return out
@@ -172,8 +204,13 @@ def passes(c: dict[str, Any], rule: CheckRule) -> tuple[bool, str]:
     return True, ""
 
 
-def perturb(R: np.ndarray, t: np.ndarray, rng: np.random.Generator, rot_deg: tuple[float, float] = (3.0, 10.0),
-            trans_deg: tuple[float, float] = (5.0, 20.0)) -> tuple[np.ndarray, np.ndarray]:
+def perturb(
+    R: np.ndarray,
+    t: np.ndarray,
+    rng: np.random.Generator,
+    rot_deg: tuple[float, float] = (3.0, 10.0),
+    trans_deg: tuple[float, float] = (5.0, 20.0),
+) -> tuple[np.ndarray, np.ndarray]:
     """A wrong pose near ``(R, t)``: R rotated by an angle uniform in ``rot_deg`` about a random
     axis, the direction of t by one uniform in ``trans_deg`` (the shared sets' null test)."""
     import cv2
@@ -189,8 +226,11 @@ def perturb(R: np.ndarray, t: np.ndarray, rng: np.random.Generator, rot_deg: tup
     return dR @ np.asarray(R, np.float64), (np.cos(a) * u + np.sin(a) * perp) * np.linalg.norm(t)
 
 
-def null_test(pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
-              num_wrong: int = 40, seed: int = 0) -> dict[str, Any]:
+def null_test(
+    pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    num_wrong: int = 40,
+    seed: int = 0,
+) -> dict[str, Any]:
     """The shared sets' null test: matches within 1 px of the (pseudo-)GT epipolar lines, summed
     over the pairs ``(R, t, kpts0, kpts1, K0, K1)``, against the same sum under ``num_wrong``
     perturbed poses per pair (:func:`perturb`). Passes when the GT count exceeds every wrong
@@ -206,5 +246,11 @@ def null_test(pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, 
     sd = float(wrong.std())
     z = (gt - float(wrong.mean())) / max(sd, 1e-9)
     ok = bool(gt > wrong.max() and z >= 3.0) if len(pairs) else False
-    return {"gt_inliers": int(gt), "wrong_mean": round(float(wrong.mean()), 1), "wrong_sd": round(sd, 1),
-            "wrong_max": int(wrong.max()) if num_wrong else 0, "z": round(float(z), 1), "passed": ok}
+    return {
+        "gt_inliers": int(gt),
+        "wrong_mean": round(float(wrong.mean()), 1),
+        "wrong_sd": round(sd, 1),
+        "wrong_max": int(wrong.max()) if num_wrong else 0,
+        "z": round(float(z), 1),
+        "passed": ok,
+    }

@@ -25,9 +25,10 @@ from __future__ import annotations
 
 import os
 import warnings
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 import torch
@@ -57,10 +58,14 @@ class PrepareSummary:
         """Human-readable summary lines."""
         out = [f"wrote {self.num_pairs} pairs to {self.out}"]
         if self.matches:
-            out.append(f"matches per pair: median {int(np.median(self.matches))}, min {min(self.matches)}, "
-                       f"max {max(self.matches)}")
-            out.append(f"share of matches with squared symmetric epipolar distance < {OANET_LABEL_THRESHOLD:g} "
-                       f"(OANet's label): mean {np.mean(self.epipolar_inlier_share):.3f}")
+            out.append(
+                f"matches per pair: median {int(np.median(self.matches))}, min {min(self.matches)}, "
+                f"max {max(self.matches)}"
+            )
+            out.append(
+                f"share of matches with squared symmetric epipolar distance < {OANET_LABEL_THRESHOLD:g} "
+                f"(OANet's label): mean {np.mean(self.epipolar_inlier_share):.3f}"
+            )
         for reason, n in sorted(self.skipped.items()):
             out.append(f"skipped {n} pair(s): {reason}")
         if self.dropped_matches:
@@ -118,8 +123,12 @@ def _pair_arrays(rec: PairRecord) -> dict[str, np.ndarray]:
     for view, K in enumerate((rec.K0, rec.K1), start=1):
         K = np.asarray(K, dtype=np.float64)
         if abs(K[0, 1]) > 1e-9:
-            warnings.warn(f"{rec.name}: K{view - 1} has skew {K[0, 1]}; the OANet layout stores no skew "
-                          "(xs are normalized with it, cx/cy/f omit it)", RuntimeWarning, stacklevel=3)
+            warnings.warn(
+                f"{rec.name}: K{view - 1} has skew {K[0, 1]}; the OANet layout stores no skew "
+                "(xs are normalized with it, cx/cy/f omit it)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
         arrays[f"cx{view}s"] = np.array([K[0, 2]])
         arrays[f"cy{view}s"] = np.array([K[1, 2]])
         arrays[f"f{view}s"] = np.array([K[0, 0], K[1, 1]])
@@ -237,8 +246,11 @@ def prepare_from_pairs(
         raise ValueError(f"no pairs in {pairs_file or folder / PAIRS_FILE}")
     missing = sorted({str(p) for pr in pairs for p in (pr.path0, pr.path1) if not p.is_file()})
     if missing:
-        raise FileNotFoundError(f"{len(missing)} image(s) named in the pairs file not found: " + ", ".join(missing[:3])
-                                + (f" (and {len(missing) - 3} more)" if len(missing) > 3 else ""))
+        raise FileNotFoundError(
+            f"{len(missing)} image(s) named in the pairs file not found: "
+            + ", ".join(missing[:3])
+            + (f" (and {len(missing) - 3} more)" if len(missing) > 3 else "")
+        )
     summary = PrepareSummary(out=out)
 
     def records() -> Iterator[PairRecord]:
@@ -248,14 +260,33 @@ def prepare_from_pairs(
                 _skip(summary, "no matches (an image without SIFT keypoints)")
                 continue
             K0, K1 = torch.from_numpy(p.K0), torch.from_numpy(p.K1)
-            x = torch.cat([to_normalized(torch.from_numpy(m["kpts0"].astype(np.float64)), K0),
-                           to_normalized(torch.from_numpy(m["kpts1"].astype(np.float64)), K1)], dim=-1).numpy()
-            yield PairRecord(x=x, R=p.R, t=p.t, ratios=m["ratios"], mutual=m["mutual"], K0=p.K0, K1=p.K1,
-                             name=f"{_rel(p.path0, folder)} {_rel(p.path1, folder)}")
+            x = torch.cat(
+                [
+                    to_normalized(torch.from_numpy(m["kpts0"].astype(np.float64)), K0),
+                    to_normalized(torch.from_numpy(m["kpts1"].astype(np.float64)), K1),
+                ],
+                dim=-1,
+            ).numpy()
+            yield PairRecord(
+                x=x,
+                R=p.R,
+                t=p.t,
+                ratios=m["ratios"],
+                mutual=m["mutual"],
+                K0=p.K0,
+                K1=p.K1,
+                name=f"{_rel(p.path0, folder)} {_rel(p.path1, folder)}",
+            )
 
     summary.num_pairs = _write(
-        summary, records(), total=len(pairs), progress=progress, overwrite=overwrite,
-        attrs={"source": f"pairs:{folder.resolve()}", "max_keypoints": int(max_keypoints)}, desc="prepare pairs")
+        summary,
+        records(),
+        total=len(pairs),
+        progress=progress,
+        overwrite=overwrite,
+        attrs={"source": f"pairs:{folder.resolve()}", "max_keypoints": int(max_keypoints)},
+        desc="prepare pairs",
+    )
     return summary
 
 
@@ -305,8 +336,15 @@ def prepare_from_colmap(
         FileNotFoundError / ValueError: missing folders or images, unreadable model, an image
         whose size differs from its camera, no pair reaching ``min_covisibility``.
     """
-    from nacnet.data.colmap import (covisibility, load_reconstruction, normalize_keypoints, pinhole_K, posed_views,
-                                    relative_pose, select_pairs)
+    from nacnet.data.colmap import (
+        covisibility,
+        load_reconstruction,
+        normalize_keypoints,
+        pinhole_K,
+        posed_views,
+        relative_pose,
+        select_pairs,
+    )
 
     image_dir = Path(image_dir)
     if not image_dir.is_dir():
@@ -318,12 +356,16 @@ def prepare_from_colmap(
         raise ValueError(f"{model_dir}: the reconstruction has {len(views)} posed image(s); need at least 2")
     pairs = select_pairs(covisibility(rec, set(views)), min_covisibility, max_pairs_per_image)
     if not pairs:
-        raise ValueError(f"{model_dir}: no image pair shares at least {min_covisibility} 3D points "
-                         "(lower --min-covisibility?)")
+        raise ValueError(
+            f"{model_dir}: no image pair shares at least {min_covisibility} 3D points (lower --min-covisibility?)"
+        )
     missing = sorted({views[i].name for p in pairs for i in p[:2] if not (image_dir / views[i].name).is_file()})
     if missing:
-        raise FileNotFoundError(f"{len(missing)} image(s) of the reconstruction not found under {image_dir}: "
-                                + ", ".join(missing[:3]) + (f" (and {len(missing) - 3} more)" if len(missing) > 3 else ""))
+        raise FileNotFoundError(
+            f"{len(missing)} image(s) of the reconstruction not found under {image_dir}: "
+            + ", ".join(missing[:3])
+            + (f" (and {len(missing) - 3} more)" if len(missing) > 3 else "")
+        )
     centres = np.stack([-v.R.T @ v.t for v in views.values()])
     spread = np.median(np.linalg.norm(centres[:, None] - centres[None], axis=-1)[np.triu_indices(len(centres), 1)])
     min_baseline = 1e-6 * max(float(spread), 1e-12)
@@ -336,25 +378,42 @@ def prepare_from_colmap(
             if np.linalg.norm(t) <= min_baseline:
                 _skip(summary, "no baseline (pure rotation)")
                 continue
-            m = match_images(image_dir / v0.name, image_dir / v1.name, max_keypoints, max_size=max_size,
-                             cache_dir=cache_dir)
+            m = match_images(
+                image_dir / v0.name, image_dir / v1.name, max_keypoints, max_size=max_size, cache_dir=cache_dir
+            )
             for v, size in ((v0, m["image_size0"]), (v1, m["image_size1"])):
                 if (int(size[0]), int(size[1])) != (int(v.camera.width), int(v.camera.height)):
-                    raise ValueError(f"{image_dir / v.name}: image is {int(size[0])}x{int(size[1])} px but its COLMAP "
-                                     f"camera is {v.camera.width}x{v.camera.height}; use the images the model "
-                                     "was built from")
-            x = np.concatenate([normalize_keypoints(v0.camera, m["kpts0"]),
-                                normalize_keypoints(v1.camera, m["kpts1"])], axis=1)
+                    raise ValueError(
+                        f"{image_dir / v.name}: image is {int(size[0])}x{int(size[1])} px but its COLMAP "
+                        f"camera is {v.camera.width}x{v.camera.height}; use the images the model "
+                        "was built from"
+                    )
+            x = np.concatenate(
+                [normalize_keypoints(v0.camera, m["kpts0"]), normalize_keypoints(v1.camera, m["kpts1"])], axis=1
+            )
             ok = np.isfinite(x).all(axis=1)
             summary.dropped_matches += int((~ok).sum())
             if not ok.any():
                 _skip(summary, "no matches")
                 continue
-            yield PairRecord(x=x[ok], R=R, t=t, ratios=m["ratios"][ok], mutual=m["mutual"][ok],
-                             K0=pinhole_K(v0.camera), K1=pinhole_K(v1.camera), name=f"{v0.name} {v1.name}")
+            yield PairRecord(
+                x=x[ok],
+                R=R,
+                t=t,
+                ratios=m["ratios"][ok],
+                mutual=m["mutual"][ok],
+                K0=pinhole_K(v0.camera),
+                K1=pinhole_K(v1.camera),
+                name=f"{v0.name} {v1.name}",
+            )
 
     summary.num_pairs = _write(
-        summary, records(), total=len(pairs), progress=progress, overwrite=overwrite,
+        summary,
+        records(),
+        total=len(pairs),
+        progress=progress,
+        overwrite=overwrite,
         attrs={"source": f"colmap:{Path(model_dir).resolve()}", "max_keypoints": int(max_keypoints)},
-        desc="prepare colmap")
+        desc="prepare colmap",
+    )
     return summary

@@ -48,9 +48,10 @@ import hashlib
 import json
 import os
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -110,7 +111,7 @@ class Scene:
     licence_class: str = ""
 
     @staticmethod
-    def from_dict(name: str, d: dict[str, Any]) -> "Scene":
+    def from_dict(name: str, d: dict[str, Any]) -> Scene:
         """Validate and read one record (``ValueError`` naming the scene and the field)."""
         where = f"registry scene {name!r}"
         for key in ("type", "folder", "kind", "role", "source", "licence"):
@@ -124,10 +125,20 @@ class Scene:
             raise ValueError(f"{where}: role must be one of {ROLES}, got {d['role']!r}")
         if not isinstance(d.get("non_commercial"), bool):
             raise ValueError(f"{where}: non_commercial must be true or false")
-        return Scene(name=name, type=d["type"], folder=d["folder"], kind=d["kind"], role=d["role"], source=d["source"],
-                     licence=d["licence"], non_commercial=d["non_commercial"], settings=dict(d.get("settings") or {}),
-                     pairs_sha256=d.get("pairs_sha256"), notes=str(d.get("notes") or ""),
-                     licence_class=str(d.get("licence_class") or ""))
+        return Scene(
+            name=name,
+            type=d["type"],
+            folder=d["folder"],
+            kind=d["kind"],
+            role=d["role"],
+            source=d["source"],
+            licence=d["licence"],
+            non_commercial=d["non_commercial"],
+            settings=dict(d.get("settings") or {}),
+            pairs_sha256=d.get("pairs_sha256"),
+            notes=str(d.get("notes") or ""),
+            licence_class=str(d.get("licence_class") or ""),
+        )
 
 
 def load_registry(registry: str | os.PathLike | None = None) -> dict[str, Scene]:
@@ -142,7 +153,9 @@ def load_registry(registry: str | os.PathLike | None = None) -> dict[str, Scene]
         raise FileNotFoundError(f"scene registry not found: {path} (expected the repository's datasets/ folder)")
     data = json.loads(path.read_text(encoding="utf-8"))
     if data.get("version") != _FORMAT_VERSION:
-        raise ValueError(f"{path}: registry format version {data.get('version')!r}, this nacnet reads {_FORMAT_VERSION}")
+        raise ValueError(
+            f"{path}: registry format version {data.get('version')!r}, this nacnet reads {_FORMAT_VERSION}"
+        )
     return {name: Scene.from_dict(name, d) for name, d in data["scenes"].items()}
 
 
@@ -161,12 +174,18 @@ def read_entry(registry: str | os.PathLike, name: str) -> tuple[dict[str, Any], 
 
 
 def _camera_record(cam: Any) -> dict[str, Any]:
-    return {"camera_id": int(cam.camera_id), "model": str(cam.model.name), "width": int(cam.width),
-            "height": int(cam.height), "params": [float(v) for v in cam.params]}
+    return {
+        "camera_id": int(cam.camera_id),
+        "model": str(cam.model.name),
+        "width": int(cam.width),
+        "height": int(cam.height),
+        "params": [float(v) for v in cam.params],
+    }
 
 
-def export_entry(set_dir: str | os.PathLike, registry: str | os.PathLike, name: str,
-                 photo_folder: str | os.PathLike) -> Path:
+def export_entry(
+    set_dir: str | os.PathLike, registry: str | os.PathLike, name: str, photo_folder: str | os.PathLike
+) -> Path:
     """Write ``registry/scenes/<name>/`` from a set folder built by ``nacnet prepare --from photos``.
 
     Copies the set's reconstruction (the largest model under ``SET/colmap/sparse``, the one the
@@ -226,10 +245,25 @@ def export_entry(set_dir: str | os.PathLike, registry: str | os.PathLike, name: 
         n0, n1 = cols[0].removeprefix("images/"), cols[1].removeprefix("images/")
         if [n0, n1] != v["pair"]:
             raise ValueError(f"{set_dir}: verify.json pair {v['pair']} out of step with pairs.txt ({n0}, {n1})")
-        records.append({"image0": n0, "image1": n1,
-                        **{k: m[k] for k in ("gt_rot_deg", "baseline_over_depth", "covisibility", "shared_points")},
-                        "check": {k: v[k] for k in ("n_matches", "gt_inliers_1px", "poselib_inliers",
-                                                    "poselib_support_1px", "support_ratio", "err_R", "err_t")}})
+        records.append(
+            {
+                "image0": n0,
+                "image1": n1,
+                **{k: m[k] for k in ("gt_rot_deg", "baseline_over_depth", "covisibility", "shared_points")},
+                "check": {
+                    k: v[k]
+                    for k in (
+                        "n_matches",
+                        "gt_inliers_1px",
+                        "poselib_inliers",
+                        "poselib_support_1px",
+                        "support_ratio",
+                        "err_R",
+                        "err_t",
+                    )
+                },
+            }
+        )
     src_root, _ = photos.find_images(photo_folder)
     names = sorted(im.name for im in rec.images.values())
     hashes = {n: sha256_file(src_root / n) for n in names}
@@ -238,8 +272,11 @@ def export_entry(set_dir: str | os.PathLike, registry: str | os.PathLike, name: 
     entry = {
         "version": _FORMAT_VERSION,
         "name": name,
-        "settings": {k: settings[k] for k in ("matcher", "max_side", "camera", "seed", "mapper", "sift_max_features")
-                     if k in settings},
+        "settings": {
+            k: settings[k]
+            for k in ("matcher", "max_side", "camera", "seed", "mapper", "sift_max_features")
+            if k in settings
+        },
         "images": len(settings["images"]),
         "registered": len(names),
         "unregistered": sorted(set(settings["images"]) - set(names)),
@@ -247,15 +284,23 @@ def export_entry(set_dir: str | os.PathLike, registry: str | os.PathLike, name: 
         "undistorted_cameras": [_camera_record(c) for _, c in sorted(und.cameras.items())],
         "image_cameras": {im.name: int(im.camera_id) for im in und.images.values() if im.has_pose},
         "figures": {
-            "candidates": vs["candidates"], "kept": vs["pairs"],
+            "candidates": vs["candidates"],
+            "kept": vs["pairs"],
             "dropped": _count_reasons(verify.get("dropped", [])),
-            "median_err_R": vs["median_err_R"], "median_err_t": vs["median_err_t"], "median_err": vs["median_err"],
-            "share_err_lt5": vs["share_err_lt5"], "mean_gt_inlier_ratio_1px": vs["mean_gt_inlier_ratio_1px"],
-            "null_test": vs["null_test"], "passed": verify["passed"], "rule": verify["rule"],
+            "median_err_R": vs["median_err_R"],
+            "median_err_t": vs["median_err_t"],
+            "median_err": vs["median_err"],
+            "share_err_lt5": vs["share_err_lt5"],
+            "mean_gt_inlier_ratio_1px": vs["mean_gt_inlier_ratio_1px"],
+            "null_test": vs["null_test"],
+            "passed": verify["passed"],
+            "rule": verify["rule"],
         },
-        "built_with": {"pycolmap": str(getattr(pycolmap, "__version__", "?")),
-                       "exported": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-                       "set_readme_time": next((ln for ln in readme.splitlines() if "built by" in ln), "")},
+        "built_with": {
+            "pycolmap": str(getattr(pycolmap, "__version__", "?")),
+            "exported": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+            "set_readme_time": next((ln for ln in readme.splitlines() if "built by" in ln), ""),
+        },
     }
     atomic_write_text(tmp / "entry.json", json.dumps(entry, indent=1) + "\n")
     atomic_write_text(tmp / "pairs.jsonl", "".join(json.dumps(r) + "\n" for r in records))
@@ -299,9 +344,16 @@ def is_built(out: Path, digest: str) -> bool:
         return False
 
 
-def build_scene(name: str, out: str | os.PathLike, *, registry: str | os.PathLike | None = None,
-                shared_data: str | os.PathLike | None = None, photo_folder: str | os.PathLike | None = None,
-                check_sources: bool = True, log: Callable[[str], None] = print) -> Path:
+def build_scene(
+    name: str,
+    out: str | os.PathLike,
+    *,
+    registry: str | os.PathLike | None = None,
+    shared_data: str | os.PathLike | None = None,
+    photo_folder: str | os.PathLike | None = None,
+    check_sources: bool = True,
+    log: Callable[[str], None] = print,
+) -> Path:
     """Build the set folder of a photo scene from its registry entry, without SfM.
 
     Steps: the committed model -> a COLMAP model folder; ``pycolmap.undistort_images`` of the
@@ -344,8 +396,10 @@ def build_scene(name: str, out: str | os.PathLike, *, registry: str | os.PathLik
             if not p.is_file():
                 raise FileNotFoundError(f"{name}: source image missing: {p}")
             if sha256_file(p) != h:
-                raise ValueError(f"{name}: source image {p} differs from the one the registry entry was built from "
-                                 "(SHA-256): rebuild the entry with nacnet prepare --from photos")
+                raise ValueError(
+                    f"{name}: source image {p} differs from the one the registry entry was built from "
+                    "(SHA-256): rebuild the entry with nacnet prepare --from photos"
+                )
 
     pycolmap = import_pycolmap()
     pycolmap.logging.minloglevel = 2
@@ -360,16 +414,27 @@ def build_scene(name: str, out: str | os.PathLike, *, registry: str | os.PathLik
             shutil.copyfile(src, work / "model" / f)
     opts = pycolmap.UndistortCameraOptions()
     opts.max_image_size = int(entry["settings"]["max_side"])
-    pycolmap.undistort_images(str(work / "undistorted"), str(work / "model"), str(root), undistort_options=opts,
-                              jpeg_quality=photos.JPEG_QUALITY)
+    pycolmap.undistort_images(
+        str(work / "undistorted"),
+        str(work / "model"),
+        str(root),
+        undistort_options=opts,
+        jpeg_quality=photos.JPEG_QUALITY,
+    )
     und = pycolmap.Reconstruction(str(work / "undistorted" / "sparse"))
     want = {c["camera_id"]: c for c in entry["undistorted_cameras"]}
     for cid, cam in und.cameras.items():
         got, ref = _camera_record(cam), want.get(int(cid))
-        if ref is None or got["model"] != ref["model"] or (got["width"], got["height"]) != (ref["width"], ref["height"]) \
-                or not np.allclose(got["params"], ref["params"], rtol=1e-12, atol=1e-9):
-            raise ValueError(f"{name}: undistorted camera {cid} is {got}, the registry entry has {ref} "
-                             "(another pycolmap version?): the set would not be the registry's")
+        if (
+            ref is None
+            or got["model"] != ref["model"]
+            or (got["width"], got["height"]) != (ref["width"], ref["height"])
+            or not np.allclose(got["params"], ref["params"], rtol=1e-12, atol=1e-9)
+        ):
+            raise ValueError(
+                f"{name}: undistorted camera {cid} is {got}, the registry entry has {ref} "
+                "(another pycolmap version?): the set would not be the registry's"
+            )
 
     views = {v.name: v for v in photos._views(und).values()}
     img_out = tmp / "images"
@@ -391,30 +456,55 @@ def build_scene(name: str, out: str | os.PathLike, *, registry: str | os.PathLik
         T[:3, :3], T[:3, 3] = R, t
         lines.append(f"images/{v0.name} images/{v1.name} 0 0 {photos._fmt(v0.K)} {photos._fmt(v1.K)} {photos._fmt(T)}")
         ch = p["check"]
-        meta.append({"index": k, "image0": f"images/{v0.name}", "image1": f"images/{v1.name}",
-                     **{key: p[key] for key in ("gt_rot_deg", "baseline_over_depth", "covisibility", "shared_points")},
-                     "check_err_R": None if ch["err_R"] is None else round(ch["err_R"], 3),
-                     "check_err_t": None if ch["err_t"] is None else round(ch["err_t"], 3),
-                     "check_support_ratio": round(ch["support_ratio"], 3)})
+        meta.append(
+            {
+                "index": k,
+                "image0": f"images/{v0.name}",
+                "image1": f"images/{v1.name}",
+                **{key: p[key] for key in ("gt_rot_deg", "baseline_over_depth", "covisibility", "shared_points")},
+                "check_err_R": None if ch["err_R"] is None else round(ch["err_R"], 3),
+                "check_err_t": None if ch["err_t"] is None else round(ch["err_t"], 3),
+                "check_support_ratio": round(ch["support_ratio"], 3),
+            }
+        )
         per_pair.append({"pair": [v0.name, v1.name], **ch})
     shutil.rmtree(work / "undistorted" / "images", ignore_errors=True)
     atomic_write_text(tmp / "pairs.txt", "\n".join(lines) + "\n")
     atomic_write_text(tmp / "pairs_meta.jsonl", "".join(json.dumps(m) + "\n" for m in meta))
-    atomic_write_text(tmp / "verify.json", json.dumps({"summary": entry["figures"], "from_registry": True,
-                                                       "passed": entry["figures"]["passed"], "pairs": per_pair},
-                                                      indent=1))
+    atomic_write_text(
+        tmp / "verify.json",
+        json.dumps(
+            {
+                "summary": entry["figures"],
+                "from_registry": True,
+                "passed": entry["figures"]["passed"],
+                "pairs": per_pair,
+            },
+            indent=1,
+        ),
+    )
     sc = scenes.get(name)
     f = entry["figures"]
-    atomic_write_text(tmp / "README.md", "\n".join([
-        f"# {name} (from the scene registry)", "",
-        f"Built by `nacnet prepare --from registry` from `{registry / SCENES_DIR / name}` (no SfM): the committed "
-        f"reconstruction, undistorted from `{root}`; pairs and their check figures are the registry's.", "",
-        f"- **Kind / role**: {sc.kind} / {sc.role}" if sc else "- **Kind / role**: not in registry.json",
-        f"- **Source**: {sc.source}" if sc else "", f"- **Licence**: {sc.licence}" if sc else "",
-        f"- **Pairs**: {len(lines)}; registered images {entry['registered']} of {entry['images']}; pose check: median "
-        f"err R / t vs PoseLib {f['median_err_R']} / {f['median_err_t']} deg, null test z = {f['null_test']['z']}.",
-        "", "Format: `../shared/data/README.md` (T_0to1 maps camera-0 to camera-1 coordinates; K in OpenCV pixels).",
-        ""]))
+    atomic_write_text(
+        tmp / "README.md",
+        "\n".join(
+            [
+                f"# {name} (from the scene registry)",
+                "",
+                f"Built by `nacnet prepare --from registry` from `{registry / SCENES_DIR / name}` (no SfM): the committed "
+                f"reconstruction, undistorted from `{root}`; pairs and their check figures are the registry's.",
+                "",
+                f"- **Kind / role**: {sc.kind} / {sc.role}" if sc else "- **Kind / role**: not in registry.json",
+                f"- **Source**: {sc.source}" if sc else "",
+                f"- **Licence**: {sc.licence}" if sc else "",
+                f"- **Pairs**: {len(lines)}; registered images {entry['registered']} of {entry['images']}; pose check: median "
+                f"err R / t vs PoseLib {f['median_err_R']} / {f['median_err_t']} deg, null test z = {f['null_test']['z']}.",
+                "",
+                "Format: `../shared/data/README.md` (T_0to1 maps camera-0 to camera-1 coordinates; K in OpenCV pixels).",
+                "",
+            ]
+        ),
+    )
     atomic_write_text(tmp / BUILD_STAMP, json.dumps({"entry_sha256": digest, "scene": name}) + "\n")
     if out.exists():
         shutil.rmtree(out)
@@ -422,8 +512,9 @@ def build_scene(name: str, out: str | os.PathLike, *, registry: str | os.PathLik
     return out
 
 
-def build_wide_set(out: str | os.PathLike, *, registry: str | os.PathLike | None = None,
-                   shared_data: str | os.PathLike | None = None) -> Path:
+def build_wide_set(
+    out: str | os.PathLike, *, registry: str | os.PathLike | None = None, shared_data: str | os.PathLike | None = None
+) -> Path:
     """The wide-baseline validation set folder: ``registry/validation/wide_baseline.txt`` (38
     columns, images ``images/<set>/<file>``) with the images copied from the shared GT sets."""
     registry = Path(registry) if registry is not None else default_registry()
@@ -450,8 +541,11 @@ def build_wide_set(out: str | os.PathLike, *, registry: str | os.PathLike | None
     meta = registry / VALIDATION_DIR / f"{WIDE_SET}_meta.jsonl"
     if meta.is_file():
         shutil.copyfile(meta, tmp / "pairs_meta.jsonl")
-    atomic_write_text(tmp / "README.md", f"# {WIDE_SET}\n\nWide-baseline validation pairs (30-60 deg, true GT), "
-                      f"copied from `{src}` by `nacnet prepare --from registry`; see `datasets/README.md`.\n")
+    atomic_write_text(
+        tmp / "README.md",
+        f"# {WIDE_SET}\n\nWide-baseline validation pairs (30-60 deg, true GT), "
+        f"copied from `{src}` by `nacnet prepare --from registry`; see `datasets/README.md`.\n",
+    )
     atomic_write_text(tmp / BUILD_STAMP, json.dumps({"entry_sha256": digest, "scene": WIDE_SET}) + "\n")
     if out.exists():
         shutil.rmtree(out)
@@ -459,9 +553,15 @@ def build_wide_set(out: str | os.PathLike, *, registry: str | os.PathLike | None
     return out
 
 
-def build_registry(out_root: str | os.PathLike, *, registry: str | os.PathLike | None = None,
-                   shared_data: str | os.PathLike | None = None, scenes: list[str] | None = None,
-                   progress: bool = True, log: Callable[[str], None] = print) -> dict[str, Path]:
+def build_registry(
+    out_root: str | os.PathLike,
+    *,
+    registry: str | os.PathLike | None = None,
+    shared_data: str | os.PathLike | None = None,
+    scenes: list[str] | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict[str, Path]:
     """Build every photo scene of the registry (or ``scenes``) into ``out_root/<name>`` and the
     wide-baseline set into ``out_root/wide_baseline``; the ``"gt"`` scenes are used from the
     shared data as they are (their ``pairs.txt`` SHA-256 is checked). Cached and resumable:
@@ -494,8 +594,9 @@ def build_registry(out_root: str | os.PathLike, *, registry: str | os.PathLike |
             if not p.is_file():
                 raise FileNotFoundError(f"{n}: shared set not found: {p}")
             if sc.pairs_sha256 and sha256_file(p) != sc.pairs_sha256:
-                raise ValueError(f"{n}: {p} differs from the pair list the registry fixed (SHA-256): the validation "
-                                 "pairs would move")
+                raise ValueError(
+                    f"{n}: {p} differs from the pair list the registry fixed (SHA-256): the validation pairs would move"
+                )
             done[n] = shared / sc.folder
             continue
         done[n] = build_scene(n, out_root / n, registry=registry, shared_data=shared, log=log)
@@ -544,16 +645,27 @@ def absolute_poses(pairs: list[Any]) -> tuple[dict[str, np.ndarray], dict[str, n
         a, b = p.path0.name, p.path1.name
         if a in T and b in T:
             Trel = T[b] @ np.linalg.inv(T[a])
-            worst_r = max(worst_r, pose_angles(Trel[:3, :3], np.array([1.0, 0, 0]), p.T_0to1[:3, :3],
-                                               np.array([1.0, 0, 0]))[0])
-            worst_t = max(worst_t, float(np.linalg.norm(Trel[:3, 3] - p.T_0to1[:3, 3])
-                                         / max(np.linalg.norm(p.T_0to1[:3, 3]), 1e-12)))
+            worst_r = max(
+                worst_r, pose_angles(Trel[:3, :3], np.array([1.0, 0, 0]), p.T_0to1[:3, :3], np.array([1.0, 0, 0]))[0]
+            )
+            worst_t = max(
+                worst_t,
+                float(np.linalg.norm(Trel[:3, 3] - p.T_0to1[:3, 3]) / max(np.linalg.norm(p.T_0to1[:3, 3]), 1e-12)),
+            )
     return T, {n: K[n] for n in T}, {"max_rot_deg": worst_r, "max_trans_rel": worst_t}
 
 
-def wide_pairs(shared_data: str | os.PathLike, sets: list[str], *, min_deg: float = 30.0, max_deg: float = 60.0,
-               min_support: int = 30, seed: int = 0, cache_dir: str | os.PathLike | None = None,
-               progress: bool = True) -> tuple[list[str], list[dict[str, Any]]]:
+def wide_pairs(
+    shared_data: str | os.PathLike,
+    sets: list[str],
+    *,
+    min_deg: float = 30.0,
+    max_deg: float = 60.0,
+    min_support: int = 30,
+    seed: int = 0,
+    cache_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> tuple[list[str], list[dict[str, Any]]]:
     """Wide-baseline pairs (GT rotation in ``(min_deg, max_deg]``) of shared sets with true GT.
 
     Candidates: every two images of a set whose chained GT poses (:func:`absolute_poses`) differ
@@ -580,12 +692,14 @@ def wide_pairs(shared_data: str | os.PathLike, sets: list[str], *, min_deg: floa
         prs = read_pairs_file(shared / s / "pairs.txt")
         T, K, chk = absolute_poses(prs)
         if chk["max_rot_deg"] > 1e-4 or chk["max_trans_rel"] > 1e-4:
-            raise ValueError(f"{s}: its pairs are not one consistent GT frame (chained poses off by "
-                             f"{chk['max_rot_deg']:.2g} deg / {chk['max_trans_rel']:.2g} relative)")
+            raise ValueError(
+                f"{s}: its pairs are not one consistent GT frame (chained poses off by "
+                f"{chk['max_rot_deg']:.2g} deg / {chk['max_trans_rel']:.2g} relative)"
+            )
         names = sorted(T)
         cands = []
         for a_i, a in enumerate(names):
-            for b in names[a_i + 1:]:
+            for b in names[a_i + 1 :]:
                 Trel = T[b] @ np.linalg.inv(T[a])
                 rot = pose_check.pose_angles(Trel[:3, :3], np.array([1.0, 0, 0]), np.eye(3), np.array([1.0, 0, 0]))[0]
                 if min_deg < rot <= max_deg and np.linalg.norm(Trel[:3, 3]) > 0:
@@ -596,14 +710,36 @@ def wide_pairs(shared_data: str | os.PathLike, sets: list[str], *, min_deg: floa
             sup = pose_check.support(R, t, k0, k1, K[a], K[b])
             nt = pose_check.null_test([(R, t, k0, k1, K[a], K[b])], seed=seed)
             ok = sup >= min_support and nt["passed"]
-            rec = {"set": s, "image0": f"images/{s}/{a}", "image1": f"images/{s}/{b}", "gt_rot_deg": round(rot, 3),
-                   "matches": int(len(k0)), "gt_support_1px": int(sup), "null_wrong_max": nt["wrong_max"],
-                   "null_z": nt["z"], "kept": bool(ok)}
+            rec = {
+                "set": s,
+                "image0": f"images/{s}/{a}",
+                "image1": f"images/{s}/{b}",
+                "gt_rot_deg": round(rot, 3),
+                "matches": int(len(k0)),
+                "gt_support_1px": int(sup),
+                "null_wrong_max": nt["wrong_max"],
+                "null_z": nt["z"],
+                "kept": bool(ok),
+            }
             meta.append(rec)
             if ok:
                 lines.append(f"images/{s}/{a} images/{s}/{b} 0 0 {_fmt(K[a])} {_fmt(K[b])} {_fmt(Trel)}")
     return lines, meta
 
 
-__all__ = ["absolute_poses", "wide_pairs", "KINDS", "ROLES", "Scene", "build_registry", "build_scene", "build_wide_set", "default_registry",
-           "default_shared_data", "export_entry", "load_registry", "read_entry", "sha256_file"]
+__all__ = [
+    "absolute_poses",
+    "wide_pairs",
+    "KINDS",
+    "ROLES",
+    "Scene",
+    "build_registry",
+    "build_scene",
+    "build_wide_set",
+    "default_registry",
+    "default_shared_data",
+    "export_entry",
+    "load_registry",
+    "read_entry",
+    "sha256_file",
+]

@@ -149,7 +149,9 @@ class RenderedConfig:
         _set(self, "num_foreground", _int_range(self.num_foreground, "num_foreground", minimum=0))
         _set(self, "foreground_depth", _range(self.foreground_depth, "foreground_depth", positive=True))
         if self.foreground_depth[1] >= 1:
-            raise ValueError(f"foreground_depth: pieces must be nearer than the background (< 1), got {self.foreground_depth}")
+            raise ValueError(
+                f"foreground_depth: pieces must be nearer than the background (< 1), got {self.foreground_depth}"
+            )
         _set(self, "foreground_size", _range(self.foreground_size, "foreground_size", positive=True))
         _set(self, "depth_clip", _range(self.depth_clip, "depth_clip", positive=True))
         _set(self, "max_rotation_deg", _scalar(self.max_rotation_deg, "max_rotation_deg", True))
@@ -157,7 +159,9 @@ class RenderedConfig:
             raise ValueError(f"max_rotation_deg: expected a value in [0, 90], got {self.max_rotation_deg}")
         _set(self, "wide_from_deg", _scalar(self.wide_from_deg, "wide_from_deg", True))
         if self.wide_from_deg > self.max_rotation_deg:
-            raise ValueError(f"wide_from_deg ({self.wide_from_deg}) must not exceed max_rotation_deg ({self.max_rotation_deg})")
+            raise ValueError(
+                f"wide_from_deg ({self.wide_from_deg}) must not exceed max_rotation_deg ({self.max_rotation_deg})"
+            )
         _set(self, "wide_share", _prob(self.wide_share, "wide_share"))
         _set(self, "camera_distance_ratio", _range(self.camera_distance_ratio, "camera_distance_ratio", positive=True))
         _set(self, "look_at_jitter", _scalar(self.look_at_jitter, "look_at_jitter", True))
@@ -176,7 +180,11 @@ class RenderedConfig:
             raise ValueError(f"jpeg_quality: expected values in [1, 100], got {self.jpeg_quality}")
         for name in ("max_keypoints", "min_true_inliers", "max_tries", "pose_tries"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < (0 if name == "min_true_inliers" else 1):
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, (int, np.integer))
+                or v < (0 if name == "min_true_inliers" else 1)
+            ):
                 raise ValueError(f"{name}: expected a positive integer, got {v!r}")
             _set(self, name, int(v))
         _set(self, "true_match_px", _scalar(self.true_match_px, "true_match_px", True))
@@ -201,6 +209,7 @@ class RenderedConfig:
 
 
 # ----------------------------------------------------------------------------- photos
+
 
 def list_photo_sets(root: str | os.PathLike) -> dict[str, list[Path]]:
     """Image folders under ``root``: ``<root>/<name>/images`` and ``<root>/photos/<name>/images``
@@ -257,6 +266,7 @@ def read_photo(path: str | os.PathLike) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- geometry helpers
 
+
 def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     """Rodrigues: rotation by ``angle`` (rad) about the unit ``axis``."""
     a = axis / np.linalg.norm(axis)
@@ -274,8 +284,7 @@ def intrinsics(w: int, h: int, fov_deg: float, jitter: tuple[float, float] = (0.
     pixels, principal point at the centre ``((w-1)/2, (h-1)/2)`` (OpenCV convention) moved by
     ``jitter * (w, h)``."""
     f = 0.5 * max(w, h) / math.tan(math.radians(fov_deg) / 2.0)
-    return np.array([[f, 0.0, (w - 1) / 2.0 + jitter[0] * w], [0.0, f, (h - 1) / 2.0 + jitter[1] * h],
-                     [0.0, 0.0, 1.0]])
+    return np.array([[f, 0.0, (w - 1) / 2.0 + jitter[0] * w], [0.0, f, (h - 1) / 2.0 + jitter[1] * h], [0.0, 0.0, 1.0]])
 
 
 def pixel_rays(K: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -304,8 +313,9 @@ def _tilted_normal(rng: np.random.Generator, max_tilt_deg: float) -> np.ndarray:
     return np.array([s * math.cos(phi), s * math.sin(phi), -c])
 
 
-def random_depth(rng: np.random.Generator, K: np.ndarray, w: int, h: int,
-                 config: RenderedConfig | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+def random_depth(
+    rng: np.random.Generator, K: np.ndarray, w: int, h: int, config: RenderedConfig | None = None
+) -> tuple[np.ndarray, dict[str, Any]]:
     """A random depth map of camera 0 with 3-D structure (module docstring, step 2).
 
     Returns ``depth (h, w)`` float64 (z in camera 0, units of the look-at distance, finite and
@@ -317,8 +327,9 @@ def random_depth(rng: np.random.Generator, K: np.ndarray, w: int, h: int,
     street = bool(rng.random() < cfg.street_prob)
     n_planes = int(rng.integers(cfg.num_planes[0], cfg.num_planes[1] + 1))
     # the back plane: in front of every pixel (tilt at most 45 deg)
-    depth = plane_depth(rays, _tilted_normal(rng, min(45.0, cfg.max_plane_tilt_deg)),
-                        np.array([0.0, 0.0, 1.0]) * rng.uniform(0.9, 1.3))
+    depth = plane_depth(
+        rays, _tilted_normal(rng, min(45.0, cfg.max_plane_tilt_deg)), np.array([0.0, 0.0, 1.0]) * rng.uniform(0.9, 1.3)
+    )
     for _ in range(n_planes - 1):
         point = rays[int(rng.integers(h)), int(rng.integers(w))] * rng.uniform(0.5, 2.0)
         normal = _tilted_normal(rng, cfg.max_plane_tilt_deg)
@@ -355,8 +366,12 @@ def random_depth(rng: np.random.Generator, K: np.ndarray, w: int, h: int,
         take = mask & (z < depth)
         depth = np.where(take, z, depth)
         fg |= take
-    return depth, {"kind": "street" if street else "object", "num_planes": n_planes,
-                   "num_foreground": n_fg, "foreground": fg}
+    return depth, {
+        "kind": "street" if street else "object",
+        "num_planes": n_planes,
+        "num_foreground": n_fg,
+        "foreground": fg,
+    }
 
 
 def depth_edges(depth: np.ndarray, tol: float = 0.02) -> np.ndarray:
@@ -372,8 +387,13 @@ def depth_edges(depth: np.ndarray, tol: float = 0.02) -> np.ndarray:
 
 def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """``img (h, w)`` at float positions (cv2.remap, linear, replicated border)."""
-    return cv2.remap(img.astype(np.float32), x.astype(np.float32), y.astype(np.float32), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE)
+    return cv2.remap(
+        img.astype(np.float32),
+        x.astype(np.float32),
+        y.astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
 
 
 def sample_depth(depth: np.ndarray, pts: np.ndarray, max_rel_step: float = 0.02) -> np.ndarray:
@@ -388,7 +408,7 @@ def sample_depth(depth: np.ndarray, pts: np.ndarray, max_rel_step: float = 0.02)
     x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
     fx, fy = x - x0, y - y0
     d00, d01, d10, d11 = depth[y0, x0], depth[y0, x1], depth[y1, x0], depth[y1, x1]
-    bil = (d00 * (1 - fx) * (1 - fy) + d01 * fx * (1 - fy) + d10 * (1 - fx) * fy + d11 * fx * fy)
+    bil = d00 * (1 - fx) * (1 - fy) + d01 * fx * (1 - fy) + d10 * (1 - fx) * fy + d11 * fx * fy
     stack = np.stack([d00, d01, d10, d11], -1)
     smooth = stack.max(-1) <= stack.min(-1) * (1 + max_rel_step)
     near = depth[np.clip(np.round(y).astype(np.int64), 0, h - 1), np.clip(np.round(x).astype(np.int64), 0, w - 1)]
@@ -397,9 +417,15 @@ def sample_depth(depth: np.ndarray, pts: np.ndarray, max_rel_step: float = 0.02)
 
 # ----------------------------------------------------------------------------- pose
 
-def sample_pose(rng: np.random.Generator, depth: np.ndarray, K0: np.ndarray, K1: np.ndarray,
-                size1: tuple[int, int], config: RenderedConfig | None = None
-                ) -> tuple[np.ndarray, np.ndarray, dict[str, float]] | None:
+
+def sample_pose(
+    rng: np.random.Generator,
+    depth: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    size1: tuple[int, int],
+    config: RenderedConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict[str, float]] | None:
     """Draw camera 1 (module docstring, step 3) for camera 0's ``depth (h, w)`` and ``K0``;
     ``K1``, ``size1 = (w1, h1)``: view 1's intrinsics and size.
 
@@ -420,8 +446,7 @@ def sample_pose(rng: np.random.Generator, depth: np.ndarray, K0: np.ndarray, K1:
         P = np.linalg.inv(K0) @ np.array([px, py, 1.0]) * sample_depth(depth, np.array([[px, py]]))[0]
         D = float(np.linalg.norm(P))
         wide = bool(rng.random() < cfg.wide_share) and cfg.max_rotation_deg > cfg.wide_from_deg
-        orbit = (rng.uniform(cfg.wide_from_deg, cfg.max_rotation_deg) if wide
-                 else rng.uniform(0.0, cfg.wide_from_deg))
+        orbit = rng.uniform(cfg.wide_from_deg, cfg.max_rotation_deg) if wide else rng.uniform(0.0, cfg.wide_from_deg)
         view = P / D
         a = rng.standard_normal(3)
         a -= (a @ view) * view
@@ -454,15 +479,26 @@ def sample_pose(rng: np.random.Generator, depth: np.ndarray, K0: np.ndarray, K1:
         overlap = float(ok.mean())
         if overlap < cfg.min_overlap:
             continue
-        return R, t, {"rotation_deg": rot, "orbit_deg": float(orbit), "baseline_over_depth": base,
-                      "overlap": overlap, "wide": float(wide)}
+        return (
+            R,
+            t,
+            {
+                "rotation_deg": rot,
+                "orbit_deg": float(orbit),
+                "baseline_over_depth": base,
+                "overlap": overlap,
+                "wide": float(wide),
+            },
+        )
     return None
 
 
 # ----------------------------------------------------------------------------- rendering
 
-def _zbuffer(depth0: np.ndarray, K0: np.ndarray, K1: np.ndarray, R: np.ndarray, t: np.ndarray,
-             size1: tuple[int, int]) -> np.ndarray:
+
+def _zbuffer(
+    depth0: np.ndarray, K0: np.ndarray, K1: np.ndarray, R: np.ndarray, t: np.ndarray, size1: tuple[int, int]
+) -> np.ndarray:
     """Forward splatting: ``(h1, w1)`` nearest depth (z in camera 1) of camera 0's surface
     points at each view-1 pixel (each point written to the 2 x 2 pixels around its projection);
     inf where nothing lands."""
@@ -492,15 +528,28 @@ def _fill_holes(zb: np.ndarray, iterations: int = 6) -> np.ndarray:
         hole = ~np.isfinite(out)
         if not hole.any():
             break
-        filled = cv2.erode(np.where(hole, np.float32(np.inf), out), np.ones((3, 3), np.uint8),
-                           borderType=cv2.BORDER_CONSTANT, borderValue=float("inf"))
+        filled = cv2.erode(
+            np.where(hole, np.float32(np.inf), out),
+            np.ones((3, 3), np.uint8),
+            borderType=cv2.BORDER_CONSTANT,
+            borderValue=float("inf"),
+        )
         out = np.where(hole, filled, out)
     return out.astype(np.float64)
 
 
-def render_view(texture: np.ndarray, depth0: np.ndarray, K0: np.ndarray, K1: np.ndarray, R: np.ndarray,
-                t: np.ndarray, size1: tuple[int, int], filler: np.ndarray | None = None,
-                refine_steps: int = 4, depth_tol: float = 0.01) -> dict[str, np.ndarray]:
+def render_view(
+    texture: np.ndarray,
+    depth0: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    size1: tuple[int, int],
+    filler: np.ndarray | None = None,
+    refine_steps: int = 4,
+    depth_tol: float = 0.01,
+) -> dict[str, np.ndarray]:
     """Render camera 1's view of the textured depth map of camera 0 (module docstring, step 4).
 
     Args:
@@ -566,11 +615,17 @@ def render_view(texture: np.ndarray, depth0: np.ndarray, K0: np.ndarray, K1: np.
     m = visible if img.ndim == 2 else visible[..., None]
     img = np.where(m, img, filler).astype(tex.dtype)
     depth1 = np.where(visible, z1, np.inf)
-    return {"image": img, "map_x": (mxs).astype(np.float32), "map_y": (mys).astype(np.float32),
-            "visible": visible, "depth1": depth1}
+    return {
+        "image": img,
+        "map_x": (mxs).astype(np.float32),
+        "map_y": (mys).astype(np.float32),
+        "visible": visible,
+        "depth1": depth1,
+    }
 
 
 # ----------------------------------------------------------------------------- photometry
+
 
 def photometric(img: np.ndarray, rng: np.random.Generator, config: RenderedConfig | None = None) -> np.ndarray:
     """Exposure, gamma, per-channel colour gain, blur (with ``blur_prob``), Gaussian noise and JPEG
@@ -596,9 +651,19 @@ def photometric(img: np.ndarray, rng: np.random.Generator, config: RenderedConfi
 
 # ----------------------------------------------------------------------------- labels
 
-def true_correspondences(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, depth1: np.ndarray,
-                         K0: np.ndarray, K1: np.ndarray, R: np.ndarray, t: np.ndarray,
-                         size1: tuple[int, int], depth_tol: float = 0.02) -> dict[str, np.ndarray]:
+
+def true_correspondences(
+    kpts0: np.ndarray,
+    kpts1: np.ndarray,
+    depth0: np.ndarray,
+    depth1: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    size1: tuple[int, int],
+    depth_tol: float = 0.02,
+) -> dict[str, np.ndarray]:
     """Reproject each view-0 keypoint with its depth (module docstring, step 7).
 
     Args:
@@ -640,6 +705,7 @@ def true_correspondences(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarra
 
 # ----------------------------------------------------------------------------- pairs
 
+
 def _resize_long(img: np.ndarray, long_side: int) -> np.ndarray:
     h, w = img.shape[:2]
     s = long_side / max(h, w)
@@ -648,8 +714,9 @@ def _resize_long(img: np.ndarray, long_side: int) -> np.ndarray:
     return cv2.resize(img, size, interpolation=interp)
 
 
-def draw_scene(rng: np.random.Generator, photo: np.ndarray, config: RenderedConfig | None = None
-               ) -> dict[str, Any] | None:
+def draw_scene(
+    rng: np.random.Generator, photo: np.ndarray, config: RenderedConfig | None = None
+) -> dict[str, Any] | None:
     """Steps 1-4 of the module docstring for one photo (``(H, W, 3)`` uint8 BGR): returns the
     clean views ``image0, image1`` (before photometry), ``depth0, depth1``, ``K0, K1``, ``R, t``
     (X1 = R X0 + t, depth units), ``visible1`` and the scene / pose info; ``None`` if no pose
@@ -676,13 +743,29 @@ def draw_scene(rng: np.random.Generator, photo: np.ndarray, config: RenderedConf
     shift = (int(rng.integers(0, w1)), int(rng.integers(0, h1)))
     filler = np.roll(cv2.resize(cv2.flip(tex, flip), (w1, h1), interpolation=cv2.INTER_AREA), shift, axis=(1, 0))
     r = render_view(tex, depth0, K0, K1, R, t, (w1, h1), filler=filler)
-    return {"image0": img0, "image1": r["image"], "depth0": depth0, "depth1": r["depth1"], "visible1": r["visible"],
-            "K0": K0, "K1": K1, "R": R, "t": t, "size0": (w0, h0), "size1": (w1, h1),
-            "info": {**{k: v for k, v in info.items() if k != "foreground"}, **pinfo}}
+    return {
+        "image0": img0,
+        "image1": r["image"],
+        "depth0": depth0,
+        "depth1": r["depth1"],
+        "visible1": r["visible"],
+        "K0": K0,
+        "K1": K1,
+        "R": R,
+        "t": t,
+        "size0": (w0, h0),
+        "size1": (w1, h1),
+        "info": {**{k: v for k, v in info.items() if k != "foreground"}, **pinfo},
+    }
 
 
-def render_pair(rng: np.random.Generator, photo: np.ndarray, config: RenderedConfig | None = None,
-                name: str = "", return_scene: bool = False) -> dict[str, Any] | None:
+def render_pair(
+    rng: np.random.Generator,
+    photo: np.ndarray,
+    config: RenderedConfig | None = None,
+    name: str = "",
+    return_scene: bool = False,
+) -> dict[str, Any] | None:
     """One rendered pair of ``photo`` (module docstring): the sample dict of
     :func:`nacnet.data.sample.make_sample` (pixel ``kpts0/1``, ``K0/1``, unit ``t``, SPEC
     ``labels``, ``ratios``, ``mutual``, image sizes) plus ``true_match``, ``visible``,
@@ -699,21 +782,38 @@ def render_pair(rng: np.random.Generator, photo: np.ndarray, config: RenderedCon
     v0 = photometric(sc["image0"], rng, cfg)
     v1 = photometric(sc["image1"], rng, cfg)
     m = match_images(v0, v1, cfg.max_keypoints, max_size=None, cache=False)
-    tc = true_correspondences(m["kpts0"], m["kpts1"], sc["depth0"], sc["depth1"], sc["K0"], sc["K1"],
-                              sc["R"], sc["t"], sc["size1"])
+    tc = true_correspondences(
+        m["kpts0"], m["kpts1"], sc["depth0"], sc["depth1"], sc["K0"], sc["K1"], sc["R"], sc["t"], sc["size1"]
+    )
     true_match = tc["visible"] & (tc["reproj_px"] <= cfg.true_match_px)
-    s = make_sample(sc["R"], sc["t"], kpts0=m["kpts0"], kpts1=m["kpts1"], K0=sc["K0"], K1=sc["K1"], name=name,
-                    ratios=m["ratios"], mutual=m["mutual"], image_size0=tuple(float(v) for v in sc["size0"]),
-                    image_size1=tuple(float(v) for v in sc["size1"]))
+    s = make_sample(
+        sc["R"],
+        sc["t"],
+        kpts0=m["kpts0"],
+        kpts1=m["kpts1"],
+        K0=sc["K0"],
+        K1=sc["K1"],
+        name=name,
+        ratios=m["ratios"],
+        mutual=m["mutual"],
+        image_size0=tuple(float(v) for v in sc["size0"]),
+        image_size1=tuple(float(v) for v in sc["size1"]),
+    )
     tm = torch.from_numpy(true_match)
     if cfg.label_rule == "reprojection":
         s["labels"] = s["labels"] & tm
         s["x_clean"] = torch.where(s["labels"][:, None], s["x_clean"], s["x"])
     n_true = int((s["labels"] & tm).sum())
-    s.update(true_match=tm, visible=torch.from_numpy(tc["visible"]),
-             reproj_px=torch.from_numpy(tc["reproj_px"].astype(np.float32)),
-             kept=n_true >= cfg.min_true_inliers, true_inliers=n_true,
-             image0=v0, image1=v1, **{k: v for k, v in sc["info"].items()})
+    s.update(
+        true_match=tm,
+        visible=torch.from_numpy(tc["visible"]),
+        reproj_px=torch.from_numpy(tc["reproj_px"].astype(np.float32)),
+        kept=n_true >= cfg.min_true_inliers,
+        true_inliers=n_true,
+        image0=v0,
+        image1=v1,
+        **{k: v for k, v in sc["info"].items()},
+    )
     if return_scene:
         s["scene"] = sc
     return s
@@ -722,10 +822,36 @@ def render_pair(rng: np.random.Generator, photo: np.ndarray, config: RenderedCon
 # ----------------------------------------------------------------------------- dataset and cache
 
 # per-pair arrays of a cache entry (the sample's tensors; images are not stored)
-_STORED = ("kpts0", "kpts1", "K0", "K1", "R", "t", "x", "x_clean", "labels", "ratios", "mutual", "virtual",
-           "image_size0", "image_size1", "true_match", "visible", "reproj_px")
-_INFO = ("rotation_deg", "orbit_deg", "baseline_over_depth", "overlap", "wide", "num_planes", "num_foreground",
-         "true_inliers", "tries")
+_STORED = (
+    "kpts0",
+    "kpts1",
+    "K0",
+    "K1",
+    "R",
+    "t",
+    "x",
+    "x_clean",
+    "labels",
+    "ratios",
+    "mutual",
+    "virtual",
+    "image_size0",
+    "image_size1",
+    "true_match",
+    "visible",
+    "reproj_px",
+)
+_INFO = (
+    "rotation_deg",
+    "orbit_deg",
+    "baseline_over_depth",
+    "overlap",
+    "wide",
+    "num_planes",
+    "num_foreground",
+    "true_inliers",
+    "tries",
+)
 
 
 def code_digest() -> str:
@@ -763,9 +889,15 @@ class RenderedPairs(Dataset):
         cache_dir: cache root (default ``$NACNET_CACHE`` or ``~/.cache/nacnet``).
     """
 
-    def __init__(self, photos: Sequence[str | os.PathLike], config: RenderedConfig | Mapping[str, Any] | None = None,
-                 num_pairs: int = 1000, seed: int = 0, cache: bool = True,
-                 cache_dir: str | os.PathLike | None = None) -> None:
+    def __init__(
+        self,
+        photos: Sequence[str | os.PathLike],
+        config: RenderedConfig | Mapping[str, Any] | None = None,
+        num_pairs: int = 1000,
+        seed: int = 0,
+        cache: bool = True,
+        cache_dir: str | os.PathLike | None = None,
+    ) -> None:
         if config is None or isinstance(config, Mapping):
             config = RenderedConfig.from_dict(config)
         if not isinstance(config, RenderedConfig):
@@ -816,8 +948,12 @@ class RenderedPairs(Dataset):
         for k in range(self.config.max_tries):
             rng = np.random.default_rng([self.seed, i, k])
             photo = self.photos[int(rng.integers(len(self.photos)))]
-            s = render_pair(rng, read_photo(photo), self.config,
-                            name=f"rendered/{self.seed}-{i}/{photo.parent.parent.name}-{photo.stem}")
+            s = render_pair(
+                rng,
+                read_photo(photo),
+                self.config,
+                name=f"rendered/{self.seed}-{i}/{photo.parent.parent.name}-{photo.stem}",
+            )
             if s is None:
                 continue
             s["tries"], s["photo"] = k + 1, str(photo)
@@ -825,8 +961,10 @@ class RenderedPairs(Dataset):
             if s["kept"]:
                 break
         if last is None:
-            raise RuntimeError(f"rendered item {i}: no pose passed the checks in {self.config.max_tries} draws "
-                               "(loosen min_overlap / baseline_range)")
+            raise RuntimeError(
+                f"rendered item {i}: no pose passed the checks in {self.config.max_tries} draws "
+                "(loosen min_overlap / baseline_range)"
+            )
         if not keep_images:
             last.pop("image0", None)
             last.pop("image1", None)
@@ -851,8 +989,12 @@ class RenderedPairs(Dataset):
 
         arrays = {k: (s[k].numpy() if torch.is_tensor(s[k]) else np.asarray(s[k])) for k in _STORED}
         arrays.update({k: np.asarray(float(s[k])) for k in _INFO})
-        arrays.update(kept=np.asarray(bool(s["kept"])), name=np.asarray(str(s["name"])),
-                      photo=np.asarray(str(s["photo"])), kind=np.asarray(str(s["kind"])))
+        arrays.update(
+            kept=np.asarray(bool(s["kept"])),
+            name=np.asarray(str(s["name"])),
+            photo=np.asarray(str(s["photo"])),
+            kind=np.asarray(str(s["kind"])),
+        )
         try:
             self._path(i).parent.mkdir(parents=True, exist_ok=True)
             save_npz(self._path(i), arrays)
@@ -904,26 +1046,47 @@ def build_rendered_source(src: Mapping[str, Any], data_root: str) -> RenderedPai
         found = list_photo_sets(root)
         exclude = [n for n in VALIDATION_SCENES if n in found]
     photos = select_photos(root, src.get("sets") or (), exclude)
-    return RenderedPairs(photos, RenderedConfig.from_dict(src.get("config") or {}), num_pairs=src["num_pairs"],
-                         seed=src["seed"], cache=src.get("disk_cache", True), cache_dir=src.get("cache_dir"))
+    return RenderedPairs(
+        photos,
+        RenderedConfig.from_dict(src.get("config") or {}),
+        num_pairs=src["num_pairs"],
+        seed=src["seed"],
+        cache=src.get("disk_cache", True),
+        cache_dir=src.get("cache_dir"),
+    )
 
 
 # validation scenes of the project's protocol (nacnet/configs/cpu-campaign.yaml and the photo
 # sets of the model card's validation, nacnet/weights/nacnet-cpu-v5.md): never used as textures
 # by default
-VALIDATION_SCENES = ("strecha_castlep30", "middlebury_dino", "sceaux_castle", "bundler_kermit",
-                     "hloc_sacre_coeur", "vggsfm_british_museum", "vggsfm_kitchen")
+VALIDATION_SCENES = (
+    "strecha_castlep30",
+    "middlebury_dino",
+    "sceaux_castle",
+    "bundler_kermit",
+    "hloc_sacre_coeur",
+    "vggsfm_british_museum",
+    "vggsfm_kitchen",
+)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m nacnet.data.rendered``: fill the cache of a rendered set."""
-    p = argparse.ArgumentParser(prog="python -m nacnet.data.rendered",
-                                description="Render pairs from photos into the disk cache (resumable).")
-    p.add_argument("--root", default=os.environ.get("NACNET_SHARED_DATA", "../shared/data"),
-                   help="data root (set folders with images/, photos/<name>/images)")
+    p = argparse.ArgumentParser(
+        prog="python -m nacnet.data.rendered", description="Render pairs from photos into the disk cache (resumable)."
+    )
+    p.add_argument(
+        "--root",
+        default=os.environ.get("NACNET_SHARED_DATA", "../shared/data"),
+        help="data root (set folders with images/, photos/<name>/images)",
+    )
     p.add_argument("--sets", nargs="*", default=[], help="photo sets (default: all found)")
-    p.add_argument("--exclude", nargs="*", default=None,
-                   help="sets left out (default: the validation scenes found under --root, VALIDATION_SCENES)")
+    p.add_argument(
+        "--exclude",
+        nargs="*",
+        default=None,
+        help="sets left out (default: the validation scenes found under --root, VALIDATION_SCENES)",
+    )
     p.add_argument("--num-pairs", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--start", type=int, default=0, help="first item to render")
@@ -937,8 +1100,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         import yaml
 
         conf = yaml.safe_load(Path(a.config).read_text()) or {}
-    ds = build_rendered_source({"root": a.root, "sets": a.sets, "exclude": a.exclude, "config": conf,
-                                "num_pairs": a.num_pairs, "seed": a.seed, "cache_dir": a.cache_dir}, a.root)
+    ds = build_rendered_source(
+        {
+            "root": a.root,
+            "sets": a.sets,
+            "exclude": a.exclude,
+            "config": conf,
+            "num_pairs": a.num_pairs,
+            "seed": a.seed,
+            "cache_dir": a.cache_dir,
+        },
+        a.root,
+    )
     stop = a.num_pairs if a.stop is None else min(a.stop, a.num_pairs)
     n = ds.fill(progress=not a.no_progress, indices=range(a.start, stop))
     print(f"rendered {n} pair(s) into {ds.folder}")

@@ -33,7 +33,8 @@ in float64), and :func:`collate` to batch samples of different ``N`` into padded
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -125,10 +126,12 @@ def make_sample(
         virtual=virtual_points(E[0]).float(),
         labels=labels,
         x_clean=x_clean.float(),
-        ratios=(_tensor(ratios, torch.float32, "ratios", (n,)) if ratios is not None
-                else torch.ones(n, dtype=torch.float32)),
-        mutual=(_tensor(mutual, torch.bool, "mutual", (n,)) if mutual is not None
-                else torch.zeros(n, dtype=torch.bool)),
+        ratios=(
+            _tensor(ratios, torch.float32, "ratios", (n,)) if ratios is not None else torch.ones(n, dtype=torch.float32)
+        ),
+        mutual=(
+            _tensor(mutual, torch.bool, "mutual", (n,)) if mutual is not None else torch.zeros(n, dtype=torch.bool)
+        ),
         image_size0=torch.tensor(image_size0 if image_size0 is not None else (0.0, 0.0), dtype=torch.float32),
         image_size1=torch.tensor(image_size1 if image_size1 is not None else (0.0, 0.0), dtype=torch.float32),
     )
@@ -137,8 +140,7 @@ def make_sample(
 
 
 # keys padded along the match dimension by collate, with their padding value
-_PER_MATCH = {"x": 0.0, "x_clean": 0.0, "labels": False, "ratios": 1.0, "mutual": False,
-              "kpts0": 0.0, "kpts1": 0.0}
+_PER_MATCH = {"x": 0.0, "x_clean": 0.0, "labels": False, "ratios": 1.0, "mutual": False, "kpts0": 0.0, "kpts1": 0.0}
 
 
 def collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:

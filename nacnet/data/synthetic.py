@@ -61,8 +61,9 @@ Matches are shuffled (inliers are not first).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -76,14 +77,21 @@ GEN_KINDS: tuple[str, ...] = ("inlier",) + OUTLIER_KINDS  # codes of ``gen_kind`
 # Sizes (width, height) of real photos and of common dataset resizes (landscape; portrait is
 # made by swapping with probability ``portrait_prob``).
 REAL_PHOTO_SIZES: tuple[tuple[int, int], ...] = (
-    (640, 480), (800, 600), (1024, 768), (1024, 685), (1024, 576), (1280, 720),
-    (1280, 960), (1600, 1200), (1920, 1080), (2048, 1536),
+    (640, 480),
+    (800, 600),
+    (1024, 768),
+    (1024, 685),
+    (1024, 576),
+    (1280, 720),
+    (1280, 960),
+    (1600, 1200),
+    (1920, 1080),
+    (2048, 1536),
 )
 
 
 def _default_outlier_mix() -> dict[str, float]:
-    return {"uniform": 0.45, "near_epipolar": 0.15, "clustered": 0.15, "repeated": 0.15,
-            "near_miss": 0.10}
+    return {"uniform": 0.45, "near_epipolar": 0.15, "clustered": 0.15, "repeated": 0.15, "near_miss": 0.10}
 
 
 @dataclass(frozen=True)
@@ -153,13 +161,13 @@ class SyntheticConfig:
         if not 0.0 <= self.max_rotation_deg <= 90.0:
             raise ValueError(f"max_rotation_deg: expected a value in [0, 90], got {self.max_rotation_deg}")
         _set(self, "baseline_range", _range(self.baseline_range, "baseline_range", positive=True))
-        _set(self, "camera_distance_ratio",
-             _range(self.camera_distance_ratio, "camera_distance_ratio", positive=True))
+        _set(self, "camera_distance_ratio", _range(self.camera_distance_ratio, "camera_distance_ratio", positive=True))
         _set(self, "look_at_jitter", _scalar(self.look_at_jitter, "look_at_jitter", nonneg=True))
         _set(self, "depth_range", _range(self.depth_range, "depth_range", positive=True))
         if not self.depth_range[0] <= 1.0 <= self.depth_range[1]:
-            raise ValueError("depth_range: must contain 1 (the scene-centre distance, the unit of "
-                             f"lengths), got {self.depth_range}")
+            raise ValueError(
+                f"depth_range: must contain 1 (the scene-centre distance, the unit of lengths), got {self.depth_range}"
+            )
         _set(self, "num_planes", _int_range(self.num_planes, "num_planes", minimum=0))
         _set(self, "plane_share", _prob_range(self.plane_share, "plane_share"))
         _set(self, "max_plane_tilt_deg", _scalar(self.max_plane_tilt_deg, "max_plane_tilt_deg"))
@@ -181,11 +189,13 @@ class SyntheticConfig:
             if lo > hi:
                 raise ValueError(
                     f"focal_range {self.focal_range} and fov_range_deg {self.fov_range_deg} admit no "
-                    f"focal length for a {w}x{h} image")
+                    f"focal length for a {w}x{h} image"
+                )
         _set(self, "portrait_prob", _prob(self.portrait_prob, "portrait_prob"))
         _set(self, "same_camera_prob", _prob(self.same_camera_prob, "same_camera_prob"))
-        _set(self, "principal_point_jitter",
-             _scalar(self.principal_point_jitter, "principal_point_jitter", nonneg=True))
+        _set(
+            self, "principal_point_jitter", _scalar(self.principal_point_jitter, "principal_point_jitter", nonneg=True)
+        )
         if self.principal_point_jitter > 0.25:
             raise ValueError(f"principal_point_jitter: expected at most 0.25, got {self.principal_point_jitter}")
         _set(self, "noise_sigma_px", _range(self.noise_sigma_px, "noise_sigma_px", nonneg=True))
@@ -202,16 +212,21 @@ class SyntheticConfig:
         if sum(mix.values()) <= 0:
             raise ValueError("outlier_mix: the shares must not all be zero")
         _set(self, "outlier_mix", mix)
-        _set(self, "near_epipolar_offset_px",
-             _scalar(self.near_epipolar_offset_px, "near_epipolar_offset_px", nonneg=True))
-        _set(self, "near_epipolar_min_shift_px",
-             _scalar(self.near_epipolar_min_shift_px, "near_epipolar_min_shift_px", nonneg=True))
+        _set(
+            self,
+            "near_epipolar_offset_px",
+            _scalar(self.near_epipolar_offset_px, "near_epipolar_offset_px", nonneg=True),
+        )
+        _set(
+            self,
+            "near_epipolar_min_shift_px",
+            _scalar(self.near_epipolar_min_shift_px, "near_epipolar_min_shift_px", nonneg=True),
+        )
         if self.near_epipolar_side not in ("any", "behind"):
             raise ValueError(f"near_epipolar_side: expected 'any' or 'behind', got {self.near_epipolar_side!r}")
         _set(self, "cluster_size", _int_range(self.cluster_size, "cluster_size", minimum=1))
         _set(self, "cluster_radius_px", _range(self.cluster_radius_px, "cluster_radius_px", nonneg=True))
-        _set(self, "repeated_group_size",
-             _int_range(self.repeated_group_size, "repeated_group_size", minimum=1))
+        _set(self, "repeated_group_size", _int_range(self.repeated_group_size, "repeated_group_size", minimum=1))
         _set(self, "repeated_shift_px", _range(self.repeated_shift_px, "repeated_shift_px", positive=True))
         _set(self, "near_miss_range", _range(self.near_miss_range, "near_miss_range", positive=True))
         _set(self, "inlier_threshold", _scalar(self.inlier_threshold, "inlier_threshold"))
@@ -231,7 +246,7 @@ class SyntheticConfig:
         return max(self.focal_range[0], f_wide), min(self.focal_range[1], f_narrow)
 
     @classmethod
-    def from_dict(cls, conf: Mapping[str, Any] | None) -> "SyntheticConfig":
+    def from_dict(cls, conf: Mapping[str, Any] | None) -> SyntheticConfig:
         """Build from a (YAML) mapping; unknown keys raise ValueError, missing ones keep defaults."""
         if conf is not None and not isinstance(conf, Mapping):
             raise ValueError(f"SyntheticConfig: expected a mapping of field -> value, got {type(conf).__name__}")
@@ -244,19 +259,23 @@ class SyntheticConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python view (tuples become lists), e.g. to save beside a checkpoint."""
+
         def plain(v: Any) -> Any:
             if isinstance(v, (tuple, list)):
                 return [plain(u) for u in v]
             if isinstance(v, Mapping):
                 return {k: plain(u) for k, u in v.items()}
             return v
+
         return {k: plain(v) for k, v in asdict(self).items()}
 
 
 # ----------------------------------------------------------------------------- validation helpers
 
+
 def _set(obj: Any, name: str, value: Any) -> None:
     object.__setattr__(obj, name, value)  # the config is frozen; validation normalizes fields
+
 
 def _scalar(v: Any, name: str, nonneg: bool = False) -> float:
     try:
@@ -270,8 +289,9 @@ def _scalar(v: Any, name: str, nonneg: bool = False) -> float:
     return x
 
 
-def _range(v: Any, name: str, positive: bool = False, nonneg: bool = False,
-           ordered: bool = True) -> tuple[float, float]:
+def _range(
+    v: Any, name: str, positive: bool = False, nonneg: bool = False, ordered: bool = True
+) -> tuple[float, float]:
     try:
         lo, hi = v
     except (TypeError, ValueError) as exc:
@@ -311,6 +331,7 @@ def _prob_range(v: Any, name: str) -> tuple[float, float]:
 
 # ----------------------------------------------------------------------------- geometry helpers
 
+
 def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
@@ -334,8 +355,7 @@ def _project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 def _inside(uv: np.ndarray, size: tuple[int, int], margin: float = 0.0) -> np.ndarray:
     w, h = size
-    return ((uv[:, 0] >= margin) & (uv[:, 0] <= w - 1 - margin)
-            & (uv[:, 1] >= margin) & (uv[:, 1] <= h - 1 - margin))
+    return (uv[:, 0] >= margin) & (uv[:, 0] <= w - 1 - margin) & (uv[:, 1] >= margin) & (uv[:, 1] <= h - 1 - margin)
 
 
 def _uniform_pixels(rng: np.random.Generator, n: int, size: tuple[int, int]) -> np.ndarray:
@@ -344,6 +364,7 @@ def _uniform_pixels(rng: np.random.Generator, n: int, size: tuple[int, int]) -> 
 
 
 # ----------------------------------------------------------------------------- sampling steps
+
 
 def _sample_camera(rng: np.random.Generator, cfg: SyntheticConfig) -> tuple[np.ndarray, tuple[int, int]]:
     w, h = cfg.image_sizes[int(rng.integers(len(cfg.image_sizes)))]
@@ -377,14 +398,14 @@ def _sample_pose(rng: np.random.Generator, cfg: SyntheticConfig) -> tuple[np.nda
     raise ValueError(
         f"could not draw a camera pose with baseline in {cfg.baseline_range} for rotations up to "
         f"{cfg.max_rotation_deg} deg (camera_distance_ratio {cfg.camera_distance_ratio}, look_at_jitter "
-        f"{cfg.look_at_jitter}); widen baseline_range")
+        f"{cfg.look_at_jitter}); widen baseline_range"
+    )
 
 
 class _Scene:
     """A few planar patches plus free points in camera 0's frustum (depth in depth_range)."""
 
-    def __init__(self, rng: np.random.Generator, cfg: SyntheticConfig, K0: np.ndarray,
-                 size0: tuple[int, int]) -> None:
+    def __init__(self, rng: np.random.Generator, cfg: SyntheticConfig, K0: np.ndarray, size0: tuple[int, int]) -> None:
         self.cfg, self.K0, self.size0 = cfg, K0, size0
         n_planes = int(rng.integers(cfg.num_planes[0], cfg.num_planes[1] + 1))
         self.plane_share = float(rng.uniform(*cfg.plane_share)) if n_planes else 0.0
@@ -437,9 +458,18 @@ def _epipolar_lines(F: np.ndarray, kpts0: np.ndarray) -> tuple[np.ndarray, np.nd
     return l[:, :2] / norm[:, None], l[:, 2] / norm
 
 
-def _near_epipolar(rng: np.random.Generator, cfg: SyntheticConfig, R: np.ndarray, t: np.ndarray,
-                   K0: np.ndarray, K1: np.ndarray, kpts0: np.ndarray, true1: np.ndarray,
-                   size1: tuple[int, int], candidates: int = 16) -> tuple[np.ndarray, np.ndarray]:
+def _near_epipolar(
+    rng: np.random.Generator,
+    cfg: SyntheticConfig,
+    R: np.ndarray,
+    t: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    kpts0: np.ndarray,
+    true1: np.ndarray,
+    size1: tuple[int, int],
+    candidates: int = 16,
+) -> tuple[np.ndarray, np.ndarray]:
     """kpts1 on the epipolar line of kpts0, at least near_epipolar_min_shift_px along the line
     from ``true1`` (rows of NaN: no exclusion). With ``near_epipolar_side == "behind"`` only
     where the triangulated point is behind a camera. Returns (kpts1 (M, 2), ok (M,) bool);
@@ -490,8 +520,10 @@ def _near_epipolar(rng: np.random.Generator, cfg: SyntheticConfig, R: np.ndarray
         ok &= np.isfinite(lam) & ((lam < 0) | (z1 < 0))
         # keep clear of where the depth signs flip: the epipole and the vanishing point
         with np.errstate(divide="ignore", invalid="ignore"):
-            flips = [K1[:2, :2] @ (t[:2] / t[2]) + K1[:2, 2] + 0 * ray[:, :2],
-                     (ray[:, :2] / ray[:, 2:]) * K1[0, 0] + K1[:2, 2]]
+            flips = [
+                K1[:2, :2] @ (t[:2] / t[2]) + K1[:2, 2] + 0 * ray[:, :2],
+                (ray[:, :2] / ray[:, 2:]) * K1[0, 0] + K1[:2, 2],
+            ]
         for q in flips:
             dist = np.linalg.norm(pos - q[:, None, :], axis=-1)
             ok &= ~(dist < 3.0)  # NaN / inf (no such point) passes
@@ -502,9 +534,16 @@ def _near_epipolar(rng: np.random.Generator, cfg: SyntheticConfig, R: np.ndarray
     return pick + off[:, None] * n, ok_any
 
 
-def _near_miss(rng: np.random.Generator, cfg: SyntheticConfig, E: np.ndarray, K0: np.ndarray,
-               K1: np.ndarray, kpts0: np.ndarray, true1: np.ndarray,
-               size1: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+def _near_miss(
+    rng: np.random.Generator,
+    cfg: SyntheticConfig,
+    E: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    kpts0: np.ndarray,
+    true1: np.ndarray,
+    size1: tuple[int, int],
+) -> tuple[np.ndarray, np.ndarray]:
     """The true correspondence pushed off the epipolar line so that the (first-order, Sampson)
     mean OTM displacement over the two views is near_miss_range x threshold."""
     m = len(kpts0)
@@ -516,7 +555,7 @@ def _near_miss(rng: np.random.Generator, cfg: SyntheticConfig, E: np.ndarray, K0
     g0 = np.linalg.norm(l0[:, :2], axis=1)
     target = rng.uniform(*cfg.near_miss_range, m) * cfg.inlier_threshold
     # residual r = g1 * dist in view 1; mean displacement = |r| (g0 + g1) / (2 (g0^2 + g1^2))
-    dist = 2.0 * target * (g0 ** 2 + g1 ** 2) / ((g0 + g1) * g1)  # normalized units of view 1
+    dist = 2.0 * target * (g0**2 + g1**2) / ((g0 + g1) * g1)  # normalized units of view 1
     sign = np.where(rng.random(m) < 0.5, -1.0, 1.0)
     normal_px = l1[:, :2] / g1[:, None]  # same direction in pixels (fx = fy)
     out = np.empty((m, 2))
@@ -537,6 +576,7 @@ def _split(rng: np.random.Generator, total: int, size_range: tuple[int, int]) ->
 
 # ----------------------------------------------------------------------------- public generation
 
+
 def generate_arrays(rng: np.random.Generator, config: SyntheticConfig | None = None) -> dict[str, Any]:
     """Generate one pair as float64 NumPy arrays, before ``make_sample``.
 
@@ -550,8 +590,9 @@ def generate_arrays(rng: np.random.Generator, config: SyntheticConfig | None = N
     if not isinstance(cfg, SyntheticConfig):
         raise ValueError(f"config: expected a SyntheticConfig, got {type(cfg).__name__}")
     if not isinstance(rng, np.random.Generator):
-        raise ValueError("rng: expected a numpy.random.Generator (np.random.default_rng(seed)), "
-                         f"got {type(rng).__name__}")
+        raise ValueError(
+            f"rng: expected a numpy.random.Generator (np.random.default_rng(seed)), got {type(rng).__name__}"
+        )
 
     K0, size0 = _sample_camera(rng, cfg)
     if rng.random() < cfg.same_camera_prob:
@@ -581,8 +622,10 @@ def generate_arrays(rng: np.random.Generator, config: SyntheticConfig | None = N
         if both.sum() >= need_both and len(pts) >= n:
             break
     else:
-        raise ValueError("could not generate enough points visible in both views; the config gives "
-                         "(almost) no overlap (check max_rotation_deg, baseline_range, depth_range)")
+        raise ValueError(
+            "could not generate enough points visible in both views; the config gives "
+            "(almost) no overlap (check max_rotation_deg, baseline_range, depth_range)"
+        )
 
     idx_both = rng.permutation(np.flatnonzero(both))
     i_in = idx_both[:n_in]
@@ -612,18 +655,19 @@ def generate_arrays(rng: np.random.Generator, config: SyntheticConfig | None = N
 
     # repeated structures: compact groups in image 0, each shifted by one translation in image 1
     n_rep = counts["repeated"]
-    i_rep_pool, i_nm = i_rn[: n_rep], i_rn[n_rep:]
+    i_rep_pool, i_nm = i_rn[:n_rep], i_rn[n_rep:]
     if n_rep:
         pool_uv = uv0_all[i_rep_pool]
-        n_groups = max(1, -(-n_rep // int(rng.integers(cfg.repeated_group_size[0],
-                                                       cfg.repeated_group_size[1] + 1))))
+        n_groups = max(1, -(-n_rep // int(rng.integers(cfg.repeated_group_size[0], cfg.repeated_group_size[1] + 1))))
         seeds = pool_uv[rng.choice(n_rep, size=min(n_groups, n_rep), replace=False)]
         d2 = ((pool_uv[:, None, :] - seeds[None]) ** 2).sum(-1)
         group = d2.argmin(1)
         length = rng.uniform(*cfg.repeated_shift_px, len(seeds))
-        ang = np.where(rng.random(len(seeds)) < 0.5,  # facades: mostly horizontal / vertical
-                       rng.integers(4, size=len(seeds)) * (math.pi / 2),
-                       rng.uniform(0, 2 * math.pi, len(seeds)))
+        ang = np.where(
+            rng.random(len(seeds)) < 0.5,  # facades: mostly horizontal / vertical
+            rng.integers(4, size=len(seeds)) * (math.pi / 2),
+            rng.uniform(0, 2 * math.pi, len(seeds)),
+        )
         shift = (length[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1))[group]
         true1 = uv1_all[i_rep_pool]
         k1 = true1 + shift
@@ -643,7 +687,7 @@ def generate_arrays(rng: np.random.Generator, config: SyntheticConfig | None = N
 
     # the rest: uniform, near-epipolar, clustered
     n_u, n_ne, n_cl = counts["uniform"], counts["near_epipolar"], counts["clustered"]
-    i_u, i_ne, i_cl = i_other[:n_u], i_other[n_u:n_u + n_ne], i_other[n_u + n_ne:]
+    i_u, i_ne, i_cl = i_other[:n_u], i_other[n_u : n_u + n_ne], i_other[n_u + n_ne :]
     if n_u:
         kinds.append(np.full(n_u, code["uniform"], dtype=np.int8)), k0s.append(uv0_all[i_u])
         k1s.append(_uniform_pixels(rng, n_u, size1)), idx.append(i_u)
@@ -674,15 +718,26 @@ def generate_arrays(rng: np.random.Generator, config: SyntheticConfig | None = N
     perm = rng.permutation(n)
     scale = float(np.linalg.norm(t))
     return {
-        "kpts0": kpts0[perm], "kpts1": kpts1[perm], "K0": K0, "K1": K1, "R": R, "t": t / scale,
-        "image_size0": size0, "image_size1": size1, "gen_inlier": gen_inlier[perm],
-        "gen_kind": kind[perm], "points3d": pts[pid][perm] / scale, "ratios": ratios[perm],
-        "mutual": mutual[perm], "noise_sigma_px": sigma,
+        "kpts0": kpts0[perm],
+        "kpts1": kpts1[perm],
+        "K0": K0,
+        "K1": K1,
+        "R": R,
+        "t": t / scale,
+        "image_size0": size0,
+        "image_size1": size1,
+        "gen_inlier": gen_inlier[perm],
+        "gen_kind": kind[perm],
+        "points3d": pts[pid][perm] / scale,
+        "ratios": ratios[perm],
+        "mutual": mutual[perm],
+        "noise_sigma_px": sigma,
     }
 
 
-def generate_pair(rng: np.random.Generator, config: SyntheticConfig | None = None,
-                  name: str = "synthetic") -> dict[str, Any]:
+def generate_pair(
+    rng: np.random.Generator, config: SyntheticConfig | None = None, name: str = "synthetic"
+) -> dict[str, Any]:
     """Generate one pair as the shared sample dict (see module docstring).
 
     ``labels`` and ``x_clean`` come from :func:`nacnet.data.sample.make_sample` (SPEC: OTM
@@ -693,9 +748,18 @@ def generate_pair(rng: np.random.Generator, config: SyntheticConfig | None = Non
     cfg = config if config is not None else SyntheticConfig()
     a = generate_arrays(rng, cfg)
     return make_sample(
-        a["R"], a["t"], kpts0=a["kpts0"], kpts1=a["kpts1"], K0=a["K0"], K1=a["K1"], name=name,
-        ratios=a["ratios"], mutual=a["mutual"], image_size0=a["image_size0"],
-        image_size1=a["image_size1"], threshold=cfg.inlier_threshold,
+        a["R"],
+        a["t"],
+        kpts0=a["kpts0"],
+        kpts1=a["kpts1"],
+        K0=a["K0"],
+        K1=a["K1"],
+        name=name,
+        ratios=a["ratios"],
+        mutual=a["mutual"],
+        image_size0=a["image_size0"],
+        image_size1=a["image_size1"],
+        threshold=cfg.inlier_threshold,
         gen_inlier=torch.from_numpy(a["gen_inlier"]),
         gen_kind=torch.from_numpy(a["gen_kind"]),
         points3d=torch.from_numpy(a["points3d"]),
@@ -711,8 +775,9 @@ class SyntheticPairs(Dataset):
     with :func:`nacnet.data.sample.collate`.
     """
 
-    def __init__(self, config: SyntheticConfig | Mapping[str, Any] | None = None, num_pairs: int = 1000,
-                 seed: int = 0) -> None:
+    def __init__(
+        self, config: SyntheticConfig | Mapping[str, Any] | None = None, num_pairs: int = 1000, seed: int = 0
+    ) -> None:
         if config is None or isinstance(config, Mapping):
             config = SyntheticConfig.from_dict(config)
         if not isinstance(config, SyntheticConfig):

@@ -51,7 +51,8 @@ are rounded to float32 first, and the labels are computed on exactly those store
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -78,6 +79,7 @@ def batch_generator(seed: int, index: int, device: torch.device | str = "cpu") -
 
 
 # ----------------------------------------------------------------------------- random helpers
+
 
 class _Rand:
     """Draws from one generator on one device (float64)."""
@@ -165,6 +167,7 @@ def _gather(a: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
 # ----------------------------------------------------------------------------- sampling steps
 
+
 def _cameras(r: _Rand, cfg: SyntheticConfig, B: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Intrinsics ``(B, 3, 3)`` and image sizes ``(B, 2)`` (width, height)."""
     sizes = torch.tensor(cfg.image_sizes, dtype=F64, device=r.dev)
@@ -213,11 +216,13 @@ def _poses(r: _Rand, cfg: SyntheticConfig, B: int, tries: int = 64) -> tuple[tor
     raise ValueError(
         f"could not draw a camera pose with baseline in {cfg.baseline_range} for rotations up to "
         f"{cfg.max_rotation_deg} deg (camera_distance_ratio {cfg.camera_distance_ratio}, look_at_jitter "
-        f"{cfg.look_at_jitter}); widen baseline_range")
+        f"{cfg.look_at_jitter}); widen baseline_range"
+    )
 
 
-def _scene(r: _Rand, cfg: SyntheticConfig, K0: torch.Tensor, wh0: torch.Tensor,
-           M: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _scene(
+    r: _Rand, cfg: SyntheticConfig, K0: torch.Tensor, wh0: torch.Tensor, M: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``M`` candidate scene points ``(B, M, 3)`` in camera-0 coordinates (planar patches plus
     free points in camera 0's frustum) and ``valid (B, M)`` (depth in ``depth_range``)."""
     B = K0.shape[0]
@@ -237,8 +242,17 @@ def _scene(r: _Rand, cfg: SyntheticConfig, K0: torch.Tensor, wh0: torch.Tensor,
         bw, bh = r.uniform(0.15, 1.0, B, P) * w[:, None], r.uniform(0.15, 1.0, B, P) * h[:, None]
         u0, v0 = r.rand(B, P) * (w[:, None] - bw), r.rand(B, P) * (h[:, None] - bh)
         pd = torch.exp(r.uniform(math.log(max(lo_d, 0.6)), math.log(min(hi_d, 1.6)), B, P))
-        anchor = torch.stack([(u0 + bw / 2 - c[:, None, 0]) / f[:, None], (v0 + bh / 2 - c[:, None, 1]) / f[:, None],
-                              torch.ones_like(u0)], -1) * pd[..., None]
+        anchor = (
+            torch.stack(
+                [
+                    (u0 + bw / 2 - c[:, None, 0]) / f[:, None],
+                    (v0 + bh / 2 - c[:, None, 1]) / f[:, None],
+                    torch.ones_like(u0),
+                ],
+                -1,
+            )
+            * pd[..., None]
+        )
         offset = (normal * anchor).sum(-1)  # plane: n . X = offset
         on_plane = r.rand(B, M) < share[:, None]
         which = (r.rand(B, M) * n_planes.clamp_min(1)[:, None]).long().clamp_max(P - 1)
@@ -255,9 +269,18 @@ def _scene(r: _Rand, cfg: SyntheticConfig, K0: torch.Tensor, wh0: torch.Tensor,
     return rays * depth[..., None], valid
 
 
-def _near_epipolar(r: _Rand, cfg: SyntheticConfig, R: torch.Tensor, t: torch.Tensor, K0: torch.Tensor,
-                   K1: torch.Tensor, kpts0: torch.Tensor, true1: torch.Tensor, wh1: torch.Tensor,
-                   candidates: int = 16) -> tuple[torch.Tensor, torch.Tensor]:
+def _near_epipolar(
+    r: _Rand,
+    cfg: SyntheticConfig,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    K0: torch.Tensor,
+    K1: torch.Tensor,
+    kpts0: torch.Tensor,
+    true1: torch.Tensor,
+    wh1: torch.Tensor,
+    candidates: int = 16,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``kpts1 (B, N, 2)`` on the epipolar line of ``kpts0`` at least ``near_epipolar_min_shift_px``
     along it from ``true1`` (NaN rows: no exclusion), and ``ok (B, N)`` (a position exists);
     with ``near_epipolar_side == "behind"`` only where the triangulated point is behind a camera."""
@@ -315,9 +338,17 @@ def _near_epipolar(r: _Rand, cfg: SyntheticConfig, R: torch.Tensor, t: torch.Ten
     return pick + off[..., None] * n, ok.any(-1)
 
 
-def _near_miss(r: _Rand, cfg: SyntheticConfig, R: torch.Tensor, t: torch.Tensor, K0: torch.Tensor,
-               K1: torch.Tensor, kpts0: torch.Tensor, true1: torch.Tensor,
-               wh1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _near_miss(
+    r: _Rand,
+    cfg: SyntheticConfig,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    K0: torch.Tensor,
+    K1: torch.Tensor,
+    kpts0: torch.Tensor,
+    true1: torch.Tensor,
+    wh1: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The true correspondence pushed off the epipolar line so that the first-order (Sampson)
     mean OTM displacement is ``near_miss_range`` x threshold; ``(kpts1 (B, N, 2), ok (B, N))``."""
     B, N = kpts0.shape[:2]
@@ -328,7 +359,7 @@ def _near_miss(r: _Rand, cfg: SyntheticConfig, R: torch.Tensor, t: torch.Tensor,
     g1 = l1[..., :2].norm(dim=-1).clamp_min(1e-300)
     g0 = l0[..., :2].norm(dim=-1)
     target = r.uniform(*cfg.near_miss_range, B, N) * cfg.inlier_threshold
-    dist = 2.0 * target * (g0 ** 2 + g1 ** 2) / ((g0 + g1) * g1)  # normalized units of view 1
+    dist = 2.0 * target * (g0**2 + g1**2) / ((g0 + g1) * g1)  # normalized units of view 1
     sign = torch.where(r.rand(B, N) < 0.5, -1.0, 1.0)
     normal_px = l1[..., :2] / g1[..., None]
     step = (dist * K1[:, None, 0, 0])[..., None] * normal_px
@@ -343,6 +374,7 @@ def _near_miss(r: _Rand, cfg: SyntheticConfig, R: torch.Tensor, t: torch.Tensor,
 
 # ----------------------------------------------------------------------------- public generation
 
+
 def _check_args(batch_size: int, config: SyntheticConfig | Mapping[str, Any] | None) -> SyntheticConfig:
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
         raise ValueError(f"batch_size: expected a positive integer, got {batch_size!r}")
@@ -353,10 +385,17 @@ def _check_args(batch_size: int, config: SyntheticConfig | Mapping[str, Any] | N
     return config
 
 
-def generate_batch(batch_size: int, config: SyntheticConfig | Mapping[str, Any] | None = None, *,
-                   seed: int = 0, index: int = 0, device: torch.device | str | None = None,
-                   generator: torch.Generator | None = None, num_matches: int | None = None,
-                   with_labels: bool = True) -> dict[str, Any]:
+def generate_batch(
+    batch_size: int,
+    config: SyntheticConfig | Mapping[str, Any] | None = None,
+    *,
+    seed: int = 0,
+    index: int = 0,
+    device: torch.device | str | None = None,
+    generator: torch.Generator | None = None,
+    num_matches: int | None = None,
+    with_labels: bool = True,
+) -> dict[str, Any]:
     """Generate ``batch_size`` synthetic pairs at once on ``device`` (see the module docstring
     for the keys, shapes and units).
 
@@ -432,8 +471,10 @@ def generate_batch(batch_size: int, config: SyntheticConfig | Mapping[str, Any] 
         if not bool(todo.any()):
             break
     else:
-        raise ValueError("could not generate enough points visible in both views; the config gives "
-                         "(almost) no overlap (check max_rotation_deg, baseline_range, depth_range)")
+        raise ValueError(
+            "could not generate enough points visible in both views; the config gives "
+            "(almost) no overlap (check max_rotation_deg, baseline_range, depth_range)"
+        )
 
     # scene point of each slot: visible in both views where needed, else any unused valid point
     two = torch.full((B, M), 2.0, dtype=F64, device=dev)
@@ -475,15 +516,17 @@ def generate_batch(batch_size: int, config: SyntheticConfig | Mapping[str, Any] 
         gsize = r.randint(cfg.repeated_group_size[0], cfg.repeated_group_size[1], B)
         n_groups = torch.minimum(torch.div(n_rep + gsize - 1, gsize, rounding_mode="floor").clamp_min(1), n_rep)
         G = int(n_groups.max().item())
-        seed_slot = torch.argsort(torch.where(rep, r.rand(B, N), torch.full((B, N), 2.0, dtype=F64, device=dev)),
-                                  dim=1)[:, :G]
+        seed_slot = torch.argsort(
+            torch.where(rep, r.rand(B, N), torch.full((B, N), 2.0, dtype=F64, device=dev)), dim=1
+        )[:, :G]
         seed_ok = torch.arange(G, device=dev)[None] < n_groups[:, None]
         seeds = _gather(uv0, seed_slot)  # (B, G, 2)
         d2 = ((uv0[:, :, None] - seeds[:, None]) ** 2).sum(-1)
         group = torch.where(seed_ok[:, None], d2, torch.full_like(d2, math.inf)).argmin(-1)  # (B, N)
         length = r.uniform(*cfg.repeated_shift_px, B, G)
-        ang = torch.where(r.rand(B, G) < 0.5, r.randint(0, 3, B, G).to(F64) * (math.pi / 2),
-                          r.uniform(0.0, 2 * math.pi, B, G))
+        ang = torch.where(
+            r.rand(B, G) < 0.5, r.randint(0, 3, B, G).to(F64) * (math.pi / 2), r.uniform(0.0, 2 * math.pi, B, G)
+        )
         shift = _gather(length[..., None] * torch.stack([torch.cos(ang), torch.sin(ang)], -1), group)
         k1 = uv1 + shift
         k1 = torch.where(_inside(k1, wh1)[..., None], k1, uv1 - shift)  # the repetition on the other side
@@ -533,13 +576,22 @@ def generate_batch(batch_size: int, config: SyntheticConfig | Mapping[str, Any] 
     k0f, k1f = kpts0.float(), kpts1.float()
     out: dict[str, Any] = {
         "name": [f"synthetic-torch/{seed}-{index}-{b}" for b in range(B)],
-        "kpts0": k0f, "kpts1": k1f, "K0": K0, "K1": K1, "R": R, "t": t,
-        "ratios": ratios.float(), "mutual": mutual,
-        "image_size0": wh0.float(), "image_size1": wh1.float(),
+        "kpts0": k0f,
+        "kpts1": k1f,
+        "K0": K0,
+        "K1": K1,
+        "R": R,
+        "t": t,
+        "ratios": ratios.float(),
+        "mutual": mutual,
+        "image_size0": wh0.float(),
+        "image_size1": wh1.float(),
         "mask": torch.ones(B, N, dtype=torch.bool, device=dev),
         "num_matches": torch.full((B,), N, dtype=torch.long, device=dev),
-        "gen_inlier": kind == 0, "gen_kind": kind.to(torch.int8),
-        "points3d": pts / scale[:, None, None], "noise_sigma_px": sigma,
+        "gen_inlier": kind == 0,
+        "gen_kind": kind.to(torch.int8),
+        "points3d": pts / scale[:, None, None],
+        "noise_sigma_px": sigma,
     }
     x64 = _x64(out)
     out["x"] = x64.float()
@@ -548,8 +600,7 @@ def generate_batch(batch_size: int, config: SyntheticConfig | Mapping[str, Any] 
     return out
 
 
-def label_batch(x: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
-                threshold: float = 3e-3) -> dict[str, torch.Tensor]:
+def label_batch(x: torch.Tensor, R: torch.Tensor, t: torch.Tensor, threshold: float = 3e-3) -> dict[str, torch.Tensor]:
     """SPEC ground truth of a batch, on ``x``'s device: ``E (B, 3, 3)`` f64 (unit norm),
     ``labels (B, N)`` bool, ``x_clean (B, N, 4)`` f32 and ``virtual (B, 400, 4)`` f32, from
     normalized matches ``x (B, N, 4)`` and ``T_0to1`` ``R (B, 3, 3)``, ``t (B, 3)`` (float64)."""
@@ -572,22 +623,22 @@ class TorchSyntheticPairs:
         batch_generator(seed, 0)  # validates the seed
         self.seed = int(seed)
 
-    def batch(self, batch_size: int, index: int, device: torch.device | str = "cpu",
-              max_matches: int = 0) -> dict[str, Any]:
+    def batch(
+        self, batch_size: int, index: int, device: torch.device | str = "cpu", max_matches: int = 0
+    ) -> dict[str, Any]:
         """Batch ``index`` on ``device``; ``max_matches > 0`` keeps the first ``max_matches``
         matches of every pair (a uniformly random subset: the matches are shuffled)."""
-        out = generate_batch(batch_size, self.config, seed=self.seed, index=index, device=device,
-                             with_labels=False)
+        out = generate_batch(batch_size, self.config, seed=self.seed, index=index, device=device, with_labels=False)
         if max_matches and out["x"].shape[1] > max_matches:
             for k in ("kpts0", "kpts1", "ratios", "mutual", "mask", "gen_inlier", "gen_kind", "points3d", "x"):
                 out[k] = out[k][:, :max_matches]
             out["num_matches"] = out["num_matches"].clamp_max(max_matches)
-        out.update(label_batch(_x64(out), out["R"], out["t"],
-                               self.config.inlier_threshold))
+        out.update(label_batch(_x64(out), out["R"], out["t"], self.config.inlier_threshold))
         return out
 
 
 def _x64(batch: Mapping[str, Any]) -> torch.Tensor:
     """Float64 normalized matches of the batch's float32 keypoints (as the labels use them)."""
-    return torch.cat([to_normalized(batch["kpts0"].double(), batch["K0"]),
-                      to_normalized(batch["kpts1"].double(), batch["K1"])], -1)
+    return torch.cat(
+        [to_normalized(batch["kpts0"].double(), batch["K0"]), to_normalized(batch["kpts1"].double(), batch["K1"])], -1
+    )

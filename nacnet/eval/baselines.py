@@ -83,7 +83,8 @@ for that input (:data:`DEFAULT_THRESHOLDS_PX_UNFILTERED` for all matches).
 from __future__ import annotations
 
 import time
-from typing import Any, Mapping, Sequence, TypedDict
+from collections.abc import Mapping, Sequence
+from typing import Any, TypedDict
 
 import cv2
 import numpy as np
@@ -161,8 +162,7 @@ _POSELIB_OPTS: dict[str, Any] = {
 }
 
 _POSELIB_INSTALL_HINT = (
-    'the "poselib" baseline needs PoseLib 2.x: pip install "poselib>=2.0.5,<3" '
-    '(or pip install "nacnet[baselines]")'
+    'the "poselib" baseline needs PoseLib 2.x: pip install "poselib>=2.0.5,<3" (or pip install "nacnet[baselines]")'
 )
 
 
@@ -479,7 +479,10 @@ def _estimate_opencv(
         return _result(**fail, inliers=inliers, reason="non-finite essential matrix", time_s=time_s, info=info)
     if best[0] < MIN_MATCHES:
         return _result(
-            **fail, inliers=inliers, time_s=time_s, info=info,
+            **fail,
+            inliers=inliers,
+            time_s=time_s,
+            info=info,
             reason=f"only {best[0]} inlier(s) pass the cheirality check (need {MIN_MATCHES})",
         )
     pose = _unit_pose(best[1], best[2])
@@ -559,7 +562,10 @@ def _estimate_poselib(
     info = {k: v for k, v in info.items() if k != "inliers"}
     if inliers.sum() < MIN_MATCHES:
         return _result(
-            **fail, inliers=inliers, time_s=time_s, info=info,
+            **fail,
+            inliers=inliers,
+            time_s=time_s,
+            info=info,
             reason=f"no model with at least {MIN_MATCHES} inliers found",
         )
     unit = _unit_pose(pose.R, pose.t)
@@ -630,7 +636,10 @@ def estimate(
     x1 = _normalize(k1, K1)
     if _is_degenerate(x0, x1):
         return _result(
-            method, n, th_px, th_norm,
+            method,
+            n,
+            th_px,
+            th_norm,
             reason="degenerate configuration: the epipolar constraints of the matches have rank < 5",
         )
     if method == "poselib":
@@ -656,6 +665,5 @@ def sweep_thresholds(
     if isinstance(thresholds_px, (str, bytes)) or not isinstance(thresholds_px, Sequence) or not thresholds_px:
         raise ValueError(f"thresholds_px: expected a non-empty sequence of pixel thresholds, got {thresholds_px!r}")
     return {
-        float(th): estimate(method, kpts0, kpts1, K0, K1, threshold_px=th, seed=seed, **opts)
-        for th in thresholds_px
+        float(th): estimate(method, kpts0, kpts1, K0, K1, threshold_px=th, seed=seed, **opts) for th in thresholds_px
     }

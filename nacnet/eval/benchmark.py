@@ -86,9 +86,10 @@ import re
 import shlex
 import sys
 import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence, TypedDict
+from typing import Any, TypedDict
 
 import numpy as np
 import torch
@@ -145,8 +146,10 @@ def parse_methods(spec: str | Sequence[str]) -> tuple[str, ...]:
         expanded = {"all": METHODS, "classical": CLASSICAL_METHODS}.get(name, (name,))
         for m in expanded:
             if m not in METHODS:
-                raise ValueError(f"unknown method {m!r}; expected a comma-separated list of "
-                                 f"{', '.join(METHODS)} (or 'classical', 'all')")
+                raise ValueError(
+                    f"unknown method {m!r}; expected a comma-separated list of "
+                    f"{', '.join(METHODS)} (or 'classical', 'all')"
+                )
             if m not in out:
                 out.append(m)
     if not out:
@@ -189,8 +192,7 @@ def parse_thresholds(spec: str | float | Mapping[str, float] | None) -> dict[str
     for k, v in items:
         if k != "*" and (k not in METHODS or k in RANSAC_FREE_METHODS):
             valid = [m for m in METHODS if m not in RANSAC_FREE_METHODS]
-            raise ValueError(f"threshold for unknown or unthresholded method {k!r}; expected one of "
-                             f"{', '.join(valid)}")
+            raise ValueError(f"threshold for unknown or unthresholded method {k!r}; expected one of {', '.join(valid)}")
         out[k] = _positive_px(v, f"threshold of {k}" if k != "*" else "threshold")
     return out
 
@@ -269,8 +271,14 @@ class BenchmarkConfig:
         for name in ("classical_input", "nacnet_input"):
             if getattr(self, name) not in INPUTS:
                 raise ValueError(f"{name}: expected one of {INPUTS}, got {getattr(self, name)!r}")
-        for name, allow_none in (("seed", False), ("max_pairs", True), ("opencv_max_iters", False),
-                                 ("poselib_max_iters", True), ("torch_threads", True), ("max_keypoints", False)):
+        for name, allow_none in (
+            ("seed", False),
+            ("max_pairs", True),
+            ("opencv_max_iters", False),
+            ("poselib_max_iters", True),
+            ("torch_threads", True),
+            ("max_keypoints", False),
+        ):
             v = getattr(self, name)
             if v is None and allow_none:
                 continue
@@ -332,10 +340,13 @@ def build_variants(config: BenchmarkConfig) -> list[Variant]:
         if m == "nacnet+poselib":
             from nacnet.hybrid import HybridOptions
 
-            out.append(Variant(m, config.nacnet_input, float(over.get(m, over.get("*", HybridOptions().threshold_px))), m))
+            out.append(
+                Variant(m, config.nacnet_input, float(over.get(m, over.get("*", HybridOptions().threshold_px))), m)
+            )
             continue
-        default = over.get(m, over.get("*", baselines.default_threshold_px(
-            m, ratio_filtered=config.classical_input == "ratio")))
+        default = over.get(
+            m, over.get("*", baselines.default_threshold_px(m, ratio_filtered=config.classical_input == "ratio"))
+        )
         if not config.sweep:
             out.append(Variant(m, config.classical_input, float(default), m))
             continue
@@ -387,18 +398,21 @@ def resolve_sources(paths: Sequence[str | os.PathLike], config: BenchmarkConfig)
             raise FileNotFoundError(f"data not found: {p}")
         if p.is_file():
             if p.suffix.lower() not in HDF5_SUFFIXES:
-                raise ValueError(f"{p}: expected an image-pair folder (with {PAIRS_FILE}) or an OANet HDF5 "
-                                 f"file ({', '.join(HDF5_SUFFIXES)})")
+                raise ValueError(
+                    f"{p}: expected an image-pair folder (with {PAIRS_FILE}) or an OANet HDF5 "
+                    f"file ({', '.join(HDF5_SUFFIXES)})"
+                )
             sources.append(_hdf5_source(p))
             continue
         sets = list_sets(p)
         if not sets:
-            raise ValueError(f"{p}: no {PAIRS_FILE} in this folder or its sub-folders; expected an image-pair "
-                             "folder (see the SuperGlue pairs format in the nacnet docs, docs/data.md)")
+            raise ValueError(
+                f"{p}: no {PAIRS_FILE} in this folder or its sub-folders; expected an image-pair "
+                "folder (see the SuperGlue pairs format in the nacnet docs, docs/data.md)"
+            )
         for s in sets:
             ds = ImagePairDataset(s, max_keypoints=config.max_keypoints, cache_dir=config.cache_dir)
-            key = hash_key("folder", str(s.resolve()), file_digest(s / PAIRS_FILE), config.max_keypoints,
-                           ds.max_size)
+            key = hash_key("folder", str(s.resolve()), file_digest(s / PAIRS_FILE), config.max_keypoints, ds.max_size)
             sources.append(DataSource(ds.name, s, "folder", ds, key))
     names = [s.name for s in sources]
     for s in sources:  # two sets with the same folder name: disambiguate by the parent folder
@@ -411,8 +425,9 @@ def _hdf5_source(path: Path) -> DataSource:
     try:
         from nacnet.data.oanet_hdf5 import OANetHDF5Dataset
     except ImportError as exc:
-        raise ValueError(f"{path}: reading OANet HDF5 files needs nacnet.data.oanet_hdf5, which this build "
-                         f"lacks ({exc})") from None
+        raise ValueError(
+            f"{path}: reading OANet HDF5 files needs nacnet.data.oanet_hdf5, which this build lacks ({exc})"
+        ) from None
     ds = OANetHDF5Dataset(path)
     st = path.stat()
     key = hash_key("hdf5", str(path.resolve()), st.st_size, st.st_mtime_ns)
@@ -425,8 +440,9 @@ def _np(a: Any, dtype: Any = np.float64) -> np.ndarray:
     return np.asarray(a, dtype=dtype)
 
 
-def pixel_inputs(sample: Mapping[str, Any], focal_px: float | None = None
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def pixel_inputs(
+    sample: Mapping[str, Any], focal_px: float | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Pixel matches and intrinsics ``(kpts0, kpts1 (N, 2), K0, K1 (3, 3))`` of a sample, for
     the classical methods (whose thresholds are in pixels).
 
@@ -450,9 +466,11 @@ def pixel_inputs(sample: Mapping[str, Any], focal_px: float | None = None
         elif focal_px is not None:
             Ks.append(np.diag([float(focal_px), float(focal_px), 1.0]))
         else:
-            raise ValueError(f"sample {sample.get('name', '')!r} has normalized matches but no intrinsics {key}: "
-                             "the classical methods' pixel thresholds cannot be converted; give the focal length "
-                             "(--assume-focal PX) or use data with intrinsics (OANet cx1s/cy1s/f1s groups)")
+            raise ValueError(
+                f"sample {sample.get('name', '')!r} has normalized matches but no intrinsics {key}: "
+                "the classical methods' pixel thresholds cannot be converted; give the focal length "
+                "(--assume-focal PX) or use data with intrinsics (OANet cx1s/cy1s/f1s groups)"
+            )
     ones = np.ones((len(x), 1))
     k0 = (np.concatenate([x[:, :2], ones], 1) @ Ks[0].T)[:, :2]
     k1 = (np.concatenate([x[:, 2:], ones], 1) @ Ks[1].T)[:, :2]
@@ -513,13 +531,28 @@ class ClassicalEstimator:
     def __call__(self, sample: Mapping[str, Any]) -> PairEstimate:
         keep = _input_mask(sample, self.variant.input, self.ratio)
         k0, k1, K0, K1 = pixel_inputs(sample, self.focal)
-        res = baselines.estimate(self.variant.method, k0[keep], k1[keep], K0, K1,
-                                 threshold_px=self.variant.threshold_px, seed=self.seed, **self.opts)
+        res = baselines.estimate(
+            self.variant.method,
+            k0[keep],
+            k1[keep],
+            K0,
+            K1,
+            threshold_px=self.variant.threshold_px,
+            seed=self.seed,
+            **self.opts,
+        )
         inliers = np.zeros(len(keep), dtype=bool)
         inliers[keep] = res["inliers"]
-        return PairEstimate(R=res["R"], t=res["t"], inliers=inliers, success=bool(res["success"]),
-                            reason=res["reason"], time_s=float(res["time_s"]), num_input=int(keep.sum()),
-                            num_inliers=int(inliers.sum()))
+        return PairEstimate(
+            R=res["R"],
+            t=res["t"],
+            inliers=inliers,
+            success=bool(res["success"]),
+            reason=res["reason"],
+            time_s=float(res["time_s"]),
+            num_input=int(keep.sum()),
+            num_inliers=int(inliers.sum()),
+        )
 
 
 class NACNetEstimator:
@@ -544,8 +577,9 @@ class NACNetEstimator:
         self.focal = config.assume_focal_px
         self.side_info: list[str] = list(getattr(model, "conf", {}).get("side_info", []))
 
-    def _hybrid(self, out: Mapping[str, Any], sample: Mapping[str, Any], kp: tuple[np.ndarray, ...],
-                idx: np.ndarray) -> dict[str, Any]:
+    def _hybrid(
+        self, out: Mapping[str, Any], sample: Mapping[str, Any], kp: tuple[np.ndarray, ...], idx: np.ndarray
+    ) -> dict[str, Any]:
         """``nacnet+poselib``: :func:`nacnet.hybrid.estimate_from_scores` on the network's scores of
         the kept matches; the RANSAC-free pose of ``out`` where PoseLib finds no model."""
         import dataclasses
@@ -555,21 +589,34 @@ class NACNetEstimator:
         k0, k1, K0, K1 = kp
         opts = dataclasses.replace(HybridOptions(), threshold_px=self.variant.threshold_px)
         ratios = sample.get("ratios")
-        r = estimate_from_scores(k0[idx], k1[idx], K0, K1, out["scores"][0].cpu().numpy(), options=opts,
-                                 ratios=None if ratios is None else _np(ratios)[idx], seed=self.seed)
+        r = estimate_from_scores(
+            k0[idx],
+            k1[idx],
+            K0,
+            K1,
+            out["scores"][0].cpu().numpy(),
+            options=opts,
+            ratios=None if ratios is None else _np(ratios)[idx],
+            seed=self.seed,
+        )
         if r["success"]:
             return r
         ok = bool(out["success"][0])
-        return {"success": ok, "reason": "" if ok else out["reason"][0], "inliers": out["inliers"][0].cpu().numpy(),
-                "R": out["R"][0].double().cpu().numpy() if ok else None,
-                "t": out["t"][0].double().cpu().numpy() if ok else None}
+        return {
+            "success": ok,
+            "reason": "" if ok else out["reason"][0],
+            "inliers": out["inliers"][0].cpu().numpy(),
+            "R": out["R"][0].double().cpu().numpy() if ok else None,
+            "t": out["t"][0].double().cpu().numpy() if ok else None,
+        }
 
     def _sync(self) -> None:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
 
-    def _predict(self, x: torch.Tensor, side: Mapping[str, torch.Tensor] | None = None,
-                 focal: float | None = None) -> dict[str, Any]:
+    def _predict(
+        self, x: torch.Tensor, side: Mapping[str, torch.Tensor] | None = None, focal: float | None = None
+    ) -> dict[str, Any]:
         """The api's core on ``x (1, N, 4)`` (and ``side``: ``ratios`` / ``mutual (1, N)`` for a
         side-information model): the lineage's protocol (no degeneracy checks, no
         subsampling): inliers = outlier probability < 0.5, pose from the last block's E on the
@@ -580,9 +627,17 @@ class NACNetEstimator:
         from nacnet.api import estimate_from_normalized
 
         f = None if focal is None else torch.tensor([float(focal)], dtype=torch.float64, device=x.device)
-        return estimate_from_normalized(x, self.model, max_matches=None, seed=self.seed,
-                                        min_inliers=MIN_INLIERS, checks=False, focal=f,
-                                        refine=self.variant.method in ("nacnet+refine", "nacnet+poselib"), **(side or {}))
+        return estimate_from_normalized(
+            x,
+            self.model,
+            max_matches=None,
+            seed=self.seed,
+            min_inliers=MIN_INLIERS,
+            checks=False,
+            focal=f,
+            refine=self.variant.method in ("nacnet+refine", "nacnet+poselib"),
+            **(side or {}),
+        )
 
     def _side(self, sample: Mapping[str, Any], keep: np.ndarray) -> dict[str, torch.Tensor]:
         """The sample's side information that the model reads, ``(1, n)`` tensors of the kept matches."""
@@ -593,8 +648,10 @@ class NACNetEstimator:
             key = SIDE_INFO_KEYS[name]
             v = sample.get(key)
             if v is None:
-                raise ValueError(f"sample {sample.get('name', '')!r} has no {key!r}, which this side-information "
-                                 f"model (side_info={self.side_info}) reads")
+                raise ValueError(
+                    f"sample {sample.get('name', '')!r} has no {key!r}, which this side-information "
+                    f"model (side_info={self.side_info}) reads"
+                )
             v = _np(v, bool if key == "mutual" else np.float32)[keep]
             out[key] = torch.as_tensor(v).to(self.device)[None]
         return out
@@ -621,8 +678,16 @@ class NACNetEstimator:
         if self.variant.method == "nacnet+ransac":
             sel = out["inliers"][0].cpu().numpy()
             k0, k1, K0, K1 = kp
-            res = baselines.estimate("opencv-ransac", k0[idx[sel]], k1[idx[sel]], K0, K1,
-                                     threshold_px=self.variant.threshold_px, seed=self.seed, **self.opts)
+            res = baselines.estimate(
+                "opencv-ransac",
+                k0[idx[sel]],
+                k1[idx[sel]],
+                K0,
+                K1,
+                threshold_px=self.variant.threshold_px,
+                seed=self.seed,
+                **self.opts,
+            )
         elif self.variant.method == "nacnet+poselib":
             res = self._hybrid(out, sample, kp, idx)
             sel = np.ones(len(idx), dtype=bool)
@@ -643,8 +708,17 @@ class NACNetEstimator:
             inliers[idx[sel][res["inliers"]]] = True
             success, reason, R, t = bool(res["success"]), res["reason"], res["R"], res["t"]
             quality = None
-        return PairEstimate(R=R, t=t, inliers=inliers, success=success, reason=reason, time_s=time_s,
-                            num_input=int(keep.sum()), num_inliers=int(inliers.sum()), quality=quality)
+        return PairEstimate(
+            R=R,
+            t=t,
+            inliers=inliers,
+            success=success,
+            reason=reason,
+            time_s=time_s,
+            num_input=int(keep.sum()),
+            num_inliers=int(inliers.sum()),
+            quality=quality,
+        )
 
     def _focal(self, sample: Mapping[str, Any]) -> float | None:
         """The pair's mean focal length in pixels (``K0``, ``K1``), else ``assume_focal_px``."""
@@ -738,9 +812,15 @@ def evaluate_pair(estimate: PairEstimate, sample: Mapping[str, Any]) -> dict[str
         "num_matches": int(sample["x"].shape[0]),
         "num_input": int(estimate["num_input"]),
         "num_inliers": int(estimate["num_inliers"]),
-        "R": None if estimate["R"] is None or not estimate["success"] else np.asarray(estimate["R"]).reshape(-1).tolist(),
-        "t": None if estimate["t"] is None or not estimate["success"] else np.asarray(estimate["t"]).reshape(-1).tolist(),
-        "precision": None, "recall": None, "f1": None,
+        "R": None
+        if estimate["R"] is None or not estimate["success"]
+        else np.asarray(estimate["R"]).reshape(-1).tolist(),
+        "t": None
+        if estimate["t"] is None or not estimate["success"]
+        else np.asarray(estimate["t"]).reshape(-1).tolist(),
+        "precision": None,
+        "recall": None,
+        "f1": None,
         "quality": None if estimate.get("quality") is None else float(estimate["quality"]),
     }
     labels = sample.get("labels")
@@ -785,14 +865,20 @@ class _PairStore:
         self._f.close()
 
 
-def _variant_key(variant: Variant, config: BenchmarkConfig, weights_digest: str | None,
-                 precision: str = "fp32") -> str:
+def _variant_key(variant: Variant, config: BenchmarkConfig, weights_digest: str | None, precision: str = "fp32") -> str:
     import cv2
 
     from nacnet import __version__
 
-    parts: list[Any] = [_RESULTS_VERSION, __version__, cv2.__version__, variant.method, variant.input,
-                        variant.threshold_px, config.seed]
+    parts: list[Any] = [
+        _RESULTS_VERSION,
+        __version__,
+        cv2.__version__,
+        variant.method,
+        variant.input,
+        variant.threshold_px,
+        config.seed,
+    ]
     if variant.input == "ratio":
         parts.append(config.ratio)
     if variant.method == "poselib":
@@ -835,8 +921,13 @@ def _machine() -> dict[str, Any]:
     except OSError:
         load = None
     gpu = torch.cuda.get_device_name() if torch.cuda.is_available() else None
-    return {"cpu": cpu, "cores": os.cpu_count(), "system": f"{platform.system()} {platform.machine()}",
-            "gpu": gpu, "load_avg": list(load) if load else None}
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "system": f"{platform.system()} {platform.machine()}",
+        "gpu": gpu,
+        "load_avg": list(load) if load else None,
+    }
 
 
 def _versions() -> dict[str, str]:
@@ -844,8 +935,13 @@ def _versions() -> dict[str, str]:
 
     from nacnet import __version__
 
-    v = {"nacnet": __version__, "python": platform.python_version(), "numpy": np.__version__,
-         "opencv": cv2.__version__, "torch": torch.__version__}
+    v = {
+        "nacnet": __version__,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+        "torch": torch.__version__,
+    }
     try:
         import poselib
 
@@ -861,14 +957,20 @@ def _load_model(config: BenchmarkConfig) -> tuple[torch.nn.Module, dict[str, Any
     try:
         path = resolve_weights(config.weights)
     except FileNotFoundError as exc:
-        raise FileNotFoundError(f"{exc}; the nacnet methods need weights: pass --weights NAME_OR_PATH "
-                                "(a .pt file from nacnet.pretrained.save_weights, a training checkpoint or an "
-                                "official NACNet .ckpt)") from None
+        raise FileNotFoundError(
+            f"{exc}; the nacnet methods need weights: pass --weights NAME_OR_PATH "
+            "(a .pt file from nacnet.pretrained.save_weights, a training checkpoint or an "
+            "official NACNet .ckpt)"
+        ) from None
     model = load_pretrained(path, device=config.device, precision=config.precision, compile=config.compile)
-    info = {"weights": config.weights or DEFAULT_WEIGHTS, "weights_path": str(path),
-            "weights_digest": file_digest(path), "model_conf": dict(model.conf),
-            "num_parameters": int(model.num_parameters()),
-            "training_data": (getattr(model, "meta", None) or {}).get("data")}
+    info = {
+        "weights": config.weights or DEFAULT_WEIGHTS,
+        "weights_path": str(path),
+        "weights_digest": file_digest(path),
+        "model_conf": dict(model.conf),
+        "num_parameters": int(model.num_parameters()),
+        "training_data": (getattr(model, "meta", None) or {}).get("data"),
+    }
     return model, info
 
 
@@ -877,7 +979,7 @@ def _identical_notes(variants: Sequence[Variant], records: Mapping[str, Sequence
     USAC_DEFAULT)."""
     notes = []
     for i, a in enumerate(variants):
-        for b in variants[i + 1:]:
+        for b in variants[i + 1 :]:
             ra, rb = records[a.label], records[b.label]
             if not ra or len(ra) != len(rb) or a.method == b.method:
                 continue
@@ -932,9 +1034,16 @@ def _run_benchmark(
     variants = build_variants(config)
     for src in sources:
         keys = getattr(src.dataset, "keys", None)
-        if src.kind == "hdf5" and keys is not None and "ratios" not in keys and any(v.input == "ratio" for v in variants):
-            raise ValueError(f"{src.path}: the file has no 'ratios' group, so the ratio-test input is undefined; "
-                             "use --classical-input all (and --nacnet-input all)")
+        if (
+            src.kind == "hdf5"
+            and keys is not None
+            and "ratios" not in keys
+            and any(v.input == "ratio" for v in variants)
+        ):
+            raise ValueError(
+                f"{src.path}: the file has no 'ratios' group, so the ratio-test input is undefined; "
+                "use --classical-input all (and --nacnet-input all)"
+            )
 
     model_info: dict[str, Any] | None = None
     if any(v.method in NETWORK_METHODS for v in variants):
@@ -948,10 +1057,18 @@ def _run_benchmark(
                 model = with_precision(model, config.precision)
             if config.compile:
                 model.set_compile(True)
-            digest = hash_key(*(f"{k}:{tuple(v.shape)}:{v.dtype}".encode() + v.detach().cpu().contiguous().numpy().tobytes()
-                                for k, v in model.state_dict().items()))
-            model_info = {"weights": "(model object)", "weights_digest": digest, "model_conf": dict(model.conf),
-                          "num_parameters": int(model.num_parameters())}
+            digest = hash_key(
+                *(
+                    f"{k}:{tuple(v.shape)}:{v.dtype}".encode() + v.detach().cpu().contiguous().numpy().tobytes()
+                    for k, v in model.state_dict().items()
+                )
+            )
+            model_info = {
+                "weights": "(model object)",
+                "weights_digest": digest,
+                "model_conf": dict(model.conf),
+                "num_parameters": int(model.num_parameters()),
+            }
     if model is not None:
         _check_side_info_sources(sources, list(model.conf.get("side_info", [])))
     estimators: dict[str, Callable[[Mapping[str, Any]], PairEstimate]] = {}
@@ -983,16 +1100,20 @@ def _run_benchmark(
             if out is None:
                 stores[v.label] = None
                 continue
-            path = out / "pairs" / f"{_slug(source.name)}-{source.key[:12]}" / \
-                f"{_slug(v.label)}-{_variant_key(v, config, weights_digest, precision)}.jsonl"
+            path = (
+                out
+                / "pairs"
+                / f"{_slug(source.name)}-{source.key[:12]}"
+                / f"{_slug(v.label)}-{_variant_key(v, config, weights_digest, precision)}.jsonl"
+            )
             stores[v.label] = _PairStore(path, config.resume)
         memory: dict[str, dict[int, dict[str, Any]]] = {v.label: {} for v in variants}
         stats = {"num_matches": [], "num_ratio": [], "inlier_ratio_all": [], "inlier_ratio_ratio": []}
         try:
-            for i in tqdm(range(n), desc=f"benchmark {source.name}", disable=not config.progress,
-                          unit="pair", dynamic_ncols=True):
-                todo = [v for v in variants
-                        if not (stores[v.label] is not None and i in stores[v.label].records)]
+            for i in tqdm(
+                range(n), desc=f"benchmark {source.name}", disable=not config.progress, unit="pair", dynamic_ncols=True
+            ):
+                todo = [v for v in variants if not (stores[v.label] is not None and i in stores[v.label].records)]
                 if not todo:
                     for v in variants:
                         memory[v.label][i] = stores[v.label].records[i]
@@ -1034,21 +1155,33 @@ def _run_benchmark(
             for r in recs:
                 r.pop("_set_stats", None)
             per_variant_records[v.label] = recs
-            rows.append({
-                "label": v.label, "method": v.method, "input": _input_text(v.input, config.ratio),
-                "threshold_px": v.threshold_px, "threshold": v.threshold_text, "default": v.default,
-                "memory": mem["network" if v.method in NETWORK_METHODS else "classical"].kind,
-                "summary": rep.summarize(recs), "pairs": recs,
-            })
+            rows.append(
+                {
+                    "label": v.label,
+                    "method": v.method,
+                    "input": _input_text(v.input, config.ratio),
+                    "threshold_px": v.threshold_px,
+                    "threshold": v.threshold_text,
+                    "default": v.default,
+                    "memory": mem["network" if v.method in NETWORK_METHODS else "classical"].kind,
+                    "summary": rep.summarize(recs),
+                    "pairs": recs,
+                }
+            )
         info = {
-            "name": source.name, "path": str(source.path), "kind": source.kind,
-            "num_pairs": n, "num_pairs_total": len(source),
-            "mean_matches": _mean(stats["num_matches"]), "mean_matches_ratio": _mean(stats["num_ratio"]),
+            "name": source.name,
+            "path": str(source.path),
+            "kind": source.kind,
+            "num_pairs": n,
+            "num_pairs_total": len(source),
+            "mean_matches": _mean(stats["num_matches"]),
+            "mean_matches_ratio": _mean(stats["num_ratio"]),
             "mean_gt_inlier_ratio_all": _mean(stats["inlier_ratio_all"]),
             "mean_gt_inlier_ratio_ratio": _mean(stats["inlier_ratio_ratio"]),
         }
-        sets_out.append({**info, "variants": rows,
-                         "notes": _identical_notes([v for v in variants], per_variant_records)})
+        sets_out.append(
+            {**info, "variants": rows, "notes": _identical_notes([v for v in variants], per_variant_records)}
+        )
 
     result: dict[str, Any] = {
         "meta": {
@@ -1061,8 +1194,11 @@ def _run_benchmark(
             "config": _config_dict(config),
             "model": model_info,
             "threads": {"opencv": 1, "torch": torch.get_num_threads()},
-            "memory": {k: p.kind for k, p in mem.items()
-                       if any((v.method in NETWORK_METHODS) == (k == "network") for v in variants)},
+            "memory": {
+                k: p.kind
+                for k, p in mem.items()
+                if any((v.method in NETWORK_METHODS) == (k == "network") for v in variants)
+            },
         },
         "sets": sets_out,
     }
@@ -1076,8 +1212,7 @@ def _run_benchmark(
         curves = {}
         for s in sets_out:
             curves[s["name"]] = {
-                r["label"]: [max(p["err_R"], p["err_t"]) for p in r["pairs"]]
-                for r in s["variants"] if r["default"]
+                r["label"]: [max(p["err_R"], p["err_t"]) for p in r["pairs"]] for r in s["variants"] if r["default"]
             }
         rep.plot_curves(curves, out / "curves.png")
     return result
@@ -1093,9 +1228,11 @@ def _check_side_info_sources(sources: Sequence[DataSource], side_info: Sequence[
             continue
         missing = [groups[n] for n in side_info if groups[n] not in keys]
         if missing:
-            raise ValueError(f"{src.path}: the nacnet model reads side information {list(side_info)}, but the file "
-                             f"has no {' or '.join(repr(g) for g in missing)} group; use a file with them (the "
-                             "OANet layout's per-pair Lowe ratios / mutual-NN flags) or a 4-channel model")
+            raise ValueError(
+                f"{src.path}: the nacnet model reads side information {list(side_info)}, but the file "
+                f"has no {' or '.join(repr(g) for g in missing)} group; use a file with them (the "
+                "OANet layout's per-pair Lowe ratios / mutual-NN flags) or a 4-channel model"
+            )
 
 
 def _sample_stats(sample: Mapping[str, Any], ratio: float) -> dict[str, float]:
@@ -1105,8 +1242,9 @@ def _sample_stats(sample: Mapping[str, Any], ratio: float) -> dict[str, float]:
     labels = _np(sample["labels"], bool) if sample.get("labels") is not None else None
     out["num_ratio"] = float(keep.sum()) if keep is not None else None
     out["inlier_ratio_all"] = float(labels.mean()) if labels is not None and n else None
-    out["inlier_ratio_ratio"] = (float(labels[keep].mean()) if labels is not None and keep is not None
-                                 and keep.any() else None)
+    out["inlier_ratio_ratio"] = (
+        float(labels[keep].mean()) if labels is not None and keep is not None and keep.any() else None
+    )
     return out
 
 
@@ -1135,8 +1273,7 @@ def _sweep_summary(result: Mapping[str, Any]) -> dict[str, Any]:
         for m in dict.fromkeys(r["method"] for r in rows):
             cand = [r for r in rows if r["method"] == m]
             top = max(cand, key=lambda r: (r["summary"]["mAP@5"], r["summary"]["AUC@5"], -r["threshold_px"]))
-            best.setdefault(m, {})[s["name"]] = {"threshold_px": top["threshold_px"],
-                                                 "mAP@5": top["summary"]["mAP@5"]}
+            best.setdefault(m, {})[s["name"]] = {"threshold_px": top["threshold_px"], "mAP@5": top["summary"]["mAP@5"]}
             for r in cand:
                 per.setdefault(m, {}).setdefault(r["threshold_px"], []).append(r["summary"]["mAP@5"])
                 pooled.setdefault(m, {}).setdefault(r["threshold_px"], []).extend(r["pairs"])
@@ -1167,8 +1304,12 @@ def render_markdown(result: Mapping[str, Any]) -> str:
         "# nacnet benchmark",
         "",
         f"- Date: {meta['date']}; wall time {meta['wall_time_s']:.0f} s"
-        + (f" ({meta['pair_estimates']['resumed']} of {sum(meta['pair_estimates'].values())} pair estimates reused "
-           "from the resume store)" if meta.get("pair_estimates", {}).get("resumed") else ""),
+        + (
+            f" ({meta['pair_estimates']['resumed']} of {sum(meta['pair_estimates'].values())} pair estimates reused "
+            "from the resume store)"
+            if meta.get("pair_estimates", {}).get("resumed")
+            else ""
+        ),
         f"- Machine: {mach['cpu']}, {mach['cores']} cores, {mach['system']}"
         + (f", GPU {mach['gpu']}" if mach.get("gpu") else "")
         + (f"; load average at the end {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min)" if load else ""),
@@ -1185,34 +1326,55 @@ def render_markdown(result: Mapping[str, Any]) -> str:
         "AUC@T as SuperGlue, in %; median errors over all pairs (failures as 180 / 90 deg); "
         "P / R / F1 (%) of the method's inlier mask against the SPEC labels over all matches of the pair, "
         "averaged over pairs; time: estimation alone (not SIFT), batch 1; peak MiB: "
-        + "; ".join(f"{k}: {v}" for k, v in meta["memory"].items()) + ".",
+        + "; ".join(f"{k}: {v}" for k, v in meta["memory"].items())
+        + ".",
     ]
     if meta.get("model"):
         m = meta["model"]
-        lines.append(f"- nacnet precision: {m.get('precision', 'fp32')} (the network's forward pass; pose and "
-                     "checks in float64).")
+        lines.append(
+            f"- nacnet precision: {m.get('precision', 'fp32')} (the network's forward pass; pose and "
+            "checks in float64)."
+        )
         side = (m.get("model_conf") or {}).get("side_info") or []
-        lines.append(f"- nacnet weights: `{m.get('weights')}` ({m.get('num_parameters')} parameters"
-                     + (f"; side information {', '.join(side)} as extra input channels" if side else "")
-                     + f"), device {cfg['device']}, torch threads {meta['threads']['torch']}.")
+        lines.append(
+            f"- nacnet weights: `{m.get('weights')}` ({m.get('num_parameters')} parameters"
+            + (f"; side information {', '.join(side)} as extra input channels" if side else "")
+            + f"), device {cfg['device']}, torch threads {meta['threads']['torch']}."
+        )
         if isinstance(m.get("training_data"), dict):
-            lines.append("- nacnet training data (from the weights file; sets seen in training are no test sets): "
-                         + "; ".join(f"{k}: {v}" for k, v in m["training_data"].items()) + ".")
+            lines.append(
+                "- nacnet training data (from the weights file; sets seen in training are no test sets): "
+                + "; ".join(f"{k}: {v}" for k, v in m["training_data"].items())
+                + "."
+            )
     if cfg.get("max_pairs"):
         lines.append(f"- Only the first {cfg['max_pairs']} pairs of each set.")
     lines.append("")
     for s in result["sets"]:
         lines.append(f"## {s['name']}")
         lines.append("")
-        desc = [f"{s['num_pairs']} pairs" + (f" of {s['num_pairs_total']}" if s["num_pairs"] != s["num_pairs_total"] else "")]
+        desc = [
+            f"{s['num_pairs']} pairs"
+            + (f" of {s['num_pairs_total']}" if s["num_pairs"] != s["num_pairs_total"] else "")
+        ]
         if s.get("mean_matches") is not None:
-            desc.append(f"{s['mean_matches']:.0f} matches per pair"
-                        + (f" ({s['mean_matches_ratio']:.0f} with ratio < {cfg['ratio']:g})"
-                           if s.get("mean_matches_ratio") is not None else ""))
+            desc.append(
+                f"{s['mean_matches']:.0f} matches per pair"
+                + (
+                    f" ({s['mean_matches_ratio']:.0f} with ratio < {cfg['ratio']:g})"
+                    if s.get("mean_matches_ratio") is not None
+                    else ""
+                )
+            )
         if s.get("mean_gt_inlier_ratio_all") is not None:
-            desc.append(f"mean GT-inlier ratio {s['mean_gt_inlier_ratio_all']:.3f} (all)"
-                        + (f" / {s['mean_gt_inlier_ratio_ratio']:.3f} (ratio-filtered)"
-                           if s.get("mean_gt_inlier_ratio_ratio") is not None else ""))
+            desc.append(
+                f"mean GT-inlier ratio {s['mean_gt_inlier_ratio_all']:.3f} (all)"
+                + (
+                    f" / {s['mean_gt_inlier_ratio_ratio']:.3f} (ratio-filtered)"
+                    if s.get("mean_gt_inlier_ratio_ratio") is not None
+                    else ""
+                )
+            )
         lines.append(f"`{s['path']}` ({s['kind']}): " + "; ".join(desc) + ".")
         lines.append("")
         lines.append(rep.markdown_table([{**r, "label": r["method"]} for r in s["variants"] if r["default"]]))
@@ -1241,10 +1403,12 @@ def _trusted_lines(s: Mapping[str, Any]) -> list[str]:
         err = [max(p["err_R"], p["err_t"]) for p in trusted]
         if trusted:
             sm = rep.summarize(trusted)
-            out.append(f"- {r['method']}, trusted subset (quality >= {QUALITY_MIN:g}): {len(trusted)} of {len(recs)} "
-                       f"pairs; on them mAP@5 {_pct(sm['mAP@5'])}, AUC@5 {_pct(sm['AUC@5'])}; "
-                       f"{100 * np.mean(np.array(err) > 20):.1f} % of them > 20 deg off, "
-                       f"{100 * np.mean(np.array(err) < 5):.1f} % < 5 deg (full set: table above).")
+            out.append(
+                f"- {r['method']}, trusted subset (quality >= {QUALITY_MIN:g}): {len(trusted)} of {len(recs)} "
+                f"pairs; on them mAP@5 {_pct(sm['mAP@5'])}, AUC@5 {_pct(sm['AUC@5'])}; "
+                f"{100 * np.mean(np.array(err) > 20):.1f} % of them > 20 deg off, "
+                f"{100 * np.mean(np.array(err) < 5):.1f} % < 5 deg (full set: table above)."
+            )
         else:
             out.append(f"- {r['method']}, trusted subset (quality >= {QUALITY_MIN:g}): 0 of {len(recs)} pairs.")
     return out + ([""] if out else [])
@@ -1264,8 +1428,10 @@ def _render_sweep(result: Mapping[str, Any]) -> list[str]:
     lines.append("")
     ths = sorted({th for d in sw["mean_mAP@5_over_sets"].values() for th in d}, key=float)
     n_pairs = sum(s["num_pairs"] for s in result["sets"])
-    for key, title in (("mean_mAP@5_over_sets", f"Mean mAP@5 (%) over the {len(sets)} set(s)"),
-                       ("pooled_mAP@5", f"mAP@5 (%) pooled over all {n_pairs} pairs (each pair counts once)")):
+    for key, title in (
+        ("mean_mAP@5_over_sets", f"Mean mAP@5 (%) over the {len(sets)} set(s)"),
+        ("pooled_mAP@5", f"mAP@5 (%) pooled over all {n_pairs} pairs (each pair counts once)"),
+    ):
         lines.append(f"{title}, per threshold (px):")
         lines.append("")
         lines.append("| method | " + " | ".join(f"{t} px" for t in ths) + " |")

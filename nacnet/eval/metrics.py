@@ -6,7 +6,7 @@ All functions take numpy arrays (or anything ``np.asarray`` accepts) and return 
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -64,9 +64,7 @@ def pose_auc(errors: Sequence[float], thresholds: Sequence[float] = (5, 10, 20))
     return out
 
 
-def classification_scores(
-    pred_inliers: np.ndarray, labels: np.ndarray, min_predicted: int = 4
-) -> dict[str, float]:
+def classification_scores(pred_inliers: np.ndarray, labels: np.ndarray, min_predicted: int = 4) -> dict[str, float]:
     """Precision, recall and F1 of one pair's predicted inlier mask against GT labels.
 
     All three are 0 when fewer than ``min_predicted`` matches are predicted inliers (SPEC).

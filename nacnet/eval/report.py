@@ -20,8 +20,9 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -82,8 +83,9 @@ def summarize(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def cumulative_curve(errors: Sequence[float], max_deg: float = CURVE_MAX_DEG, num: int = 301
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def cumulative_curve(
+    errors: Sequence[float], max_deg: float = CURVE_MAX_DEG, num: int = 301
+) -> tuple[np.ndarray, np.ndarray]:
     """``(thresholds (num,), recall (num,))``: fraction of pairs with error <= threshold, for
     thresholds in ``[0, max_deg]``."""
     e = np.sort(np.nan_to_num(np.asarray(errors, dtype=np.float64), nan=np.inf))
@@ -168,8 +170,9 @@ def _finite(o: Any) -> Any:
     return o
 
 
-def plot_curves(curves: Mapping[str, Mapping[str, Sequence[float]]], path: str | os.PathLike,
-                max_deg: float = CURVE_MAX_DEG) -> Path:
+def plot_curves(
+    curves: Mapping[str, Mapping[str, Sequence[float]]], path: str | os.PathLike, max_deg: float = CURVE_MAX_DEG
+) -> Path:
     """Save a PNG of cumulative pose-error curves, one panel per set.
 
     Args:
@@ -188,7 +191,7 @@ def plot_curves(curves: Mapping[str, Mapping[str, Sequence[float]]], path: str |
     ncols = min(3, len(sets))
     nrows = int(math.ceil(len(sets) / ncols))
     fig, axes = plt.subplots(nrows, ncols, figsize=(5.0 * ncols, 4.0 * nrows), squeeze=False)
-    for ax in axes.flat[len(sets):]:
+    for ax in axes.flat[len(sets) :]:
         ax.set_visible(False)
     for ax, name in zip(axes.flat, sets):
         for i, (label, errors) in enumerate(curves[name].items()):

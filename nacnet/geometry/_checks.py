@@ -14,7 +14,7 @@ def check_tensor(t: object, name: str, trailing: tuple[int, ...]) -> torch.Tenso
         raise ValueError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
     if not (t.is_floating_point()):
         raise ValueError(f"{name}: expected a floating-point tensor (float32/float64), got {t.dtype}")
-    if t.dim() < len(trailing) or tuple(t.shape[t.dim() - len(trailing):]) != trailing:
+    if t.dim() < len(trailing) or tuple(t.shape[t.dim() - len(trailing) :]) != trailing:
         exp = "(..., " + ", ".join(str(s) for s in trailing) + ")"
         raise ValueError(f"{name}: expected shape {exp}, got {tuple(t.shape)}")
     return t

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import torch
 
 from nacnet.geometry._checks import broadcast_shapes, check_batch, check_points, check_tensor

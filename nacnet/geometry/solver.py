@@ -90,8 +90,9 @@ def weighted_eight_point(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor
     if not torch.is_tensor(weights) or not weights.is_floating_point():
         raise ValueError("weights: expected a floating-point tensor of shape (B, N)")
     if weights.shape != x.shape[:-1]:
-        raise ValueError(f"weights: expected shape {tuple(x.shape[:-1])} to match x {tuple(x.shape)}, "
-                         f"got {tuple(weights.shape)}")
+        raise ValueError(
+            f"weights: expected shape {tuple(x.shape[:-1])} to match x {tuple(x.shape)}, got {tuple(weights.shape)}"
+        )
     if not _exporting() and bool((weights < 0).any()):
         raise ValueError("weights: must be non-negative")
     dtype = x.dtype

@@ -119,11 +119,17 @@ def _otm(E: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     tiny = 1e-300
     a0 = a0 / a0[..., :2].norm(dim=-1, keepdim=True).clamp_min(tiny)
     a1 = a1 / a1[..., :2].norm(dim=-1, keepdim=True).clamp_min(tiny)
+
     # (iv-v) rotate the epipoles onto the x axis: F <- R1 F R0^T
     def rot(e: torch.Tensor) -> torch.Tensor:
         return torch.stack(
-            [torch.stack([e[..., 0], e[..., 1], z], -1), torch.stack([-e[..., 1], e[..., 0], z], -1),
-             torch.stack([z, z, o], -1)], -2)
+            [
+                torch.stack([e[..., 0], e[..., 1], z], -1),
+                torch.stack([-e[..., 1], e[..., 0], z], -1),
+                torch.stack([z, z, o], -1),
+            ],
+            -2,
+        )
 
     R0, R1 = rot(a0), rot(a1)
     F = R1 @ F @ R0.transpose(-1, -2)

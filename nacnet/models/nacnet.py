@@ -53,8 +53,13 @@ SIDE_INFO_KEYS: dict[str, str] = {"ratio": "ratios", "mutual": "mutual"}
 
 
 @stage("side features")
-def side_info_features(data: dict[str, Any], names: list[str] | tuple[str, ...], shape: tuple[int, int],
-                       dtype: torch.dtype, device: torch.device) -> torch.Tensor | None:
+def side_info_features(
+    data: dict[str, Any],
+    names: list[str] | tuple[str, ...],
+    shape: tuple[int, int],
+    dtype: torch.dtype,
+    device: torch.device,
+) -> torch.Tensor | None:
     """The side-information channels ``(B, N, len(names))`` of a batch dict (``ratios (B, N)``
     Lowe ratios in (0, 1]; ``mutual (B, N)`` bool), or None when ``names`` is empty.
 
@@ -68,8 +73,10 @@ def side_info_features(data: dict[str, Any], names: list[str] | tuple[str, ...],
         key = SIDE_INFO_KEYS[name]
         v = data.get(key)
         if v is None:
-            raise ValueError(f"NACNet: this model reads the side information {list(names)} and needs "
-                             f"data[{key!r}] of shape {tuple(shape)} (from nacnet.match_images or the sample dict)")
+            raise ValueError(
+                f"NACNet: this model reads the side information {list(names)} and needs "
+                f"data[{key!r}] of shape {tuple(shape)} (from nacnet.match_images or the sample dict)"
+            )
         if not torch.is_tensor(v):
             v = torch.as_tensor(v)
         if tuple(v.shape) != tuple(shape):
@@ -106,8 +113,9 @@ def bf16_supported(device: torch.device | str) -> bool:
 AUTO_BF16_MIN_DIM = 256  # "auto" picks bf16 for eager models at least this wide (measured)
 
 
-def resolve_precision(precision: str | None, device: torch.device | str, dim: int | None = None,
-                      compiled: bool = False) -> str:
+def resolve_precision(
+    precision: str | None, device: torch.device | str, dim: int | None = None, compiled: bool = False
+) -> str:
     """``"fp32"`` or ``"bf16"`` for ``device``. ``None`` or ``"auto"``: ``"bf16"`` where
     :func:`bf16_supported` and the model gains from it, else ``"fp32"``. Measured on an AMX CPU
     (``benchmarks/RESULTS.md``, "bf16, torch.compile and threads"): bf16 gains for compiled
@@ -122,7 +130,7 @@ def resolve_precision(precision: str | None, device: torch.device | str, dim: in
     return check_precision(precision, "precision (fp32, bf16 or auto)")
 
 
-def with_precision(model: "NACNet", precision: str | None) -> "NACNet":
+def with_precision(model: NACNet, precision: str | None) -> NACNet:
     """``model`` itself when ``precision`` is None or already its precision, else a shallow copy
     that shares its parameters and buffers and runs in ``precision`` (the caller's model is not
     changed)."""
@@ -173,12 +181,18 @@ _COMPILE_SEEN: set[tuple] = set()  # call signatures compiled so far (their time
 _COMPILE_FAILED: str | None = None  # why compilation is unavailable in this process
 
 
-def _block_call(block: "NACBlock", *args: Any) -> dict[str, torch.Tensor]:
+def _block_call(block: NACBlock, *args: Any) -> dict[str, torch.Tensor]:
     return NACBlock.forward(block, *args)
 
 
-def _compiled_forward(block: "NACBlock", x: torch.Tensor, mask: torch.Tensor | None, count: torch.Tensor | None,
-                      latent: torch.Tensor | None, *rest: Any) -> dict[str, torch.Tensor]:
+def _compiled_forward(
+    block: NACBlock,
+    x: torch.Tensor,
+    mask: torch.Tensor | None,
+    count: torch.Tensor | None,
+    latent: torch.Tensor | None,
+    *rest: Any,
+) -> dict[str, torch.Tensor]:
     """``NACBlock.forward`` through the compiled function (installed as a block's ``forward`` by
     :meth:`NACNet.set_compile`). The first block's missing latent becomes zeros and a missing
     mask all-True, so every block and every call, masked or not, shares one compiled graph per
@@ -202,22 +216,28 @@ def _compiled_forward(block: "NACBlock", x: torch.Tensor, mask: torch.Tensor | N
     if _COMPILED_FN is None:  # NACNET_COMPILE_BACKEND: a torch.compile backend other than inductor
         import os  # (the tests use aot_eager: the same graph capture and autograd, no C++ build)
 
-        _COMPILED_FN = torch.compile(_block_call, dynamic=True,
-                                     backend=os.environ.get("NACNET_COMPILE_BACKEND") or "inductor")
+        _COMPILED_FN = torch.compile(
+            _block_call, dynamic=True, backend=os.environ.get("NACNET_COMPILE_BACKEND") or "inductor"
+        )
     t0 = time.perf_counter()
     try:
         out = _COMPILED_FN(block, x, mask, count, latent, *rest)
     except Exception as exc:  # no C++ compiler, unsupported platform, an inductor bug, ...
         _COMPILE_FAILED = f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
-        logging.getLogger("nacnet").warning("nacnet: torch.compile of the set layers failed, running eager (%s)",
-                                            _COMPILE_FAILED)
+        logging.getLogger("nacnet").warning(
+            "nacnet: torch.compile of the set layers failed, running eager (%s)", _COMPILE_FAILED
+        )
         return NACBlock.forward(block, x, mask, count, latent, *rest)
     if key not in _COMPILE_SEEN:
         _COMPILE_SEEN.add(key)
         logging.getLogger("nacnet").info(
             "nacnet: compiled the NAC blocks for %s on %s (%s, %s) in %.1f s (once per process)",
-            "training" if key[0] else "inference", key[1], "batch of 1" if key[2] else "batch > 1",
-            "bf16" if len(key) > 4 and key[4] else "fp32", time.perf_counter() - t0)
+            "training" if key[0] else "inference",
+            key[1],
+            "batch of 1" if key[2] else "batch > 1",
+            "bf16" if len(key) > 4 and key[4] else "fp32",
+            time.perf_counter() - t0,
+        )
     return out
 
 
@@ -242,6 +262,7 @@ def compile_available() -> tuple[bool, str]:
 def _eight_point(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """:func:`nacnet.geometry.weighted_eight_point`, looked up at call time (so it can be patched)."""
     return weighted_eight_point(x, w)
+
 
 # ----------------------------------------------------------------------------------------------
 # softplus off the slow path
@@ -291,8 +312,7 @@ def softplus(x: torch.Tensor) -> torch.Tensor:
     ``torch.compile`` (whose generated kernels are vectorized anyway) and while tracing (the
     ONNX export's TorchScript tracer: the graph keeps one ``Softplus`` op) it is ``F.softplus``
     itself."""
-    if (x.device.type != "cpu" or not x.is_floating_point() or torch.compiler.is_compiling()
-            or torch.jit.is_tracing()):
+    if x.device.type != "cpu" or not x.is_floating_point() or torch.compiler.is_compiling() or torch.jit.is_tracing():
         return F.softplus(x)
     if torch.is_grad_enabled() and x.requires_grad:
         return _FastSoftplus.apply(x)
@@ -346,7 +366,9 @@ class NACBlock(nn.Module):
         self.input_layer = SetLayer(conf["input_dim"] + len(conf["side_info"]), d, eps)
         self.res_blocks = nn.ModuleList([ResidualSetBlock(d, eps) for _ in range(conf["num_res_blocks"])])
         self.cls_head = nn.Sequential(nn.Linear(d, d), nn.Softplus(), nn.Linear(d, 2))
-        self.noise_head = nn.Sequential(nn.Linear(d, d), nn.LeakyReLU(conf["leaky_slope"]), nn.Linear(d, conf["input_dim"]))
+        self.noise_head = nn.Sequential(
+            nn.Linear(d, d), nn.LeakyReLU(conf["leaky_slope"]), nn.Linear(d, conf["input_dim"])
+        )
 
     def forward(
         self,
@@ -428,16 +450,22 @@ class NACNet(nn.Module):
             if int(self.conf[key]) < 1:
                 raise ValueError(f"NACNet: {key} must be >= 1, got {self.conf[key]}")
         side = self.conf["side_info"]
-        if isinstance(side, str) or not isinstance(side, (list, tuple)) or any(n not in SIDE_INFO_KEYS for n in side) \
-                or len(set(side)) != len(side):
-            raise ValueError(f"NACNet: side_info must be a list of distinct names from {sorted(SIDE_INFO_KEYS)}, got {side!r}")
+        if (
+            isinstance(side, str)
+            or not isinstance(side, (list, tuple))
+            or any(n not in SIDE_INFO_KEYS for n in side)
+            or len(set(side)) != len(side)
+        ):
+            raise ValueError(
+                f"NACNet: side_info must be a list of distinct names from {sorted(SIDE_INFO_KEYS)}, got {side!r}"
+            )
         self.conf["side_info"] = list(side)
         if int(self.conf["num_res_blocks"]) < 0:
             raise ValueError(f"NACNet: num_res_blocks must be >= 0, got {self.conf['num_res_blocks']}")
         self.blocks = nn.ModuleList([NACBlock(self.conf) for _ in range(self.conf["num_nac_blocks"])])
         self.precision = "fp32"
 
-    def set_precision(self, precision: str) -> "NACNet":
+    def set_precision(self, precision: str) -> NACNet:
         """``"fp32"`` or ``"bf16"`` (see the module docstring for what runs in bf16); returns
         the model. Not part of the weights: a runtime setting, like ``train()``/``eval()``."""
         self.precision = check_precision(precision, "NACNet.set_precision")
@@ -448,7 +476,7 @@ class NACNet(nn.Module):
         """Whether the NAC blocks run through ``torch.compile`` (:meth:`set_compile`)."""
         return "forward" in self.blocks[0].__dict__
 
-    def set_compile(self, enabled: bool = True) -> "NACNet":
+    def set_compile(self, enabled: bool = True) -> NACNet:
         """Run the NAC blocks (set encoder, heads, confidences: everything but the float64
         eight-point) through ``torch.compile`` (inductor; CPU and CUDA), or back to eager.
 

@@ -94,12 +94,16 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
         obj = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # truncated, not a torch file, refused by the unpickler
         first = (str(exc).strip().splitlines() or [""])[0][:160]
-        raise ValueError(f"{p}: not a readable checkpoint (corrupt or truncated? {type(exc).__name__}: {first})") from None
+        raise ValueError(
+            f"{p}: not a readable checkpoint (corrupt or truncated? {type(exc).__name__}: {first})"
+        ) from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT or "model" not in obj:
         raise ValueError(f"{p}: not a nacnet training checkpoint (expected format={FORMAT!r})")
     if int(obj.get("format_version", 0)) > FORMAT_VERSION:
-        raise ValueError(f"{p}: checkpoint format version {obj['format_version']} is newer than this nacnet "
-                         f"supports ({FORMAT_VERSION})")
+        raise ValueError(
+            f"{p}: checkpoint format version {obj['format_version']} is newer than this nacnet "
+            f"supports ({FORMAT_VERSION})"
+        )
     return obj
 
 

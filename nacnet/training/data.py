@@ -22,8 +22,9 @@ from __future__ import annotations
 import hashlib
 import os
 import random
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -82,8 +83,7 @@ class MemoryCache(Dataset):
 
 # the modules a prepared sample's content depends on (others in nacnet.data, e.g. the photo
 # reconstruction or the COLMAP reader, do not change it and must not invalidate the cache)
-SAMPLE_MODULES = ("data/sample.py", "data/synthetic.py", "data/image_pairs.py", "data/matching.py",
-                  "geometry/*.py")
+SAMPLE_MODULES = ("data/sample.py", "data/synthetic.py", "data/image_pairs.py", "data/matching.py", "geometry/*.py")
 
 
 def code_digest() -> str:
@@ -118,8 +118,9 @@ class PreparedSource(Dataset):
         progress: show a tqdm bar while computing.
     """
 
-    def __init__(self, dataset: Dataset, path: str | os.PathLike | None = None, desc: str = "samples",
-                 progress: bool = True) -> None:
+    def __init__(
+        self, dataset: Dataset, path: str | os.PathLike | None = None, desc: str = "samples", progress: bool = True
+    ) -> None:
         self.path = Path(path) if path is not None else None
         n = len(dataset)  # type: ignore[arg-type]
         store = self._load(self.path, n) if self.path is not None else None
@@ -150,8 +151,12 @@ class PreparedSource(Dataset):
         counts = [int(s["x"].shape[0]) for s in items]
         offsets = torch.tensor([0] + list(np.cumsum(counts)), dtype=torch.long)
         per_match = PER_MATCH_PREPARED
-        store: dict[str, Any] = {"format": PREPARED_FORMAT, "format_version": PREPARED_VERSION,
-                                 "names": [str(s.get("name", "")) for s in items], "offsets": offsets}
+        store: dict[str, Any] = {
+            "format": PREPARED_FORMAT,
+            "format_version": PREPARED_VERSION,
+            "names": [str(s.get("name", "")) for s in items],
+            "offsets": offsets,
+        }
         for k in PREPARED_KEYS:
             vals = [s[k] for s in items]
             store[k] = torch.cat(vals) if k in per_match else torch.stack(vals)
@@ -165,9 +170,13 @@ class PreparedSource(Dataset):
             store = torch.load(path, map_location="cpu", weights_only=True)
         except Exception:  # unreadable or cut: recompute
             return None
-        ok = (isinstance(store, dict) and store.get("format") == PREPARED_FORMAT
-              and store.get("format_version") == PREPARED_VERSION and len(store.get("names", ())) == n
-              and all(k in store for k in PREPARED_KEYS + ("offsets",)))
+        ok = (
+            isinstance(store, dict)
+            and store.get("format") == PREPARED_FORMAT
+            and store.get("format_version") == PREPARED_VERSION
+            and len(store.get("names", ())) == n
+            and all(k in store for k in PREPARED_KEYS + ("offsets",))
+        )
         return store if ok else None
 
     def __len__(self) -> int:
@@ -191,8 +200,11 @@ def _source_key(src: Mapping[str, Any], data_root: str) -> str:
     :func:`code_digest`."""
     from nacnet.data.cache import file_digest, hash_key
 
-    keep = {k: v for k, v in src.items()
-            if k not in ("weight", "cache", "cache_dir", "root", "sets", "exclude", "generator")}
+    keep = {
+        k: v
+        for k, v in src.items()
+        if k not in ("weight", "cache", "cache_dir", "root", "sets", "exclude", "generator")
+    }
     parts: list[Any] = [PREPARED_VERSION, code_digest(), sorted(keep.items(), key=lambda kv: kv[0])]
     if src["type"] == "image_pairs":
         from nacnet.data.image_pairs import read_pairs_file
@@ -218,8 +230,10 @@ def _sets_of(src: Mapping[str, Any], data_root: str) -> list[Path]:
 
     root = Path(os.path.expanduser(src["root"] if src["root"] is not None else data_root))
     if not root.is_dir():
-        raise FileNotFoundError(f"image-pair data root not found: {root} (set data.root or the source's root, "
-                                "e.g. NACNET_SHARED_DATA=/path/to/data)")
+        raise FileNotFoundError(
+            f"image-pair data root not found: {root} (set data.root or the source's root, "
+            "e.g. NACNET_SHARED_DATA=/path/to/data)"
+        )
     found = {p.name: p for p in list_sets(root)}
     names = list(src["sets"]) if src["sets"] else sorted(found)
     missing = [n for n in names if n not in found]
@@ -235,9 +249,15 @@ def _sets_of(src: Mapping[str, Any], data_root: str) -> list[Path]:
     return out
 
 
-def build_source(src: Mapping[str, Any], data_root: str, prepare: bool = False,
-                 cache_dir: str | os.PathLike | None = None, progress: bool = True, name: str = "",
-                 key: str = "") -> Dataset:
+def build_source(
+    src: Mapping[str, Any],
+    data_root: str,
+    prepare: bool = False,
+    cache_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+    name: str = "",
+    key: str = "",
+) -> Dataset:
     """The dataset of one resolved source config (see :data:`nacnet.config.SOURCE_SCHEMAS`).
 
     With ``prepare`` (``data.prepare``), a ``synthetic`` or ``image_pairs`` source whose
@@ -263,8 +283,10 @@ def build_source(src: Mapping[str, Any], data_root: str, prepare: bool = False,
     elif kind == "image_pairs":
         from nacnet.data.image_pairs import ImagePairDataset
 
-        parts = [ImagePairDataset(p, max_keypoints=src["max_keypoints"], cache_dir=src["cache_dir"])
-                 for p in _sets_of(src, data_root)]
+        parts = [
+            ImagePairDataset(p, max_keypoints=src["max_keypoints"], cache_dir=src["cache_dir"])
+            for p in _sets_of(src, data_root)
+        ]
         ds = parts[0] if len(parts) == 1 else ConcatDataset(parts)
         cache = src["cache"]
     elif kind == "rendered":
@@ -282,9 +304,14 @@ def build_source(src: Mapping[str, Any], data_root: str, prepare: bool = False,
 
         if not src["path"]:
             raise ValueError("an 'hdf5' data source needs a path (e.g. ${NACNET_DATA}/yfcc-sift-2000-train.hdf5)")
-        ds = OANetHDF5Dataset(Path(os.path.expanduser(src["path"])), ratio_threshold=src["ratio_threshold"],
-                              max_matches=src["max_matches"], cache_dir=src["cache_dir"],
-                              mutual_only=src["mutual_only"], cache=src["label_cache"])
+        ds = OANetHDF5Dataset(
+            Path(os.path.expanduser(src["path"])),
+            ratio_threshold=src["ratio_threshold"],
+            max_matches=src["max_matches"],
+            cache_dir=src["cache_dir"],
+            mutual_only=src["mutual_only"],
+            cache=src["label_cache"],
+        )
         cache = False  # too large for memory; its labels are cached on disk
     else:  # the config checks the type already
         raise ValueError(f"unknown data source type {kind!r}")
@@ -316,8 +343,12 @@ class TrainTransform:
         augment: ``augment(sample, rng) -> sample`` or None.
     """
 
-    def __init__(self, max_matches: int = 0, clean_inliers: bool = False,
-                 augment: Callable[[dict[str, Any], np.random.Generator], dict[str, Any]] | None = None) -> None:
+    def __init__(
+        self,
+        max_matches: int = 0,
+        clean_inliers: bool = False,
+        augment: Callable[[dict[str, Any], np.random.Generator], dict[str, Any]] | None = None,
+    ) -> None:
         self.max_matches, self.clean_inliers, self.augment = int(max_matches), bool(clean_inliers), augment
 
     def __call__(self, sample: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
@@ -362,23 +393,49 @@ def build_train_dataset(conf: Mapping[str, Any]) -> MixedDataset:
     if not sources:
         raise ValueError("data.train.sources: no source with a positive weight")
     names = sorted(sources)
-    datasets = [build_source(sources[n], d["root"], d["prepare"], d["prepare_cache_dir"],
-                             conf["train"]["progress"], name=n, key=f"data.train.sources.{n}") for n in names]
-    transform = TrainTransform(d["train"]["max_matches"], d["train"]["clean_inliers"],
-                               build_augment(d["train"]["augment"]))
-    return MixedDataset(datasets, [sources[n]["weight"] for n in names], seed=conf["seed"],
-                        transform=transform, names=names)
+    datasets = [
+        build_source(
+            sources[n],
+            d["root"],
+            d["prepare"],
+            d["prepare_cache_dir"],
+            conf["train"]["progress"],
+            name=n,
+            key=f"data.train.sources.{n}",
+        )
+        for n in names
+    ]
+    transform = TrainTransform(
+        d["train"]["max_matches"], d["train"]["clean_inliers"], build_augment(d["train"]["augment"])
+    )
+    return MixedDataset(
+        datasets, [sources[n]["weight"] for n in names], seed=conf["seed"], transform=transform, names=names
+    )
 
 
-def build_train_loader(dataset: MixedDataset, batch_size: int, num_steps: int, start_step: int,
-                       rank: int = 0, world_size: int = 1, num_workers: int = 0, seed: int = 0) -> DataLoader:
+def build_train_loader(
+    dataset: MixedDataset,
+    batch_size: int,
+    num_steps: int,
+    start_step: int,
+    rank: int = 0,
+    world_size: int = 1,
+    num_workers: int = 0,
+    seed: int = 0,
+) -> DataLoader:
     """DataLoader over this rank's shard of global batches ``start_step ... num_steps - 1``."""
     sampler = MixBatchSampler(batch_size, num_steps, start_step, rank, world_size)
     g = torch.Generator()
     g.manual_seed(int(seed) * 1000 + rank)
-    return DataLoader(dataset, batch_sampler=sampler, collate_fn=mix_collate, num_workers=num_workers,
-                      worker_init_fn=_seed_worker if num_workers > 0 else None, generator=g,
-                      persistent_workers=False)
+    return DataLoader(
+        dataset,
+        batch_sampler=sampler,
+        collate_fn=mix_collate,
+        num_workers=num_workers,
+        worker_init_fn=_seed_worker if num_workers > 0 else None,
+        generator=g,
+        persistent_workers=False,
+    )
 
 
 def mix_collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -427,9 +484,23 @@ def merge_batches(parts: Sequence[tuple[Sequence[int], dict[str, Any]]]) -> dict
         vals = [b[k] for _, b in parts]
         if torch.is_tensor(vals[0]):
             if k in pad:
-                vals = [v if v.shape[1] == n else torch.cat(
-                    [v, torch.full((v.shape[0], n - v.shape[1]) + tuple(v.shape[2:]), pad[k], dtype=v.dtype,
-                                   device=v.device)], 1) for v in vals]
+                vals = [
+                    v
+                    if v.shape[1] == n
+                    else torch.cat(
+                        [
+                            v,
+                            torch.full(
+                                (v.shape[0], n - v.shape[1]) + tuple(v.shape[2:]),
+                                pad[k],
+                                dtype=v.dtype,
+                                device=v.device,
+                            ),
+                        ],
+                        1,
+                    )
+                    for v in vals
+                ]
             cat = torch.cat([v.to(vals[0].device) for v in vals])
             out[k] = cat.index_select(0, order.to(cat.device))
         else:
@@ -438,8 +509,16 @@ def merge_batches(parts: Sequence[tuple[Sequence[int], dict[str, Any]]]) -> dict
     return out
 
 
-def complete_batch(batch: dict[str, Any], streams: Mapping[str, Any], step: int, rank: int, world_size: int,
-                   device: torch.device | str, max_matches: int = 0, clean_inliers: bool = False) -> dict[str, Any]:
+def complete_batch(
+    batch: dict[str, Any],
+    streams: Mapping[str, Any],
+    step: int,
+    rank: int,
+    world_size: int,
+    device: torch.device | str,
+    max_matches: int = 0,
+    clean_inliers: bool = False,
+) -> dict[str, Any]:
     """The full training batch: the deferred pairs of ``batch`` (see :func:`mix_collate`) made
     on ``device`` (batch ``step * world_size + rank`` of each source's stream, capped at
     ``max_matches``, stage-1 clean inliers if ``clean_inliers``) and merged with the loaded ones."""
@@ -468,15 +547,23 @@ def build_val_batches(conf: Mapping[str, Any]) -> list[dict[str, Any]]:
             stream = build_source(src, d["root"], key=key).stream  # type: ignore[attr-defined]
             n = src["num_pairs"] if not v["max_pairs"] else min(src["num_pairs"], v["max_pairs"])
             for j in range(0, n, v["batch_size"]):  # on the CPU, kept in memory
-                b = stream.batch(min(v["batch_size"], n - j), index=j // v["batch_size"], device="cpu",
-                                 max_matches=v["max_matches"])
+                b = stream.batch(
+                    min(v["batch_size"], n - j), index=j // v["batch_size"], device="cpu", max_matches=v["max_matches"]
+                )
                 batches.append(_train_part(b, name, False))
             continue
         if src["type"] == "hdf5":
             ds = build_source(src, d["root"], key=key)
         elif d["prepare"]:  # the same disk cache as training sources (all pairs, computed once)
-            ds = build_source(dict(src, cache=True), d["root"], True, d["prepare_cache_dir"],
-                              conf["train"]["progress"], name=f"validation {name}", key=key)
+            ds = build_source(
+                dict(src, cache=True),
+                d["root"],
+                True,
+                d["prepare_cache_dir"],
+                conf["train"]["progress"],
+                name=f"validation {name}",
+                key=key,
+            )
         else:
             ds = build_source(dict(src, cache=False), d["root"], key=key)
         n = len(ds) if not v["max_pairs"] else min(len(ds), v["max_pairs"])  # type: ignore[arg-type]
@@ -487,5 +574,5 @@ def build_val_batches(conf: Mapping[str, Any]) -> list[dict[str, Any]]:
             s["source"] = name
             samples.append(s)
         for j in range(0, n, v["batch_size"]):
-            batches.append(collate(samples[j:j + v["batch_size"]]))
+            batches.append(collate(samples[j : j + v["batch_size"]]))
     return batches

@@ -41,8 +41,9 @@ import resource
 import sys
 import time
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -66,10 +67,23 @@ from nacnet.training.validation import validate
 LOGGER = logging.getLogger("nacnet.training")
 
 # config keys that may differ between a run and its resumption (they do not change the result)
-RESUME_MUTABLE = ("train.steps", "train.val_every", "train.log_every", "train.checkpoint_every",
-                  "train.progress", "train.tensorboard", "train.num_workers", "train.out_dir",
-                  "train.device", "train.threads", "train.precision", "train.compile", "data.prepare",
-                  "data.prepare_cache_dir", "train.snapshots")
+RESUME_MUTABLE = (
+    "train.steps",
+    "train.val_every",
+    "train.log_every",
+    "train.checkpoint_every",
+    "train.progress",
+    "train.tensorboard",
+    "train.num_workers",
+    "train.out_dir",
+    "train.device",
+    "train.threads",
+    "train.precision",
+    "train.compile",
+    "data.prepare",
+    "data.prepare_cache_dir",
+    "train.snapshots",
+)
 # (train.threads changes only the floating-point summation order; data.prepare gives the same
 # samples, computed up front; train.precision changes the rounding of the forward pass, and the
 # weights and optimizer state are float32 in both, so a run may switch at a resume)
@@ -118,22 +132,30 @@ def _lr_factor(milestones: list[int], gamma: float):
     return factor
 
 
-def build_optimizer(model: torch.nn.Module, tc: Mapping[str, Any]) -> tuple[
-        list[torch.nn.Parameter], torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
+def build_optimizer(
+    model: torch.nn.Module, tc: Mapping[str, Any]
+) -> tuple[list[torch.nn.Parameter], torch.optim.Optimizer, torch.optim.lr_scheduler.LambdaLR]:
     """The trainer's optimizer over ``model``'s trainable parameters, from the ``train`` section
     ``tc``: Adam (``lr``, ``adam_betas``, ``adam_eps``, ``weight_decay``) and a per-step schedule
     that multiplies the lr by ``lr_gamma`` at each of ``lr_milestones`` (the official code's
     ``MultiStepLR``, counted in steps). Returns ``(params, optimizer, scheduler)``."""
     params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=tc["lr"], betas=tuple(tc["adam_betas"]), eps=tc["adam_eps"],
-                                 weight_decay=tc["weight_decay"])
+    optimizer = torch.optim.Adam(
+        params, lr=tc["lr"], betas=tuple(tc["adam_betas"]), eps=tc["adam_eps"], weight_decay=tc["weight_decay"]
+    )
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_factor(tc["lr_milestones"], tc["lr_gamma"]))
     return params, optimizer, scheduler
 
 
-def train_step(net: torch.nn.Module, batch: Mapping[str, Any], loss_fn: NACNetLoss, optimizer: torch.optim.Optimizer,
-               params: list[torch.nn.Parameter], grad_clip: float, info: ddp.DistInfo,
-               ) -> tuple[dict[str, torch.Tensor], torch.Tensor, bool]:
+def train_step(
+    net: torch.nn.Module,
+    batch: Mapping[str, Any],
+    loss_fn: NACNetLoss,
+    optimizer: torch.optim.Optimizer,
+    params: list[torch.nn.Parameter],
+    grad_clip: float,
+    info: ddp.DistInfo,
+) -> tuple[dict[str, torch.Tensor], torch.Tensor, bool]:
     """One optimizer step (steps 1-3 of the module docstring; the schedule and the weight
     average are the caller's).
 
@@ -202,8 +224,11 @@ def _new_key_at_default(old: Mapping[str, Any], new: Mapping[str, Any], key: str
         return False
     default = _lookup(DEFAULT_CONFIG, key)
     parts = key.split(".")
-    if default is _MISSING and len(parts) == 5 and parts[:3] in (["data", "train", "sources"],
-                                                                  ["data", "val", "sources"]):
+    if (
+        default is _MISSING
+        and len(parts) == 5
+        and parts[:3] in (["data", "train", "sources"], ["data", "val", "sources"])
+    ):
         # a key added to a data source's schema (e.g. a synthetic source's generator): the
         # source existed, with the same type, in the old run
         src_key = ".".join(parts[:4])
@@ -230,22 +255,29 @@ def _init_from(model: NACNet, path: str) -> None:
     theirs = {k: v for k, v in obj["model_conf"].items() if k not in skip}
     diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k, mine.get(k)))
     if diff:
-        raise ValueError(f"train.init_from={path}: its model config differs in {diff} "
-                         f"({ {k: theirs.get(k) for k in diff} } vs this run's { {k: mine.get(k) for k in diff} })")
+        raise ValueError(
+            f"train.init_from={path}: its model config differs in {diff} "
+            f"({ {k: theirs.get(k) for k in diff} } vs this run's { {k: mine.get(k) for k in diff} })"
+        )
     my_side = list(model.conf.get("side_info", []))
     their_side = list(obj["model_conf"].get("side_info", []))
     state = dict(obj["state_dict"])
     if my_side != their_side:
-        if my_side[:len(their_side)] != their_side:
-            raise ValueError(f"train.init_from={path}: its side_info {their_side} is not a prefix of this run's "
-                             f"{my_side} (only new channels after the source's can be added)")
+        if my_side[: len(their_side)] != their_side:
+            raise ValueError(
+                f"train.init_from={path}: its side_info {their_side} is not a prefix of this run's "
+                f"{my_side} (only new channels after the source's can be added)"
+            )
         base = int(model.conf["input_dim"]) + len(their_side)
         for k, v in list(state.items()):
             if ".input_layer." in k and k.endswith((".A.weight", ".B.weight")) and v.dim() == 2 and v.shape[1] == base:
                 pad = torch.zeros(v.shape[0], len(my_side) - len(their_side), dtype=v.dtype)
                 state[k] = torch.cat([v, pad], 1)
-        LOGGER.info("init_from %s: input layers widened with zero columns for side information %s",
-                    path, my_side[len(their_side):])
+        LOGGER.info(
+            "init_from %s: input layers widened with zero columns for side information %s",
+            path,
+            my_side[len(their_side) :],
+        )
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as exc:
@@ -326,8 +358,11 @@ def train(conf: Mapping[str, Any], out_dir: str | os.PathLike | None = None, res
     info = ddp.setup(tc["device"])
     handlers: list[logging.Handler] = []
     # global torch settings changed by a run, restored afterwards (train() may run in-process)
-    saved = (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled(),
-             torch.is_deterministic_algorithms_warn_only_enabled())
+    saved = (
+        torch.get_num_threads(),
+        torch.are_deterministic_algorithms_enabled(),
+        torch.is_deterministic_algorithms_warn_only_enabled(),
+    )
     try:
         if info.is_main:
             out.mkdir(parents=True, exist_ok=True)
@@ -348,8 +383,9 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
     tc = conf["train"]
     device = info.device
     if tc["batch_size"] % info.world_size:
-        raise ValueError(f"train.batch_size={tc['batch_size']} is not divisible by the number of processes "
-                         f"({info.world_size})")
+        raise ValueError(
+            f"train.batch_size={tc['batch_size']} is not divisible by the number of processes ({info.world_size})"
+        )
     if tc["threads"] > 0:
         torch.set_num_threads(tc["threads"])
     if tc["deterministic"]:
@@ -364,16 +400,23 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
     if resume:
         if last_path.is_file():
             state = ckpt.load_checkpoint(last_path)
-            diff = [k for k in diff_configs(state["config"], conf)
-                    if k not in RESUME_MUTABLE and not _new_key_at_default(state["config"], conf, k)]
+            diff = [
+                k
+                for k in diff_configs(state["config"], conf)
+                if k not in RESUME_MUTABLE and not _new_key_at_default(state["config"], conf, k)
+            ]
             if diff:
-                raise ValueError(f"--resume: the config differs from the one of {last_path} in {diff}; "
-                                 "resume with the same config (or start a new run folder)")
+                raise ValueError(
+                    f"--resume: the config differs from the one of {last_path} in {diff}; "
+                    "resume with the same config (or start a new run folder)"
+                )
         elif info.is_main:
             LOGGER.info("--resume: no %s yet, starting from scratch", last_path)
     elif last_path.is_file():
-        raise ValueError(f"{out} already holds a run ({last_path}); pass --resume to continue it, or choose "
-                         "another output folder (--out)")
+        raise ValueError(
+            f"{out} already holds a run ({last_path}); pass --resume to continue it, or choose "
+            "another output folder (--out)"
+        )
 
     model = NACNet(**conf["model"])
     if state is None and tc["init_from"]:
@@ -397,14 +440,17 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
         if device.type != "cpu":
             raise ValueError(f"train.precision=bf16: {device} has no bf16 support; use train.precision=fp32")
         if info.is_main:
-            LOGGER.warning("train.precision=bf16: this CPU has no bf16 matrix instructions (AMX / AVX512-BF16); "
-                           "bf16 is emulated and likely slower than fp32")
+            LOGGER.warning(
+                "train.precision=bf16: this CPU has no bf16 matrix instructions (AMX / AVX512-BF16); "
+                "bf16 is emulated and likely slower than fp32"
+            )
     net: torch.nn.Module = model
     if info.enabled:
         from torch.nn.parallel import DistributedDataParallel
 
-        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
-                                      find_unused_parameters=True)
+        net = DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True
+        )
     params, optimizer, scheduler = build_optimizer(model, tc)
     loss_fns: dict[str, NACNetLoss] = {}
 
@@ -441,8 +487,9 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
     # --- data
     dataset = build_train_dataset(conf)
     streams = deferred_streams(dataset)
-    loader = build_train_loader(dataset, tc["batch_size"], tc["steps"], start_step, info.rank, info.world_size,
-                                tc["num_workers"], conf["seed"])
+    loader = build_train_loader(
+        dataset, tc["batch_size"], tc["steps"], start_step, info.rank, info.world_size, tc["num_workers"], conf["seed"]
+    )
     val_batches = build_val_batches(conf) if info.is_main and conf["data"]["val"]["sources"] else []
 
     writer = None
@@ -457,12 +504,18 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
         ok = True
         if info.is_main:
             obj = {
-                "format": ckpt.FORMAT, "format_version": ckpt.FORMAT_VERSION,
+                "format": ckpt.FORMAT,
+                "format_version": ckpt.FORMAT_VERSION,
                 "model": _cpu_state(model),
-                "model_conf": dict(model.conf), "step": step,
-                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                "rng": ckpt.get_rng_state(), "best": dict(best), "num_skipped": num_skipped,
-                "skipped_steps": skipped_steps[:1000], "config": conf,
+                "model_conf": dict(model.conf),
+                "step": step,
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "rng": ckpt.get_rng_state(),
+                "best": dict(best),
+                "num_skipped": num_skipped,
+                "skipped_steps": skipped_steps[:1000],
+                "config": conf,
                 "world_size": info.world_size,
             }
             if ema is not None:
@@ -473,8 +526,12 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
                 if final:
                     raise
                 ok = False
-                LOGGER.error("step %d: writing %s failed (%s); the previous checkpoint is intact, "
-                             "training goes on", step, last_path, exc)
+                LOGGER.error(
+                    "step %d: writing %s failed (%s); the previous checkpoint is intact, training goes on",
+                    step,
+                    last_path,
+                    exc,
+                )
         ddp.barrier(info)
         return ok
 
@@ -485,33 +542,60 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
         dt = time.time() - t0
         key = tc["select_metric"]
         if key not in metrics:
-            raise ValueError(f"train.select_metric={key!r} is not a validation metric "
-                             f"(available: {sorted(k for k in metrics if not k.endswith('num_pairs'))})")
+            raise ValueError(
+                f"train.select_metric={key!r} is not a validation metric "
+                f"(available: {sorted(k for k in metrics if not k.endswith('num_pairs'))})"
+            )
         value = metrics[key]
         if best["value"] is None or value > best["value"]:
             new_best = {"metric": key, "value": value, "step": step}
             try:
-                ckpt.atomic_save({"format": ckpt.FORMAT, "format_version": ckpt.FORMAT_VERSION,
-                                  "model": _cpu_state(model),
-                                  "model_conf": dict(model.conf), "step": step, "best": new_best,
-                                  "config": conf}, out / ckpt.BEST)
+                ckpt.atomic_save(
+                    {
+                        "format": ckpt.FORMAT,
+                        "format_version": ckpt.FORMAT_VERSION,
+                        "model": _cpu_state(model),
+                        "model_conf": dict(model.conf),
+                        "step": step,
+                        "best": new_best,
+                        "config": conf,
+                    },
+                    out / ckpt.BEST,
+                )
                 best = new_best
             except OSError as exc:  # e.g. disk full: the previous best.pt is intact
-                LOGGER.error("step %d: writing %s failed (%s); the previous best checkpoint is intact",
-                             step, out / ckpt.BEST, exc)
+                LOGGER.error(
+                    "step %d: writing %s failed (%s); the previous best checkpoint is intact",
+                    step,
+                    out / ckpt.BEST,
+                    exc,
+                )
         ema_metrics = validate(ema.module, val_batches, device) if ema is not None and ema.n_averaged > 0 else {}
-        _append_jsonl(metrics_path, {"step": step, "type": "val", "time_s": round(time.time() - t0, 2), **metrics,
-                                     **{f"ema/{k}": v for k, v in ema_metrics.items()}})
+        _append_jsonl(
+            metrics_path,
+            {
+                "step": step,
+                "type": "val",
+                "time_s": round(time.time() - t0, 2),
+                **metrics,
+                **{f"ema/{k}": v for k, v in ema_metrics.items()},
+            },
+        )
         if tc["snapshots"]:  # weights of every validated step, for learning curves on other data later
             from nacnet.pretrained import save_weights
 
             try:
-                save_weights(export_model(model), out / "snapshots" / f"step-{step:07d}.pt",
-                             meta={"step": step, "run": conf["name"], "val": metrics})
+                save_weights(
+                    export_model(model),
+                    out / "snapshots" / f"step-{step:07d}.pt",
+                    meta={"step": step, "run": conf["name"], "val": metrics},
+                )
                 if ema_metrics:
-                    save_weights(export_model(ema.module), out / "snapshots" / "ema" / f"step-{step:07d}.pt",
-                                 meta={"step": step, "run": conf["name"], "ema_decay": tc["ema_decay"],
-                                       "val": ema_metrics})
+                    save_weights(
+                        export_model(ema.module),
+                        out / "snapshots" / "ema" / f"step-{step:07d}.pt",
+                        meta={"step": step, "run": conf["name"], "ema_decay": tc["ema_decay"], "val": ema_metrics},
+                    )
             except OSError as exc:
                 LOGGER.error("step %d: writing the snapshot failed (%s); training goes on", step, exc)
         if writer is not None:
@@ -521,35 +605,76 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
             for k, v in ema_metrics.items():
                 if not k.endswith("num_pairs"):
                     writer.add_scalar(f"val_ema/{k}", v, step)
-        LOGGER.info("step %d: validation %s=%.4f (best %.4f at step %s), mAP@5/10/20 %.3f/%.3f/%.3f, "
-                    "precision %.3f, recall %.3f, F1 %.3f, outlier confidence %.3f (%d pairs, %.1fs)", step, key,
-                    value, best["value"], best["step"], metrics["mAP@5"], metrics["mAP@10"], metrics["mAP@20"],
-                    metrics["precision"], metrics["recall"], metrics["f1"], metrics["outlier_confidence"],
-                    int(metrics["num_pairs"]), dt)
+        LOGGER.info(
+            "step %d: validation %s=%.4f (best %.4f at step %s), mAP@5/10/20 %.3f/%.3f/%.3f, "
+            "precision %.3f, recall %.3f, F1 %.3f, outlier confidence %.3f (%d pairs, %.1fs)",
+            step,
+            key,
+            value,
+            best["value"],
+            best["step"],
+            metrics["mAP@5"],
+            metrics["mAP@10"],
+            metrics["mAP@20"],
+            metrics["precision"],
+            metrics["recall"],
+            metrics["f1"],
+            metrics["outlier_confidence"],
+            int(metrics["num_pairs"]),
+            dt,
+        )
         if ema_metrics:
-            LOGGER.info("step %d: weight average (ema_decay %g) mAP@5/10/20 %.3f/%.3f/%.3f, outlier confidence %.3f",
-                        step, tc["ema_decay"], ema_metrics["mAP@5"], ema_metrics["mAP@10"], ema_metrics["mAP@20"],
-                        ema_metrics["outlier_confidence"])
+            LOGGER.info(
+                "step %d: weight average (ema_decay %g) mAP@5/10/20 %.3f/%.3f/%.3f, outlier confidence %.3f",
+                step,
+                tc["ema_decay"],
+                ema_metrics["mAP@5"],
+                ema_metrics["mAP@10"],
+                ema_metrics["mAP@20"],
+                ema_metrics["outlier_confidence"],
+            )
         return metrics
 
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=tc["steps"], initial=start_step, desc=conf["name"], unit="step", dynamic_ncols=True,
-               disable=not (tc["progress"] and info.is_main), file=sys.stderr)
+    bar = tqdm(
+        total=tc["steps"],
+        initial=start_step,
+        desc=conf["name"],
+        unit="step",
+        dynamic_ncols=True,
+        disable=not (tc["progress"] and info.is_main),
+        file=sys.stderr,
+    )
     if info.is_main:
-        LOGGER.info("training %s: %d parameters, steps %d..%d, global batch %d, %d process(es) on %s, out %s",
-                    conf["name"], model.num_parameters(), start_step, tc["steps"], tc["batch_size"],
-                    info.world_size, device, out)
+        LOGGER.info(
+            "training %s: %d parameters, steps %d..%d, global batch %d, %d process(es) on %s, out %s",
+            conf["name"],
+            model.num_parameters(),
+            start_step,
+            tc["steps"],
+            tc["batch_size"],
+            info.world_size,
+            device,
+            out,
+        )
         policy = os.environ.get("OMP_WAIT_POLICY")
-        LOGGER.info("precision %s%s, torch threads per process %d, OMP_WAIT_POLICY=%s, load average %s",
-                    tc["precision"], ", compiled NAC blocks" if model.compiled else "", torch.get_num_threads(),
-                    policy if policy is not None else "(unset)",
-                    "/".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a")
+        LOGGER.info(
+            "precision %s%s, torch threads per process %d, OMP_WAIT_POLICY=%s, load average %s",
+            tc["precision"],
+            ", compiled NAC blocks" if model.compiled else "",
+            torch.get_num_threads(),
+            policy if policy is not None else "(unset)",
+            "/".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a",
+        )
         if device.type == "cpu" and torch.get_num_threads() > 1 and (policy or "").upper() != "PASSIVE":
-            LOGGER.warning("%d torch threads with OpenMP's spin-wait policy: on a machine shared with other "
-                           "processes a step can run 10-40x slower; set OMP_WAIT_POLICY=PASSIVE before starting "
-                           "Python, or use train.threads=1 (with torchrun for several processes); see "
-                           "docs/training.md", torch.get_num_threads())
+            LOGGER.warning(
+                "%d torch threads with OpenMP's spin-wait policy: on a machine shared with other "
+                "processes a step can run 10-40x slower; set OMP_WAIT_POLICY=PASSIVE before starting "
+                "Python, or use train.threads=1 (with torchrun for several processes); see "
+                "docs/training.md",
+                torch.get_num_threads(),
+            )
     t_start = time.time()
     t_log, pairs_log = time.time(), 0
     last_val: dict[str, float] = {}
@@ -560,8 +685,16 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
     for batch in loader:
         batch = to_device(batch, device)
         if DEFERRED in batch:  # pairs of generator: torch sources, made here on the device
-            batch = complete_batch(batch, streams, step, info.rank, info.world_size, device,
-                                   conf["data"]["train"]["max_matches"], conf["data"]["train"]["clean_inliers"])
+            batch = complete_batch(
+                batch,
+                streams,
+                step,
+                info.rank,
+                info.world_size,
+                device,
+                conf["data"]["train"]["max_matches"],
+                conf["data"]["train"]["clean_inliers"],
+            )
         losses, gnorm, finite = train_step(net, batch, loss_at(step), optimizer, params, tc["grad_clip"], info)
         total = losses["total"]
         if finite:
@@ -571,18 +704,27 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
             num_skipped += 1
             skipped_steps.append(step)
             if info.is_main:
-                LOGGER.warning("step %d: non-finite loss (%s) or gradient norm (%s) on some rank; optimizer step "
-                               "skipped (%d so far)", step, f"{total.item():.4g}", f"{gnorm.item():.4g}", num_skipped)
-                _append_jsonl(metrics_path, {"step": step, "type": "skipped", "loss": float(total.item()),
-                                             "grad_norm": float(gnorm.item())})
+                LOGGER.warning(
+                    "step %d: non-finite loss (%s) or gradient norm (%s) on some rank; optimizer step "
+                    "skipped (%d so far)",
+                    step,
+                    f"{total.item():.4g}",
+                    f"{gnorm.item():.4g}",
+                    num_skipped,
+                )
+                _append_jsonl(
+                    metrics_path,
+                    {"step": step, "type": "skipped", "loss": float(total.item()), "grad_norm": float(gnorm.item())},
+                )
         with warnings.catch_warnings():  # "scheduler.step() before optimizer.step()" after a skipped step
             warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler.step\(\)`")
             scheduler.step()
         step += 1
         pairs_log += tc["batch_size"]
         if step == start_step + 1 and model.compiled and info.is_main:
-            LOGGER.info("first step %.1f s (includes the one-time torch.compile of the NAC blocks)",
-                        time.time() - t_start)
+            LOGGER.info(
+                "first step %.1f s (includes the one-time torch.compile of the NAC blocks)", time.time() - t_start
+            )
         vals = torch.stack([total.detach(), losses["cls"], losses["model"], losses["noise"]]).double().cpu()
         if bool(torch.isfinite(vals).all()):
             sums += vals
@@ -606,10 +748,20 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
                 writer.add_scalar("train/pairs_per_s", pairs_per_s, step)
                 writer.add_scalar("train/skipped_steps", num_skipped, step)
             if info.is_main:
-                _append_jsonl(metrics_path, {"step": step, "type": "train", "loss": mean[0].item(),
-                                             "cls": mean[1].item(), "model": mean[2].item(),
-                                             "noise": mean[3].item(), "lr": lr, "grad_norm": float(gnorm),
-                                             "pairs_per_s": round(pairs_per_s, 3)})
+                _append_jsonl(
+                    metrics_path,
+                    {
+                        "step": step,
+                        "type": "train",
+                        "loss": mean[0].item(),
+                        "cls": mean[1].item(),
+                        "model": mean[2].item(),
+                        "noise": mean[3].item(),
+                        "lr": lr,
+                        "grad_norm": float(gnorm),
+                        "pairs_per_s": round(pairs_per_s, 3),
+                    },
+                )
             post = {"loss": f"{mean[0]:.3f}", "lr": f"{lr:.1e}", "pairs/s": f"{pairs_per_s:.1f}"}
             if last_val:
                 post["val_mAP5"] = f"{last_val['mAP@5']:.3f}"
@@ -621,8 +773,11 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
 
         if val_batches and ((tc["val_every"] and step % tc["val_every"] == 0) or step == tc["steps"]):
             last_val = run_validation()
-        if info.enabled and conf["data"]["val"]["sources"] and (
-                (tc["val_every"] and step % tc["val_every"] == 0) or step == tc["steps"]):
+        if (
+            info.enabled
+            and conf["data"]["val"]["sources"]
+            and ((tc["val_every"] and step % tc["val_every"] == 0) or step == tc["steps"])
+        ):
             ddp.barrier(info)  # the other ranks wait for rank 0's validation
         if step % tc["checkpoint_every"] == 0 and step < tc["steps"]:
             save_last()
@@ -633,35 +788,63 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
 
     save_last(final=True)
     summary: dict[str, Any] = {
-        "name": conf["name"], "steps": step, "start_step": start_step,
-        "steps_this_run": step - start_step, "wall_time_s": round(wall, 2),
+        "name": conf["name"],
+        "steps": step,
+        "start_step": start_step,
+        "steps_this_run": step - start_step,
+        "wall_time_s": round(wall, 2),
         "pairs_per_s": round((step - start_step) * tc["batch_size"] / max(wall, 1e-9), 3),
-        "batch_size": tc["batch_size"], "world_size": info.world_size, "device": str(device),
-        "precision": tc["precision"], "compiled": model.compiled,
-        "num_skipped": num_skipped, "skipped_steps": skipped_steps[:1000],
-        "best": best, "final_val": last_val, "peak_rss_mb": round(_peak_rss_mb(), 1),
-        "num_parameters": model.num_parameters(), "torch": torch.__version__,
+        "batch_size": tc["batch_size"],
+        "world_size": info.world_size,
+        "device": str(device),
+        "precision": tc["precision"],
+        "compiled": model.compiled,
+        "num_skipped": num_skipped,
+        "skipped_steps": skipped_steps[:1000],
+        "best": best,
+        "final_val": last_val,
+        "peak_rss_mb": round(_peak_rss_mb(), 1),
+        "num_parameters": model.num_parameters(),
+        "torch": torch.__version__,
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {platform.system()}",
-        "out_dir": str(out), "last": str(last_path),
+        "out_dir": str(out),
+        "last": str(last_path),
         "best_checkpoint": str(out / ckpt.BEST) if (out / ckpt.BEST).is_file() else None,
     }
     if info.is_main:
         from nacnet.pretrained import save_weights
 
-        meta = {"name": conf["name"], "steps": step, "batch_size": tc["batch_size"],
-                "final_val": last_val, "best": best, "num_skipped": num_skipped,
-                "config": conf}
+        meta = {
+            "name": conf["name"],
+            "steps": step,
+            "batch_size": tc["batch_size"],
+            "final_val": last_val,
+            "best": best,
+            "num_skipped": num_skipped,
+            "config": conf,
+        }
         summary["weights"] = str(save_weights(export_model(model), out / "weights.pt", meta=meta))
         if ema is not None and ema.n_averaged > 0:
-            summary["ema_weights"] = str(save_weights(export_model(ema.module), out / "ema.pt",
-                                                      meta={**meta, "ema_decay": tc["ema_decay"]}))
+            summary["ema_weights"] = str(
+                save_weights(export_model(ema.module), out / "ema.pt", meta={**meta, "ema_decay": tc["ema_decay"]})
+            )
         if writer is not None:
             writer.close()
         tmp = out / ".summary.json.tmp"
         tmp.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
         os.replace(tmp, out / "summary.json")
-        LOGGER.info("done: %d steps (%d this run) in %.1fs, %.2f pairs/s, %d skipped step(s), best %s=%s at "
-                    "step %s, peak RSS %.0f MB", step, step - start_step, wall, summary["pairs_per_s"],
-                    num_skipped, best["metric"], best["value"], best["step"], summary["peak_rss_mb"])
+        LOGGER.info(
+            "done: %d steps (%d this run) in %.1fs, %.2f pairs/s, %d skipped step(s), best %s=%s at "
+            "step %s, peak RSS %.0f MB",
+            step,
+            step - start_step,
+            wall,
+            summary["pairs_per_s"],
+            num_skipped,
+            best["metric"],
+            best["value"],
+            best["step"],
+            summary["peak_rss_mb"],
+        )
     ddp.barrier(info)
     return summary

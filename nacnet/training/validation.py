@@ -21,7 +21,8 @@ over all validation pairs (plain keys) and per source (``<source>/mAP@5``, ...).
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -43,8 +44,9 @@ def _metrics(errors: np.ndarray, cls: list[dict[str, float]]) -> dict[str, float
 
 
 @torch.inference_mode()
-def predict_batches(model: torch.nn.Module, batches: Sequence[dict[str, Any]],
-                    device: torch.device) -> list[dict[str, Any]]:
+def predict_batches(
+    model: torch.nn.Module, batches: Sequence[dict[str, Any]], device: torch.device
+) -> list[dict[str, Any]]:
     """Per pair: ``name``, ``source``, ``error`` (deg), ``err_R``, ``err_t``, ``precision``,
     ``recall``, ``f1``, ``num_inliers``, ``outlier_confidence``, ``effective_matches``."""
     was_training = model.training
@@ -61,11 +63,19 @@ def predict_batches(model: torch.nn.Module, batches: Sequence[dict[str, Any]],
             conf = pred["confidence"].double().cpu().numpy()
             for i, n in enumerate(batch["num_matches"].tolist()):
                 c = classification_scores(inl[i, :n], labels[i, :n])
-                rows.append({"name": batch["name"][i], "source": batch["source"][i], "error": float(err[i]),
-                             "err_R": float(ev["err_R"][i]), "err_t": float(ev["err_t"][i]),
-                             "num_inliers": int(inl[i, :n].sum()),
-                             "outlier_confidence": float(conf[i, :n][~labels[i, :n].astype(bool)].sum()),
-                             "effective_matches": float(1.0 / max(float((conf[i, :n] ** 2).sum()), 1e-300)), **c})
+                rows.append(
+                    {
+                        "name": batch["name"][i],
+                        "source": batch["source"][i],
+                        "error": float(err[i]),
+                        "err_R": float(ev["err_R"][i]),
+                        "err_t": float(ev["err_t"][i]),
+                        "num_inliers": int(inl[i, :n].sum()),
+                        "outlier_confidence": float(conf[i, :n][~labels[i, :n].astype(bool)].sum()),
+                        "effective_matches": float(1.0 / max(float((conf[i, :n] ** 2).sum()), 1e-300)),
+                        **c,
+                    }
+                )
     finally:
         model.train(was_training)
     return rows

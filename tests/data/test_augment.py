@@ -8,8 +8,15 @@ import pytest
 import torch
 from helpers import essential_np, scene_np
 
-from nacnet.data.augment import (PER_MATCH_KEYS, Augment, random_subset, rotate_views, rotation_z, subset_matches,
-                                 swap_views)
+from nacnet.data.augment import (
+    PER_MATCH_KEYS,
+    Augment,
+    random_subset,
+    rotate_views,
+    rotation_z,
+    subset_matches,
+    swap_views,
+)
 from nacnet.data.sample import make_sample
 from nacnet.geometry import to_normalized, virtual_points
 
@@ -28,8 +35,8 @@ def _scene(seed: int = 0, n_exact: int = 60, n_noisy: int = 60, n_out: int = 60,
     (3D points of the exact inliers, camera 0)."""
     rng = np.random.default_rng(seed)
     x, R, t, X0 = scene_np(rng, n_exact + n_noisy + n_behind, noise=0.0, max_deg=25)
-    x[n_exact:n_exact + n_noisy] += 4e-4 * rng.normal(size=(n_noisy, 4))
-    Xb = -X0[n_exact + n_noisy:]  # behind camera 0: same view-0 ray direction, negative depth
+    x[n_exact : n_exact + n_noisy] += 4e-4 * rng.normal(size=(n_noisy, 4))
+    Xb = -X0[n_exact + n_noisy :]  # behind camera 0: same view-0 ray direction, negative depth
     Xb1 = Xb @ R.T + t
     behind = np.column_stack([Xb[:, :2] / Xb[:, 2:], Xb1[:, :2] / Xb1[:, 2:]])
     out = rng.uniform(-0.6, 0.6, (n_out, 4))
@@ -39,9 +46,19 @@ def _scene(seed: int = 0, n_exact: int = 60, n_noisy: int = 60, n_out: int = 60,
 
 def _sample(seed: int = 0, float64: bool = False):
     x, R, t, X0 = _scene(seed)
-    s = make_sample(R, t, kpts0=_to_pixels_np(x[:, :2], K0), kpts1=_to_pixels_np(x[:, 2:], K1), K0=K0, K1=K1,
-                    ratios=np.linspace(0.1, 1.0, len(x)), mutual=np.arange(len(x)) % 3 == 0,
-                    image_size0=(640, 480), image_size1=(600, 500), name="scene")
+    s = make_sample(
+        R,
+        t,
+        kpts0=_to_pixels_np(x[:, :2], K0),
+        kpts1=_to_pixels_np(x[:, 2:], K1),
+        K0=K0,
+        K1=K1,
+        ratios=np.linspace(0.1, 1.0, len(x)),
+        mutual=np.arange(len(x)) % 3 == 0,
+        image_size0=(640, 480),
+        image_size1=(600, 500),
+        name="scene",
+    )
     n_exact = len(X0)
     s["points3d"] = torch.from_numpy(np.concatenate([X0, np.full((len(x) - n_exact, 3), np.nan)]))
     if float64:
@@ -232,16 +249,28 @@ def test_augment_reproducible_and_noop():
     shared = Augment(rotate_prob=1.0, max_rotation_deg=60.0, rotation_mode="shared")(s, np.random.default_rng(1))
     Rz = shared["R"].numpy() @ np.linalg.inv(s["R"].numpy())  # Rz1 R Rz0^T R^-1 with Rz0 = Rz1
     assert np.isfinite(Rz).all()
-    ang0 = np.degrees(np.arctan2(*(shared["x"][0, :2].double().numpy()[::-1]))
-                      - np.arctan2(*(s["x"][0, :2].double().numpy()[::-1])))
-    ang1 = np.degrees(np.arctan2(*(shared["x"][0, 2:].double().numpy()[::-1]))
-                      - np.arctan2(*(s["x"][0, 2:].double().numpy()[::-1])))
+    ang0 = np.degrees(
+        np.arctan2(*(shared["x"][0, :2].double().numpy()[::-1])) - np.arctan2(*(s["x"][0, :2].double().numpy()[::-1]))
+    )
+    ang1 = np.degrees(
+        np.arctan2(*(shared["x"][0, 2:].double().numpy()[::-1])) - np.arctan2(*(s["x"][0, 2:].double().numpy()[::-1]))
+    )
     assert abs((ang0 - ang1 + 180) % 360 - 180) < 1e-3
 
 
-@pytest.mark.parametrize("kwargs", [dict(subset=(5, 2)), dict(subset=-1), dict(subset=(1, 2, 3)), dict(swap_prob=1.5),
-                                    dict(rotate_prob=-0.1), dict(max_rotation_deg=200.0),
-                                    dict(max_rotation_deg=float("nan")), dict(rotation_mode="both")])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(subset=(5, 2)),
+        dict(subset=-1),
+        dict(subset=(1, 2, 3)),
+        dict(swap_prob=1.5),
+        dict(rotate_prob=-0.1),
+        dict(max_rotation_deg=200.0),
+        dict(max_rotation_deg=float("nan")),
+        dict(rotation_mode="both"),
+    ],
+)
 def test_augment_rejects_bad_parameters(kwargs):
     with pytest.raises(ValueError):
         Augment(**kwargs)
@@ -280,7 +309,9 @@ def _project(X):
     return X[:, :2] / X[:, 2:]
 
 
-@pytest.mark.parametrize("tilts", [((0.0, 20.0), (90.0, -15.0)), ((45.0, 35.0), (200.0, 25.0)), ((10.0, 0.0), (0.0, 0.0))])
+@pytest.mark.parametrize(
+    "tilts", [((0.0, 20.0), (90.0, -15.0)), ((45.0, 35.0), (200.0, 25.0)), ((10.0, 0.0), (0.0, 0.0))]
+)
 def test_rotate_cameras_is_the_same_scene_seen_by_turned_cameras(tilts):
     """Independent reference: project the exact inliers' 3D points into the turned cameras."""
     from nacnet.data.augment import rotate_cameras, rotation_tilt

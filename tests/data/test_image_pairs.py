@@ -8,15 +8,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import require_shared
 import torch
+from conftest import require_shared
 from torch.utils.data import DataLoader
 
 from nacnet.data import matching as M
 from nacnet.data.image_pairs import ImagePairDataset, PairInfo, list_sets, read_pairs_file
 from nacnet.data.sample import collate
 
-DATA_ROOT = Path(os.environ.get("NACNET_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))  # as tests/conftest.py
+DATA_ROOT = Path(
+    os.environ.get("NACNET_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data")
+)  # as tests/conftest.py
 LUND = DATA_ROOT / "lund_door"
 needs_data = pytest.mark.usefixtures("needs_lund_door")  # skips, or fails under NACNET_REQUIRE_SHARED=1
 
@@ -34,6 +36,7 @@ def _line(path0="a.png", path1="b.png", rot=(0, 0), K0=_K, K1=_K, R=_R, t=(1.0, 
 
 
 # -------------------------------------------------------------------------- read_pairs_file
+
 
 def test_read_pairs_file_valid_with_comments(tmp_path):
     f = tmp_path / "pairs.txt"
@@ -124,6 +127,7 @@ def test_read_pairs_file_real_set():
 
 # -------------------------------------------------------------------------------- list_sets
 
+
 def test_list_sets(tmp_path):
     for name in ("b_set", "a_set"):
         (tmp_path / name).mkdir()
@@ -144,6 +148,7 @@ def test_list_sets_real():
 
 # --------------------------------------------------------------------------- ImagePairDataset
 
+
 @pytest.fixture(scope="module")
 def lund_ds(tmp_path_factory):
     """The first two lund_door pairs with a per-module cache (SIFT is paid once)."""
@@ -155,8 +160,23 @@ def lund_ds(tmp_path_factory):
     return ds, items, cache
 
 
-_KEYS = {"name", "x", "kpts0", "kpts1", "K0", "K1", "R", "t", "E", "labels", "x_clean", "ratios",
-         "mutual", "image_size0", "image_size1"}
+_KEYS = {
+    "name",
+    "x",
+    "kpts0",
+    "kpts1",
+    "K0",
+    "K1",
+    "R",
+    "t",
+    "E",
+    "labels",
+    "x_clean",
+    "ratios",
+    "mutual",
+    "image_size0",
+    "image_size1",
+}
 
 
 @needs_data

@@ -16,7 +16,9 @@ from conftest import require_shared
 
 from nacnet.data import matching as M
 
-DATA_ROOT = Path(os.environ.get("NACNET_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))  # as tests/conftest.py
+DATA_ROOT = Path(
+    os.environ.get("NACNET_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data")
+)  # as tests/conftest.py
 LUND = DATA_ROOT / "lund_door"
 needs_data = pytest.mark.usefixtures("needs_lund_door")  # skips, or fails under NACNET_REQUIRE_SHARED=1
 
@@ -57,6 +59,7 @@ def small_images(tmp_path_factory):
 
 
 # ------------------------------------------------------------------------------- load_image
+
 
 @needs_data
 def test_load_image_matches_opencv_reading(real_pair):
@@ -184,6 +187,7 @@ def test_load_image_downscales_and_keypoints_map_back(real_pair):
 
 # ------------------------------------------------------------------------------- detect_sift
 
+
 @needs_data
 def test_detect_sift_shapes_strongest_and_deterministic(real_pair):
     k0, d0 = real_pair["k0"], real_pair["d0"]
@@ -220,10 +224,16 @@ def test_detect_sift_no_keypoints_and_bad_input():
 
 # ------------------------------------------------------------------------- match_descriptors
 
+
 def _brute_force(d0: np.ndarray, d1: np.ndarray):
     d0, d1 = d0.astype(np.float64), d1.astype(np.float64)
-    D = np.concatenate([np.sqrt(((d0[i:i + 16, None, :] - d1[None, :, :]) ** 2).sum(-1))
-                        for i in range(0, len(d0), 16)]) if len(d0) else np.zeros((0, len(d1)))
+    D = (
+        np.concatenate(
+            [np.sqrt(((d0[i : i + 16, None, :] - d1[None, :, :]) ** 2).sum(-1)) for i in range(0, len(d0), 16)]
+        )
+        if len(d0)
+        else np.zeros((0, len(d1)))
+    )
     idx = D.argmin(1)
     s = np.sort(D, axis=1)
     ratio = s[:, 0] / s[:, 1] if d1.shape[0] > 1 else np.ones(d0.shape[0])
@@ -288,6 +298,7 @@ def test_match_descriptors_bad_input():
 
 
 # ------------------------------------------------------------------------------ match_images
+
 
 @needs_data
 def test_match_images_output_contract(real_pair):
@@ -360,6 +371,7 @@ def test_match_images_bad_arguments(tmp_path):
 
 
 # ------------------------------------------------------------------------------------ cache
+
 
 class _Counter:
     def __init__(self, fn):

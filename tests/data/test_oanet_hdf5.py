@@ -34,8 +34,11 @@ def _pair(rng: np.random.Generator):
     perm = rng.permutation(len(xs))
     n = len(xs)
     return {
-        "x": xs[perm], "R": R, "t": t * rng.uniform(0.5, 3.0),  # t stored unit in OANet; scaled here to test
-        "ratios": rng.uniform(0.3, 1.0, n), "mutual": rng.random(n) < 0.4,
+        "x": xs[perm],
+        "R": R,
+        "t": t * rng.uniform(0.5, 3.0),  # t stored unit in OANet; scaled here to test
+        "ratios": rng.uniform(0.3, 1.0, n),
+        "mutual": rng.random(n) < 0.4,
         "K0": np.array([[800.0, 0.0, 511.5], [0.0, 790.0, 383.5], [0.0, 0.0, 1.0]]),
         "K1": np.array([[700.0, 0.0, 320.0], [0.0, 700.0, 239.5], [0.0, 0.0, 1.0]]),
     }
@@ -64,7 +67,8 @@ def write_oanet(path, pairs, variant: str = "oanet", drop: tuple[str, ...] = ())
             arrays = {
                 "xs": x if alt else x.reshape(1, n, 4),
                 "ys": _symmetric_epipolar_np(E, x).reshape(n, 1),
-                "Rs": p["R"], "ts": t.reshape(3) if alt else t.reshape(3, 1),
+                "Rs": p["R"],
+                "ts": t.reshape(3) if alt else t.reshape(3, 1),
                 "ratios": p["ratios"].reshape(n, 1) if alt else p["ratios"],
                 "mutuals": (p["mutual"].astype(np.float64).reshape(1, n) if alt else p["mutual"].astype(np.float64)),
             }
@@ -86,8 +90,11 @@ def reference_labels(x: np.ndarray, R: np.ndarray, t: np.ndarray, thr: float = 3
     h1 = np.column_stack([c1, np.ones(len(x))])
     tu = t / np.linalg.norm(t)
     A = np.stack([h0 @ R.T, -h1], axis=-1)  # z0 R h0 - z1 h1 = -t
-    z = np.linalg.lstsq(A[0], -tu, rcond=None)[0] if len(x) == 1 else np.stack(
-        [np.linalg.lstsq(a, -tu, rcond=None)[0] for a in A])
+    z = (
+        np.linalg.lstsq(A[0], -tu, rcond=None)[0]
+        if len(x) == 1
+        else np.stack([np.linalg.lstsq(a, -tu, rcond=None)[0] for a in A])
+    )
     return (disp <= thr) & (z[:, 0] > 0) & (z[:, 1] > 0)
 
 
@@ -132,8 +139,17 @@ def test_items_follow_spec_and_layout(h5file, pairs, tmp_path):
         lab = s["labels"].numpy()
         E = s["E"].numpy()
         xc = s["x_clean"].double().numpy()[lab]
-        assert np.abs(np.einsum("ni,ij,nj->n", np.column_stack([xc[:, 2:], np.ones(len(xc))]), E,
-                                np.column_stack([xc[:, :2], np.ones(len(xc))]))).max() < 1e-6
+        assert (
+            np.abs(
+                np.einsum(
+                    "ni,ij,nj->n",
+                    np.column_stack([xc[:, 2:], np.ones(len(xc))]),
+                    E,
+                    np.column_stack([xc[:, :2], np.ones(len(xc))]),
+                )
+            ).max()
+            < 1e-6
+        )
 
 
 def test_cache_makes_second_epoch_free(h5file, tmp_path, monkeypatch):
@@ -297,17 +313,20 @@ def test_inconsistent_groups_and_pairs(tmp_path, pairs):
         ds[2]
 
 
-@pytest.mark.parametrize("key,data,match", [
-    ("xs", np.zeros((1, 5, 3)), r"'xs/0' has shape \(1, 5, 3\); expected \(1, N, 4\)"),
-    ("ratios", np.zeros(7), r"'ratios/0' has shape \(7,\); expected \(128,\)"),
-    ("mutuals", np.zeros((2, 64)), r"'mutuals/0' has shape \(2, 64\)"),
-    ("Rs", np.eye(4), r"'Rs/0' has shape \(4, 4\); expected \(3, 3\)"),
-    ("ts", np.zeros((3, 1)), r"'ts/0' is zero"),
-    ("f1s", np.array([1.0, 2.0, 3.0]), r"'f1s/0' has 3 values"),
-    ("cx2s", np.array([1.0, 2.0]), r"'cx2s/0' has shape \(2,\)"),
-    ("f2s", np.array([-5.0, 5.0]), r"focal lengths must be positive"),
-    ("xs", np.full((1, 128, 4), np.nan), r"'xs/0' holds non-finite values"),
-])
+@pytest.mark.parametrize(
+    "key,data,match",
+    [
+        ("xs", np.zeros((1, 5, 3)), r"'xs/0' has shape \(1, 5, 3\); expected \(1, N, 4\)"),
+        ("ratios", np.zeros(7), r"'ratios/0' has shape \(7,\); expected \(128,\)"),
+        ("mutuals", np.zeros((2, 64)), r"'mutuals/0' has shape \(2, 64\)"),
+        ("Rs", np.eye(4), r"'Rs/0' has shape \(4, 4\); expected \(3, 3\)"),
+        ("ts", np.zeros((3, 1)), r"'ts/0' is zero"),
+        ("f1s", np.array([1.0, 2.0, 3.0]), r"'f1s/0' has 3 values"),
+        ("cx2s", np.array([1.0, 2.0]), r"'cx2s/0' has shape \(2,\)"),
+        ("f2s", np.array([-5.0, 5.0]), r"focal lengths must be positive"),
+        ("xs", np.full((1, 128, 4), np.nan), r"'xs/0' holds non-finite values"),
+    ],
+)
 def test_wrong_shapes_name_file_key_and_pair(tmp_path, pairs, key, data, match):
     path = tmp_path / "bad.hdf5"
     write_oanet(path, pairs[:2])

@@ -71,9 +71,11 @@ def test_lund_reconstructs_and_agrees_with_true_gt(lund):
             errs.append(pose_check.pose_angles(p.R, p.t, gt[key].R, gt[key].t))
     assert len(errs) >= 0.8 * len(pairs)
     errs = np.array(errs)
-    print(f"pseudo-GT vs true GT on {len(errs)} pairs: rotation median {np.median(errs[:, 0]):.3f} max "
-          f"{errs[:, 0].max():.3f} deg, translation direction median {np.median(errs[:, 1]):.3f} max "
-          f"{errs[:, 1].max():.3f} deg")
+    print(
+        f"pseudo-GT vs true GT on {len(errs)} pairs: rotation median {np.median(errs[:, 0]):.3f} max "
+        f"{errs[:, 0].max():.3f} deg, translation direction median {np.median(errs[:, 1]):.3f} max "
+        f"{errs[:, 1].max():.3f} deg"
+    )
     assert errs[:, 0].max() < TOL_ROT_DEG
     assert errs[:, 1].max() < TOL_DIR_DEG
     verify = json.loads((out / "verify.json").read_text())
@@ -101,8 +103,21 @@ def test_set_is_read_by_benchmark_and_training(lund, tmp_path):
     from nacnet.training.data import build_source
 
     _, out, summary, _ = lund
-    rc = main(["benchmark", "--data", str(out), "--methods", "poselib", "--out", str(tmp_path / "bench"),
-               "--max-pairs", "3", "--no-progress", "--quiet"])
+    rc = main(
+        [
+            "benchmark",
+            "--data",
+            str(out),
+            "--methods",
+            "poselib",
+            "--out",
+            str(tmp_path / "bench"),
+            "--max-pairs",
+            "3",
+            "--no-progress",
+            "--quiet",
+        ]
+    )
     assert rc == 0
     assert (tmp_path / "bench" / "results.json").is_file()
     src = dict(SOURCE_SCHEMAS["image_pairs"], root=str(out.parent), sets=[out.name])
@@ -196,8 +211,16 @@ def test_sequential_matcher_and_hdf5(lund, tmp_path):
     for p in sorted((photos / "images").iterdir())[:6]:
         shutil.copy(p, folder / p.name)
     out = tmp_path / "seq_set"
-    s = build_photo_set(folder, out, matcher="sequential", max_side=256, hdf5=True, max_keypoints=500,
-                        progress=False, log=lambda m: None)
+    s = build_photo_set(
+        folder,
+        out,
+        matcher="sequential",
+        max_side=256,
+        hdf5=True,
+        max_keypoints=500,
+        progress=False,
+        log=lambda m: None,
+    )
     assert s.registered == 6 and s.kept > 0
     assert s.hdf5 == out / "seq_set-sift-500.hdf5"
     ds = OANetHDF5Dataset(s.hdf5)

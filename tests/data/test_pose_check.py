@@ -10,8 +10,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-
 from helpers import rotation_np
+
 from nacnet.data import pose_check
 
 K0 = np.array([[800.0, 0.0, 320.0], [0.0, 790.0, 240.0], [0.0, 0.0, 1.0]])
@@ -95,24 +95,29 @@ def test_compare_and_passes_against_a_known_estimate():
     assert not kept and why == "rotation differs from PoseLib's by 4.00 deg (> 2)"
     kept, why = pose_check.passes(dict(c, num_inliers=12), pose_check.CheckRule())
     assert not kept and why == "PoseLib found 12 inliers (< 30)"
-    failed = pose_check.compare(R, t, {"success": False, "R": None, "t": None, "num_inliers": 0, "reason": "x"},
-                                k0, k1, K0, K1)
+    failed = pose_check.compare(
+        R, t, {"success": False, "R": None, "t": None, "num_inliers": 0, "reason": "x"}, k0, k1, K0, K1
+    )
     assert failed["support"] == 120 and pose_check.passes(failed, pose_check.CheckRule()) == (
-        False, "no independent pose (x)")
+        False,
+        "no independent pose (x)",
+    )
 
 
 def test_too_few_matches_for_an_estimate():
     out = pose_check.estimate_pose(np.zeros((19, 2)), np.zeros((19, 2)), K0, K1)
-    assert out == {"success": False, "R": None, "t": None, "num_inliers": 0,
-                   "reason": "19 ratio-test matches (< 20)"}
+    assert out == {"success": False, "R": None, "t": None, "num_inliers": 0, "reason": "19 ratio-test matches (< 20)"}
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"min_support_ratio": 0.0}, "min_support_ratio"),
-    ({"max_err_R": -1.0}, "max_err_R"),
-    ({"max_err_t": 0.0}, "max_err_t"),
-    ({"min_inliers": 4}, "min_inliers: expected at least 5"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"min_support_ratio": 0.0}, "min_support_ratio"),
+        ({"max_err_R": -1.0}, "max_err_R"),
+        ({"max_err_t": 0.0}, "max_err_t"),
+        ({"min_inliers": 4}, "min_inliers: expected at least 5"),
+    ],
+)
 def test_check_rule_rejects_bad_values(kwargs, match):
     with pytest.raises(ValueError, match=match):
         pose_check.CheckRule(**kwargs)

@@ -36,8 +36,11 @@ def set_folder(tmp_path_factory) -> Path:
     (root / "images").mkdir()
     for name in IMAGES:
         shutil.copy(src / "images" / name, root / "images" / name)
-    lines = [ln for ln in (src / "pairs.txt").read_text().splitlines()
-             if ln.split() and Path(ln.split()[0]).name in IMAGES and Path(ln.split()[1]).name in IMAGES]
+    lines = [
+        ln
+        for ln in (src / "pairs.txt").read_text().splitlines()
+        if ln.split() and Path(ln.split()[0]).name in IMAGES and Path(ln.split()[1]).name in IMAGES
+    ]
     assert len(lines) == 3
     (root / "pairs.txt").write_text("\n".join(lines) + "\n")
     return root
@@ -58,17 +61,20 @@ def build_model(set_folder: Path, out: Path, width: int | None = None, n_points:
     rng = np.random.default_rng(0)
     d = np.linalg.norm(poses[1][:3, 3])
     m = 6 * (n_points + extra_12)
-    X = np.column_stack([rng.uniform(-0.2, 0.2, m), rng.uniform(-0.3, 0.3, m), np.ones(m)]) * rng.uniform(4 * d, 8 * d, (m, 1))
+    X = np.column_stack([rng.uniform(-0.2, 0.2, m), rng.uniform(-0.3, 0.3, m), np.ones(m)]) * rng.uniform(
+        4 * d, 8 * d, (m, 1)
+    )
     uv = [cam.img_from_cam(X @ T[:3, :3].T + T[:3, 3]) for T in poses]
     inside = np.all([(u[:, 0] > 0) & (u[:, 0] < w) & (u[:, 1] > 0) & (u[:, 1] < h) for u in uv], axis=0)
     idx = np.flatnonzero(inside)[: n_points + extra_12]
     assert len(idx) == n_points + extra_12
     for k, (name, T) in enumerate(zip(IMAGES, poses), start=1):
-        rec.add_image_with_trivial_frame(pycolmap.Image(name=name, keypoints=uv[k - 1][idx], camera_id=1, image_id=k),
-                                         pycolmap.Rigid3d(T[:3, :]))
+        rec.add_image_with_trivial_frame(
+            pycolmap.Image(name=name, keypoints=uv[k - 1][idx], camera_id=1, image_id=k), pycolmap.Rigid3d(T[:3, :])
+        )
     for j, pid in enumerate(idx):
         track = pycolmap.Track()
-        for k in ((1, 2, 3) if j < n_points else (1, 2)):
+        for k in (1, 2, 3) if j < n_points else (1, 2):
             track.add_element(k, j)
         rec.add_point3D(X[pid], track)
     out.mkdir(parents=True, exist_ok=True)
@@ -113,8 +119,19 @@ def test_prepare_pairs_layout_and_content(prepared, set_folder, capsys):
             g = {k: f[k][str(i)][()] for k in OANET_KEYS}
             n = g["xs"].shape[1]
             assert g["xs"].shape == (1, n, 4) and 1000 < n <= 2000
-            expected = {"ys": (n, 1), "Rs": (3, 3), "ts": (3, 1), "ratios": (n,), "mutuals": (n,), "cx1s": (1,),
-                        "cy1s": (1,), "cx2s": (1,), "cy2s": (1,), "f1s": (2,), "f2s": (2,)}
+            expected = {
+                "ys": (n, 1),
+                "Rs": (3, 3),
+                "ts": (3, 1),
+                "ratios": (n,),
+                "mutuals": (n,),
+                "cx1s": (1,),
+                "cy1s": (1,),
+                "cx2s": (1,),
+                "cy2s": (1,),
+                "f1s": (2,),
+                "f2s": (2,),
+            }
             for k, shape in expected.items():
                 assert g[k].shape == shape and g[k].dtype == np.float32, k
             # independent: normalization with numpy, GT from pairs.txt, epipolar distance in numpy
@@ -135,10 +152,12 @@ def test_prepare_pairs_layout_and_content(prepared, set_folder, capsys):
             np.testing.assert_allclose(g["ys"][:, 0], ys, rtol=1e-3, atol=1e-9)
             np.testing.assert_allclose(g["ratios"], m["ratios"])
             np.testing.assert_array_equal(g["mutuals"], m["mutual"].astype(np.float32))
-            np.testing.assert_allclose([g["cx1s"][0], g["cy1s"][0], *g["f1s"]],
-                                       [p.K0[0, 2], p.K0[1, 2], p.K0[0, 0], p.K0[1, 1]], rtol=1e-6)
-            np.testing.assert_allclose([g["cx2s"][0], g["cy2s"][0], *g["f2s"]],
-                                       [p.K1[0, 2], p.K1[1, 2], p.K1[0, 0], p.K1[1, 1]], rtol=1e-6)
+            np.testing.assert_allclose(
+                [g["cx1s"][0], g["cy1s"][0], *g["f1s"]], [p.K0[0, 2], p.K0[1, 2], p.K0[0, 0], p.K0[1, 1]], rtol=1e-6
+            )
+            np.testing.assert_allclose(
+                [g["cx2s"][0], g["cy2s"][0], *g["f2s"]], [p.K1[0, 2], p.K1[1, 2], p.K1[0, 0], p.K1[1, 1]], rtol=1e-6
+            )
 
 
 def test_prepared_file_reads_back_with_the_dataset(prepared):
@@ -159,8 +178,21 @@ def test_prepared_file_reads_back_with_the_dataset(prepared):
 def test_prepare_colmap_matches_the_pairs_route(prepared, set_folder, tmp_path, capsys):
     model = build_model(set_folder, tmp_path / "sparse" / "0", extra_12=30)
     out = tmp_path / "colmap.hdf5"
-    rc = cli_main(["prepare", "--from", "colmap", str(model), "--images", str(set_folder / "images"),
-                   "--out", str(out), "--min-covisibility", "100", "--no-progress"])
+    rc = cli_main(
+        [
+            "prepare",
+            "--from",
+            "colmap",
+            str(model),
+            "--images",
+            str(set_folder / "images"),
+            "--out",
+            str(out),
+            "--min-covisibility",
+            "100",
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     assert "wrote 3 pairs" in capsys.readouterr().out
     with h5py.File(prepared) as a, h5py.File(out) as b:
@@ -174,9 +206,26 @@ def test_prepare_colmap_matches_the_pairs_route(prepared, set_folder, tmp_path, 
     assert len(OANetHDF5Dataset(out, cache=False)) == 3
     # per-image limit: each image in at most one pair -> only the most co-visible pair 1-2
     out1 = tmp_path / "one.hdf5"
-    assert cli_main(["prepare", "--from", "colmap", str(model), "--images", str(set_folder / "images"),
-                     "--out", str(out1), "--min-covisibility", "100", "--max-pairs-per-image", "1",
-                     "--no-progress"]) == 0
+    assert (
+        cli_main(
+            [
+                "prepare",
+                "--from",
+                "colmap",
+                str(model),
+                "--images",
+                str(set_folder / "images"),
+                "--out",
+                str(out1),
+                "--min-covisibility",
+                "100",
+                "--max-pairs-per-image",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     with h5py.File(out1) as f:
         assert len(f["xs"]) == 1 and f["pair_names"][0] in (b"DSC_0001.jpg DSC_0002.jpg", "DSC_0001.jpg DSC_0002.jpg")
 
@@ -198,8 +247,9 @@ def test_colmap_helpers_against_formulas():
     rec = pycolmap.Reconstruction()
     rec.add_camera_with_trivial_rig(cam)
     for k in range(1, 5):
-        rec.add_image_with_trivial_frame(pycolmap.Image(name=f"{k}.jpg", keypoints=np.zeros((20, 2)), camera_id=1,
-                                                        image_id=k), pycolmap.Rigid3d())
+        rec.add_image_with_trivial_frame(
+            pycolmap.Image(name=f"{k}.jpg", keypoints=np.zeros((20, 2)), camera_id=1, image_id=k), pycolmap.Rigid3d()
+        )
     tracks = [(1, 2, 3)] * 5 + [(1, 2)] * 4 + [(3, 4)] * 7 + [(2, 4)] * 2
     used: Counter = Counter()
     for tr in tracks:
@@ -226,26 +276,53 @@ def test_prepare_errors(prepared, set_folder, tmp_path, capsys):
     assert rc == 2 and "output exists" in err and "--overwrite" in err
     rc, err = run("--from", "colmap", str(set_folder), "--out", str(tmp_path / "a.hdf5"))
     assert rc == 2 and "--images" in err
-    rc, err = run("--from", "colmap", str(tmp_path / "nope"), "--images", str(set_folder / "images"),
-                  "--out", str(tmp_path / "a.hdf5"))
+    rc, err = run(
+        "--from",
+        "colmap",
+        str(tmp_path / "nope"),
+        "--images",
+        str(set_folder / "images"),
+        "--out",
+        str(tmp_path / "a.hdf5"),
+    )
     assert rc == 2 and "model folder not found" in err
-    rc, err = run("--from", "colmap", str(set_folder), "--images", str(set_folder / "images"),
-                  "--out", str(tmp_path / "a.hdf5"))
+    rc, err = run(
+        "--from", "colmap", str(set_folder), "--images", str(set_folder / "images"), "--out", str(tmp_path / "a.hdf5")
+    )
     assert rc == 2 and "not a COLMAP model folder" in err
     rc, err = run("--from", "pairs", str(tmp_path / "nope"), "--out", str(tmp_path / "a.hdf5"))
     assert rc == 2 and "not found" in err
     rc, err = run("--from", "pairs", str(set_folder), "--out", str(tmp_path / "no" / "dir" / "a.hdf5"))
     assert rc == 2 and "output folder does not exist" in err
     model = build_model(set_folder, tmp_path / "m684", width=684)
-    rc, err = run("--from", "colmap", str(model), "--images", str(set_folder / "images"),
-                  "--out", str(tmp_path / "b.hdf5"), "--min-covisibility", "10")
+    rc, err = run(
+        "--from",
+        "colmap",
+        str(model),
+        "--images",
+        str(set_folder / "images"),
+        "--out",
+        str(tmp_path / "b.hdf5"),
+        "--min-covisibility",
+        "10",
+    )
     assert rc == 2 and "685x1024 px but its COLMAP camera is 684x1024" in err
     model = build_model(set_folder, tmp_path / "m", n_points=20)
-    rc, err = run("--from", "colmap", str(model), "--images", str(set_folder / "images"),
-                  "--out", str(tmp_path / "c.hdf5"))
+    rc, err = run(
+        "--from", "colmap", str(model), "--images", str(set_folder / "images"), "--out", str(tmp_path / "c.hdf5")
+    )
     assert rc == 2 and "no image pair shares at least 50 3D points" in err
-    rc, err = run("--from", "colmap", str(model), "--images", str(tmp_path), "--out", str(tmp_path / "c.hdf5"),
-                  "--min-covisibility", "10")
+    rc, err = run(
+        "--from",
+        "colmap",
+        str(model),
+        "--images",
+        str(tmp_path),
+        "--out",
+        str(tmp_path / "c.hdf5"),
+        "--min-covisibility",
+        "10",
+    )
     assert rc == 2 and "not found under" in err
     assert not any(p.name.endswith(".tmp") for p in tmp_path.iterdir())
 
@@ -270,8 +347,16 @@ def test_writer_is_atomic(tmp_path):
     rng = np.random.default_rng(0)
 
     def record(i):
-        return PairRecord(x=rng.uniform(-1, 1, (10, 4)), R=np.eye(3), t=np.array([1.0, 0, 0]), ratios=np.ones(10),
-                          mutual=np.zeros(10, bool), K0=np.eye(3), K1=np.eye(3), name=f"p{i}")
+        return PairRecord(
+            x=rng.uniform(-1, 1, (10, 4)),
+            R=np.eye(3),
+            t=np.array([1.0, 0, 0]),
+            ratios=np.ones(10),
+            mutual=np.zeros(10, bool),
+            K0=np.eye(3),
+            K1=np.eye(3),
+            name=f"p{i}",
+        )
 
     def failing():
         yield record(0)

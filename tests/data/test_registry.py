@@ -22,8 +22,7 @@ pytest.importorskip("pycolmap")
 
 from nacnet.data.image_pairs import read_pairs_file  # noqa: E402
 from nacnet.data.photos import build_photo_set  # noqa: E402
-from nacnet.data.registry import (KINDS, build_scene, default_registry, export_entry,  # noqa: E402
-                                  load_registry)
+from nacnet.data.registry import KINDS, build_scene, default_registry, export_entry, load_registry  # noqa: E402
 
 NUM_IMAGES = 5
 MAX_SIDE = 320
@@ -113,8 +112,19 @@ def test_cli_model_reuse(sfm_and_registry, tmp_path, monkeypatch):
 
     photos, sfm, reg = sfm_and_registry
     _no_sfm(monkeypatch)
-    rc = main(["prepare", "--from", "photos", str(photos), "--out", str(tmp_path / "s"),
-               "--model", str(reg / "scenes" / "lund5"), "--no-progress"])
+    rc = main(
+        [
+            "prepare",
+            "--from",
+            "photos",
+            str(photos),
+            "--out",
+            str(tmp_path / "s"),
+            "--model",
+            str(reg / "scenes" / "lund5"),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     assert (tmp_path / "s" / "pairs.txt").read_text() == (sfm / "pairs.txt").read_text()
 
@@ -149,8 +159,8 @@ def test_committed_scene_rebuilds_without_sfm(tmp_path, monkeypatch):
     recorded at export, and images readable in the orientation of their K."""
     import cv2
     import pycolmap
-
     from conftest import SHARED_DATA
+
     from nacnet.data.pose_check import pose_angles
     from nacnet.data.registry import read_entry
 

@@ -20,14 +20,21 @@ def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     img = np.zeros((h, w, 3), np.float32)
     for cells, amp in ((4, 90.0), (12, 60.0), (40, 40.0)):
-        img += amp * cv2.resize(rng.standard_normal((cells, cells * w // h, 3)).astype(np.float32), (w, h),
-                                interpolation=cv2.INTER_CUBIC)
+        img += amp * cv2.resize(
+            rng.standard_normal((cells, cells * w // h, 3)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC
+        )
     return np.clip(img + 128, 0, 255).astype(np.uint8)
 
 
 # no photometric change (for exact comparisons)
-IDENTITY = {"exposure": (1.0, 1.0), "gamma": (1.0, 1.0), "color_gain": (1.0, 1.0), "blur_prob": 0.0,
-            "noise_sigma": (0.0, 0.0), "jpeg_prob": 0.0}
+IDENTITY = {
+    "exposure": (1.0, 1.0),
+    "gamma": (1.0, 1.0),
+    "color_gain": (1.0, 1.0),
+    "blur_prob": 0.0,
+    "noise_sigma": (0.0, 0.0),
+    "jpeg_prob": 0.0,
+}
 
 
 def _plane_scene():
@@ -70,8 +77,16 @@ def test_one_plane_view_equals_warp_perspective():
 
 
 def _scene_pair(seed: int = 3, **conf):
-    cfg = rd.RenderedConfig(**{"size0": (200, 200), "max_keypoints": 400, "num_foreground": (2, 3),
-                                      "baseline_range": (0.2, 1.0), "min_true_inliers": 0, **conf})
+    cfg = rd.RenderedConfig(
+        **{
+            "size0": (200, 200),
+            "max_keypoints": 400,
+            "num_foreground": (2, 3),
+            "baseline_range": (0.2, 1.0),
+            "min_true_inliers": 0,
+            **conf,
+        }
+    )
     photo = _texture(240, 320, seed=11)
     for k in range(20):
         s = rd.render_pair(np.random.default_rng([seed, k]), photo, cfg, return_scene=True)
@@ -100,7 +115,7 @@ def test_labels_equal_brute_force_reprojection():
         ix, iy = math.floor(x), math.floor(y)
         if not (0 <= ix < w0 - 1 and 0 <= iy < h0 - 1):
             continue
-        q = d0[iy:iy + 2, ix:ix + 2]
+        q = d0[iy : iy + 2, ix : ix + 2]
         if q.max() > q.min() * 1.02:
             continue  # at a depth discontinuity the keypoint's depth is ambiguous
         fx, fy = x - ix, y - iy
@@ -129,18 +144,35 @@ def test_labels_equal_brute_force_reprojection():
 
 def test_poselib_on_true_inliers_recovers_the_drawn_pose():
     poselib = pytest.importorskip("poselib")
-    s = _scene_pair(seed=5, **IDENTITY, size0=(480, 480), max_keypoints=1500, fov_deg=(40.0, 45.0), baseline_range=(0.5, 1.0), true_match_px=1.0)
+    s = _scene_pair(
+        seed=5,
+        **IDENTITY,
+        size0=(480, 480),
+        max_keypoints=1500,
+        fov_deg=(40.0, 45.0),
+        baseline_range=(0.5, 1.0),
+        true_match_px=1.0,
+    )
     good = (s["labels"] & s["true_match"]).numpy()
     k0 = s["kpts0"].double().numpy()[good]
     k1 = s["kpts1"].double().numpy()[good]
 
     def cam(K, size):
-        return {"model": "PINHOLE", "width": int(size[0]), "height": int(size[1]),
-                "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+        return {
+            "model": "PINHOLE",
+            "width": int(size[0]),
+            "height": int(size[1]),
+            "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+        }
 
-    pose, _info = poselib.estimate_relative_pose(k0, k1, cam(s["K0"].numpy(), s["image_size0"]),
-                                                cam(s["K1"].numpy(), s["image_size1"]),
-                                                {"max_epipolar_error": 1.0, "seed": 0}, {})
+    pose, _info = poselib.estimate_relative_pose(
+        k0,
+        k1,
+        cam(s["K0"].numpy(), s["image_size0"]),
+        cam(s["K1"].numpy(), s["image_size1"]),
+        {"max_epipolar_error": 1.0, "seed": 0},
+        {},
+    )
     R_est, t_est = np.asarray(pose.R), np.asarray(pose.t)
     R, t = s["R"].numpy(), s["t"].numpy()
     rot_err = rd.rotation_angle_deg(R_est @ R.T)
@@ -163,12 +195,14 @@ def test_foreground_patch_hides_the_background():
     # the square moves by f t / z = 0.15 f px to the left, the background by half that
     s_fg, s_bg = f * 0.3 / 1.0, f * 0.3 / 2.0
     fg1 = np.zeros((h, w), bool)
-    fg1[31:58, math.ceil(45 - s_fg) + 1:math.floor(74 - s_fg)] = True
+    fg1[31:58, math.ceil(45 - s_fg) + 1 : math.floor(74 - s_fg)] = True
     assert (out["image"][fg1] == 220).all()  # the square is in front where it moved
     assert np.allclose(out["depth1"][fg1], 1.0, atol=1e-6)
     # background points behind the square in view 1 (between its new and old places) are hidden
-    kp0 = np.array([[x, 45.0] for x in range(int(45 - s_fg + s_bg) + 2, int(74 - s_fg + s_bg) - 1)
-                    if not 44 <= x <= 75], np.float64)
+    kp0 = np.array(
+        [[x, 45.0] for x in range(int(45 - s_fg + s_bg) + 2, int(74 - s_fg + s_bg) - 1) if not 44 <= x <= 75],
+        np.float64,
+    )
     assert len(kp0) >= 3
     tc = rd.true_correspondences(kp0, kp0, depth, out["depth1"], K, K, R, t, (w, h))
     assert not tc["visible"].any()
@@ -178,7 +212,7 @@ def test_foreground_patch_hides_the_background():
     assert rd.true_correspondences(kp0, kp0, flat, out_flat["depth1"], K, K, R, t, (w, h))["visible"].all()
     # disoccluded background (seen in view 1, hidden behind the square in view 0) is filler
     dis = np.zeros((h, w), bool)
-    dis[35:55, int(75 - s_fg) + 2:int(75 - s_bg) - 2] = True
+    dis[35:55, int(75 - s_fg) + 2 : int(75 - s_bg) - 2] = True
     assert dis.any() and not out["visible"][dis].any()
 
 

@@ -47,29 +47,33 @@ def _arrays(seed, **conf):
 
 # ----------------------------------------------------------------------------- config
 
-@pytest.mark.parametrize("bad, field", [
-    (dict(inlier_ratio=(0.0, 0.5)), "inlier_ratio"),
-    (dict(inlier_ratio=(0.5, 1.2)), "inlier_ratio"),
-    (dict(inlier_ratio=(0.8, 0.5)), "inlier_ratio"),
-    (dict(focal_range=(0.0, 1000.0)), "focal_range"),
-    (dict(focal_range=(-5.0, 1000.0)), "focal_range"),
-    (dict(num_matches=(0, 10)), "num_matches"),
-    (dict(num_matches=(10.5, 20)), "num_matches"),
-    (dict(max_rotation_deg=-1.0), "max_rotation_deg"),
-    (dict(noise_sigma_px=(-1.0, 1.0)), "noise_sigma_px"),
-    (dict(noise_dof=0.0), "noise_dof"),
-    (dict(image_sizes=()), "image_sizes"),
-    (dict(image_sizes=((640,),)), "image_sizes"),
-    (dict(outlier_mix={"uniforn": 1.0}), "outlier_mix"),
-    (dict(outlier_mix={"uniform": 0.0}), "outlier_mix"),
-    (dict(outlier_mix={"uniform": -1.0}), "outlier_mix"),
-    (dict(portrait_prob=1.5), "portrait_prob"),
-    (dict(depth_range=(2.0, 5.0)), "depth_range"),
-    (dict(baseline_range=(0.0, 1.0)), "baseline_range"),
-    (dict(near_epipolar_side="front"), "near_epipolar_side"),
-    (dict(focal_range=(3000.0, 4000.0), fov_range_deg=(60.0, 90.0)), "focal"),
-    (dict(inlier_ratio="high"), "inlier_ratio"),
-])
+
+@pytest.mark.parametrize(
+    "bad, field",
+    [
+        (dict(inlier_ratio=(0.0, 0.5)), "inlier_ratio"),
+        (dict(inlier_ratio=(0.5, 1.2)), "inlier_ratio"),
+        (dict(inlier_ratio=(0.8, 0.5)), "inlier_ratio"),
+        (dict(focal_range=(0.0, 1000.0)), "focal_range"),
+        (dict(focal_range=(-5.0, 1000.0)), "focal_range"),
+        (dict(num_matches=(0, 10)), "num_matches"),
+        (dict(num_matches=(10.5, 20)), "num_matches"),
+        (dict(max_rotation_deg=-1.0), "max_rotation_deg"),
+        (dict(noise_sigma_px=(-1.0, 1.0)), "noise_sigma_px"),
+        (dict(noise_dof=0.0), "noise_dof"),
+        (dict(image_sizes=()), "image_sizes"),
+        (dict(image_sizes=((640,),)), "image_sizes"),
+        (dict(outlier_mix={"uniforn": 1.0}), "outlier_mix"),
+        (dict(outlier_mix={"uniform": 0.0}), "outlier_mix"),
+        (dict(outlier_mix={"uniform": -1.0}), "outlier_mix"),
+        (dict(portrait_prob=1.5), "portrait_prob"),
+        (dict(depth_range=(2.0, 5.0)), "depth_range"),
+        (dict(baseline_range=(0.0, 1.0)), "baseline_range"),
+        (dict(near_epipolar_side="front"), "near_epipolar_side"),
+        (dict(focal_range=(3000.0, 4000.0), fov_range_deg=(60.0, 90.0)), "focal"),
+        (dict(inlier_ratio="high"), "inlier_ratio"),
+    ],
+)
 def test_config_rejects_bad_values(bad, field):
     with pytest.raises(ValueError, match=field):
         SyntheticConfig(**bad)
@@ -90,6 +94,7 @@ def test_config_from_dict_and_unknown_keys():
 
 
 # ----------------------------------------------------------------------------- geometry
+
 
 @pytest.mark.parametrize("seed", range(6))
 def test_clean_inliers_are_exact_projections_and_epipolar(seed):
@@ -122,8 +127,10 @@ def test_noise_sigma_matches_config():
         inl = a["gen_inlier"]
         X0 = a["points3d"][inl]
         # keypoints clipped at the image border are not pure noise: skip those near the border
-        for k, X, K, (w, h) in (("kpts0", X0, a["K0"], a["image_size0"]),
-                                ("kpts1", X0 @ a["R"].T + a["t"], a["K1"], a["image_size1"])):
+        for k, X, K, (w, h) in (
+            ("kpts0", X0, a["K0"], a["image_size0"]),
+            ("kpts1", X0 @ a["R"].T + a["t"], a["K1"], a["image_size1"]),
+        ):
             p = _project(X, K)
             far = (p[:, 0] > 10) & (p[:, 0] < w - 11) & (p[:, 1] > 10) & (p[:, 1] < h - 11)
             res.append((a[k][inl] - p)[far])
@@ -171,6 +178,7 @@ def test_rotation_and_intrinsics_within_ranges():
 
 # ----------------------------------------------------------------------------- outliers
 
+
 def test_outlier_share_and_kind_mix():
     mix = {"uniform": 0.3, "near_epipolar": 0.2, "clustered": 0.2, "repeated": 0.2, "near_miss": 0.1}
     counts = np.zeros(len(GEN_KINDS))
@@ -211,8 +219,9 @@ def _cheirality_cv2(a, sel):
 
 
 def test_near_epipolar_outliers_on_the_line_but_displaced():
-    cfg = SyntheticConfig(noise_sigma_px=(0.0, 0.0), outlier_mix={"near_epipolar": 1.0},
-                          inlier_ratio=(0.3, 0.3), num_matches=(600, 600))
+    cfg = SyntheticConfig(
+        noise_sigma_px=(0.0, 0.0), outlier_mix={"near_epipolar": 1.0}, inlier_ratio=(0.3, 0.3), num_matches=(600, 600)
+    )
     agree = total = 0
     for seed in range(6):
         s = generate_pair(np.random.default_rng(seed), cfg)
@@ -234,8 +243,13 @@ def test_near_epipolar_outliers_on_the_line_but_displaced():
 
 
 def test_near_epipolar_behind_is_labelled_outlier():
-    cfg = SyntheticConfig(noise_sigma_px=(0.0, 0.0), outlier_mix={"near_epipolar": 1.0},
-                          near_epipolar_side="behind", inlier_ratio=(0.3, 0.3), num_matches=(600, 600))
+    cfg = SyntheticConfig(
+        noise_sigma_px=(0.0, 0.0),
+        outlier_mix={"near_epipolar": 1.0},
+        near_epipolar_side="behind",
+        inlier_ratio=(0.3, 0.3),
+        num_matches=(600, 600),
+    )
     n_ne = n_lab = 0
     for seed in range(5):
         s = generate_pair(np.random.default_rng(seed), cfg)
@@ -250,8 +264,12 @@ def test_near_epipolar_behind_is_labelled_outlier():
 
 
 def test_near_miss_repeated_clustered():
-    cfg = SyntheticConfig(noise_sigma_px=(0.0, 0.0), inlier_ratio=(0.2, 0.2), num_matches=(1000, 1000),
-                          outlier_mix={"near_miss": 1.0, "repeated": 1.0, "clustered": 1.0})
+    cfg = SyntheticConfig(
+        noise_sigma_px=(0.0, 0.0),
+        inlier_ratio=(0.2, 0.2),
+        num_matches=(1000, 1000),
+        outlier_mix={"near_miss": 1.0, "repeated": 1.0, "clustered": 1.0},
+    )
     for seed in range(4):
         s = generate_pair(np.random.default_rng(seed), cfg)
         a = generate_arrays(np.random.default_rng(seed), cfg)
@@ -263,7 +281,7 @@ def test_near_miss_repeated_clustered():
         r = np.abs(np.einsum("ni,ij,nj->n", x1, E, x0))
         g1 = np.linalg.norm((x0 @ E.T)[:, :2], axis=1)
         g0 = np.linalg.norm((x1 @ E)[:, :2], axis=1)
-        mean_disp = r * (g0 + g1) / (2 * (g0 ** 2 + g1 ** 2)) / 3e-3
+        mean_disp = r * (g0 + g1) / (2 * (g0**2 + g1**2)) / 3e-3
         assert nm.sum() > 0 and mean_disp.min() > 1.3 and mean_disp.max() < 5.5
         assert not labels[nm].any()
         # repeated: kpts1 = true projection + a shift of the configured length
@@ -283,14 +301,33 @@ def test_near_miss_repeated_clustered():
 
 # ----------------------------------------------------------------------------- labels, ratios
 
+
 def test_sample_dict_and_spec_labels_at_zero_noise():
     cfg = SyntheticConfig(noise_sigma_px=(0.0, 0.0), **SMALL)
     for seed in range(3):
         s = generate_pair(np.random.default_rng(seed), cfg, name="x")
         a = generate_arrays(np.random.default_rng(seed), cfg)
         n = len(a["gen_inlier"])
-        for k in ("name", "x", "kpts0", "kpts1", "K0", "K1", "R", "t", "E", "labels", "x_clean", "ratios",
-                  "mutual", "image_size0", "image_size1", "gen_inlier", "gen_kind", "points3d"):
+        for k in (
+            "name",
+            "x",
+            "kpts0",
+            "kpts1",
+            "K0",
+            "K1",
+            "R",
+            "t",
+            "E",
+            "labels",
+            "x_clean",
+            "ratios",
+            "mutual",
+            "image_size0",
+            "image_size1",
+            "gen_inlier",
+            "gen_kind",
+            "points3d",
+        ):
             assert k in s
         assert s["x"].shape == (n, 4) and s["labels"].shape == (n,) and s["labels"].dtype == torch.bool
         assert np.allclose(s["kpts0"].numpy(), a["kpts0"].astype(np.float32))
@@ -313,6 +350,7 @@ def test_ratios_and_mutual_informative_but_imperfect():
 
 
 # ----------------------------------------------------------------------------- reproducibility
+
 
 def _same(s, t):
     assert s.keys() == t.keys()
@@ -353,8 +391,7 @@ def test_dataloader_workers_match_direct_indexing():
 
 def test_student_t_noise_has_heavier_tails():
     def residuals(dof):
-        a = _arrays(5, noise_sigma_px=(1.0, 1.0), noise_dof=dof, num_matches=(2000, 2000),
-                    inlier_ratio=(0.9, 0.9))
+        a = _arrays(5, noise_sigma_px=(1.0, 1.0), noise_dof=dof, num_matches=(2000, 2000), inlier_ratio=(0.9, 0.9))
         inl = a["gen_inlier"]
         p = _project(a["points3d"][inl], a["K0"])
         w, h = a["image_size0"]

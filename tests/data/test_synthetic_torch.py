@@ -20,13 +20,34 @@ def batch():
 
 
 def test_keys_shapes_and_dtypes_match_the_collate(batch):
-    ref = collate([generate_pair(np.random.default_rng([0, i]), SyntheticConfig(num_matches=(200, 200)))
-                   for i in range(2)])  # one N: every per-match key is a tensor
+    ref = collate(
+        [generate_pair(np.random.default_rng([0, i]), SyntheticConfig(num_matches=(200, 200))) for i in range(2)]
+    )  # one N: every per-match key is a tensor
     B, N = batch["x"].shape[:2]
     assert B == 6 and 150 <= N <= 250
-    for k in ("x", "x_clean", "labels", "ratios", "mutual", "E", "R", "t", "virtual", "mask", "num_matches",
-              "kpts0", "kpts1", "K0", "K1", "image_size0", "image_size1", "gen_inlier", "gen_kind", "points3d",
-              "noise_sigma_px"):
+    for k in (
+        "x",
+        "x_clean",
+        "labels",
+        "ratios",
+        "mutual",
+        "E",
+        "R",
+        "t",
+        "virtual",
+        "mask",
+        "num_matches",
+        "kpts0",
+        "kpts1",
+        "K0",
+        "K1",
+        "image_size0",
+        "image_size1",
+        "gen_inlier",
+        "gen_kind",
+        "points3d",
+        "noise_sigma_px",
+    ):
         assert batch[k].dtype == ref[k].dtype, k
         assert batch[k].shape[0] == B and batch[k].dim() == ref[k].dim(), k
     assert batch["mask"].all() and (batch["num_matches"] == N).all()
@@ -35,8 +56,14 @@ def test_keys_shapes_and_dtypes_match_the_collate(batch):
 
 def test_labels_equal_the_spec_labelling_of_make_sample(batch):
     for b in range(batch["x"].shape[0]):
-        s = make_sample(batch["R"][b], batch["t"][b], kpts0=batch["kpts0"][b], kpts1=batch["kpts1"][b],
-                        K0=batch["K0"][b], K1=batch["K1"][b])
+        s = make_sample(
+            batch["R"][b],
+            batch["t"][b],
+            kpts0=batch["kpts0"][b],
+            kpts1=batch["kpts1"][b],
+            K0=batch["K0"][b],
+            K1=batch["K1"][b],
+        )
         assert torch.equal(s["labels"], batch["labels"][b])
         assert torch.equal(s["x"], batch["x"][b])
         torch.testing.assert_close(s["x_clean"], batch["x_clean"][b], atol=1e-6, rtol=0)
@@ -77,8 +104,13 @@ def test_pose_and_essential_matrix_agree_with_the_noise_free_inliers():
 
 
 def test_keypoints_inside_the_images(batch):
-    other = generate_batch(4, dict(SMALL, num_planes=[0, 0], portrait_prob=1.0, same_camera_prob=1.0, noise_dof=3.0,
-                                   noise_sigma_px=[3.0, 3.0]), seed=4)
+    other = generate_batch(
+        4,
+        dict(
+            SMALL, num_planes=[0, 0], portrait_prob=1.0, same_camera_prob=1.0, noise_dof=3.0, noise_sigma_px=[3.0, 3.0]
+        ),
+        seed=4,
+    )
     for b in (batch, other):
         for v in (0, 1):
             k, wh = b[f"kpts{v}"], b[f"image_size{v}"][:, None]
@@ -150,8 +182,14 @@ def test_cuda_generation_and_labels():
     again = generate_batch(4, SMALL, seed=1, index=2, device="cuda")
     assert torch.equal(b["x"], again["x"])
     for i in range(4):
-        s = make_sample(b["R"][i].cpu(), b["t"][i].cpu(), kpts0=b["kpts0"][i].cpu(), kpts1=b["kpts1"][i].cpu(),
-                        K0=b["K0"][i].cpu(), K1=b["K1"][i].cpu())
+        s = make_sample(
+            b["R"][i].cpu(),
+            b["t"][i].cpu(),
+            kpts0=b["kpts0"][i].cpu(),
+            kpts1=b["kpts1"][i].cpu(),
+            K0=b["K0"][i].cpu(),
+            K1=b["K1"][i].cpu(),
+        )
         assert (s["labels"] != b["labels"][i].cpu()).sum() <= 1  # CUDA eigvals may round differently
 
 

@@ -15,8 +15,8 @@ import os
 import cv2
 import numpy as np
 import pytest
-from conftest import require_shared
 import torch
+from conftest import require_shared
 
 from nacnet.cli import main as cli_main
 from nacnet.data.sample import make_sample
@@ -30,8 +30,10 @@ try:
 except ImportError:
     HAS_POSELIB = False
 
-CLASSICAL = [pytest.param(m, marks=pytest.mark.skipif(not HAS_POSELIB, reason="poselib not installed"))
-             if m == "poselib" else m for m in bm.CLASSICAL_METHODS]
+CLASSICAL = [
+    pytest.param(m, marks=pytest.mark.skipif(not HAS_POSELIB, reason="poselib not installed")) if m == "poselib" else m
+    for m in bm.CLASSICAL_METHODS
+]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -164,8 +166,15 @@ def test_refine_row_is_the_apis_refined_pose_and_records_quality():
     for method, refine in (("nacnet", False), ("nacnet+refine", True)):
         cfg = _config(methods=(method,))
         est = bm.NACNetEstimator(bm.build_variants(cfg)[0], model, cfg)(sample)
-        core = estimate_from_normalized(x.float(), model, max_matches=None, checks=False, refine=refine,
-                                        focal=focal[None], ratios=sample["ratios"][None])
+        core = estimate_from_normalized(
+            x.float(),
+            model,
+            max_matches=None,
+            checks=False,
+            refine=refine,
+            focal=focal[None],
+            ratios=sample["ratios"][None],
+        )
         assert est["success"] and bool(core["refined"][0]) == refine
         np.testing.assert_allclose(est["R"], core["R"][0].numpy(), atol=1e-9)
         assert est["quality"] == pytest.approx(float(core["quality"][0]))
@@ -195,14 +204,50 @@ def test_network_wrapper_failure_with_few_predicted_inliers():
 def test_summarize_hand_computed():
     # pair errors max(err_R, err_t) = 1, 6, 11, 180 (the last a failure)
     recs = [
-        {"err_R": 1.0, "err_t": 0.5, "success": True, "time_s": 0.010, "peak_mib": 1.0,
-         "precision": 0.5, "recall": 2 / 3, "f1": 4 / 7, "num_input": 10},
-        {"err_R": 2.0, "err_t": 6.0, "success": True, "time_s": 0.020, "peak_mib": 3.0,
-         "precision": 1.0, "recall": 1.0, "f1": 1.0, "num_input": 20},
-        {"err_R": 11.0, "err_t": 3.0, "success": True, "time_s": 0.030, "peak_mib": None,
-         "precision": 0.0, "recall": 0.0, "f1": 0.0, "num_input": 30},
-        {"err_R": 180.0, "err_t": 90.0, "success": False, "time_s": 0.040, "peak_mib": 2.0,
-         "precision": 0.0, "recall": 0.0, "f1": 0.0, "num_input": 40},
+        {
+            "err_R": 1.0,
+            "err_t": 0.5,
+            "success": True,
+            "time_s": 0.010,
+            "peak_mib": 1.0,
+            "precision": 0.5,
+            "recall": 2 / 3,
+            "f1": 4 / 7,
+            "num_input": 10,
+        },
+        {
+            "err_R": 2.0,
+            "err_t": 6.0,
+            "success": True,
+            "time_s": 0.020,
+            "peak_mib": 3.0,
+            "precision": 1.0,
+            "recall": 1.0,
+            "f1": 1.0,
+            "num_input": 20,
+        },
+        {
+            "err_R": 11.0,
+            "err_t": 3.0,
+            "success": True,
+            "time_s": 0.030,
+            "peak_mib": None,
+            "precision": 0.0,
+            "recall": 0.0,
+            "f1": 0.0,
+            "num_input": 30,
+        },
+        {
+            "err_R": 180.0,
+            "err_t": 90.0,
+            "success": False,
+            "time_s": 0.040,
+            "peak_mib": 2.0,
+            "precision": 0.0,
+            "recall": 0.0,
+            "f1": 0.0,
+            "num_input": 40,
+        },
     ]
     s = rep.summarize(recs)
     assert s["num_pairs"] == 4 and s["failures"] == 1
@@ -231,8 +276,7 @@ def test_classification_scores_of_evaluate_pair():
     inl = np.zeros(30, bool)
     inl[:10] = True  # 10 true positives
     inl[20:25] = True  # 5 false positives
-    est = bm.PairEstimate(R=R, t=t, inliers=inl, success=True, reason="", time_s=0.0, num_input=30,
-                          num_inliers=15)
+    est = bm.PairEstimate(R=R, t=t, inliers=inl, success=True, reason="", time_s=0.0, num_input=30, num_inliers=15)
     rec = bm.evaluate_pair(est, sample)
     assert rec["err_R"] < 1e-6 and rec["err_t"] < 1e-6
     assert rec["precision"] == pytest.approx(10 / 15) and rec["recall"] == pytest.approx(0.5)
@@ -254,8 +298,9 @@ def test_parse_and_config_errors():
         bm.BenchmarkConfig(ratio=1.5)
     with pytest.raises(ValueError, match="classical_input"):
         bm.BenchmarkConfig(classical_input="mutual")
-    v = bm.build_variants(bm.BenchmarkConfig(methods=("opencv-magsac", "nacnet"), sweep=True,
-                                             sweep_thresholds_px=(1.0, 2.0)))
+    v = bm.build_variants(
+        bm.BenchmarkConfig(methods=("opencv-magsac", "nacnet"), sweep=True, sweep_thresholds_px=(1.0, 2.0))
+    )
     assert [x.label for x in v] == ["opencv-magsac@0.5px", "opencv-magsac@1px", "opencv-magsac@2px", "nacnet"]
     assert [x.default for x in v] == [True, False, False, True]
 
@@ -277,8 +322,21 @@ def test_cli_end_to_end_on_lund_door(lund_door, tmp_path):
     weights = save_weights(_clean_model(), tmp_path / "tiny.pt")
     out = tmp_path / "out"
     methods = "opencv-ransac,opencv-magsac,poselib,nacnet" if HAS_POSELIB else "opencv-ransac,opencv-magsac,nacnet"
-    argv = ["benchmark", "--data", lund_door, "--methods", methods, "--out", str(out), "--max-pairs", "3",
-            "--weights", str(weights), "--no-progress", "--quiet"]
+    argv = [
+        "benchmark",
+        "--data",
+        lund_door,
+        "--methods",
+        methods,
+        "--out",
+        str(out),
+        "--max-pairs",
+        "3",
+        "--weights",
+        str(weights),
+        "--no-progress",
+        "--quiet",
+    ]
     assert cli_main(argv) == 0
     for f in ("results.md", "results.json", "curves.png"):
         assert (out / f).stat().st_size > 0
@@ -311,8 +369,9 @@ def test_cli_end_to_end_on_lund_door(lund_door, tmp_path):
         x1 = cv2.undistortPoints(k1.reshape(-1, 1, 2), K1, None).reshape(-1, 2)
         np.testing.assert_allclose(x0, x[:, :2], atol=1e-6)
         f = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
-        E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), method=cv2.RANSAC, prob=0.999,
-                                       threshold=0.5 / f, maxIters=1000)
+        E, mask = cv2.findEssentialMat(
+            x0, x1, np.eye(3), method=cv2.RANSAC, prob=0.999, threshold=0.5 / f, maxIters=1000
+        )
         _, R, t, _ = cv2.recoverPose(E[:3], x0, x1, np.eye(3), mask=mask)
         R_gt, t_gt = smp["R"].numpy(), smp["t"].numpy()
         err = max(_angle_deg(R, R_gt), np.degrees(np.arccos(min(1.0, abs(t.ravel() @ t_gt)))))
@@ -322,14 +381,19 @@ def test_cli_end_to_end_on_lund_door(lund_door, tmp_path):
 
 @pytest.mark.slow
 def test_deterministic_resumable_and_sweep(lund_door, tmp_path):
-    cfg = dict(methods=("opencv-ransac", "opencv-lo-ransac", "opencv-gc-ransac"), max_pairs=2, sweep=True,
-               sweep_thresholds_px=(0.5, 2.0))
+    cfg = dict(
+        methods=("opencv-ransac", "opencv-lo-ransac", "opencv-gc-ransac"),
+        max_pairs=2,
+        sweep=True,
+        sweep_thresholds_px=(0.5, 2.0),
+    )
     a = bm.run_benchmark([lund_door], _config(**cfg, resume=False), out_dir=tmp_path / "a")
     b = bm.run_benchmark([lund_door], _config(**cfg, resume=False), out_dir=tmp_path / "b")
 
     def poses(res):
-        return [(r["label"], p["err_R"], p["err_t"], p["R"], p["t"]) for r in res["sets"][0]["variants"]
-                for p in r["pairs"]]
+        return [
+            (r["label"], p["err_R"], p["err_t"], p["R"], p["t"]) for r in res["sets"][0]["variants"] for p in r["pairs"]
+        ]
 
     assert poses(a) == poses(b)  # two runs give the same numbers
     assert len(a["sets"][0]["variants"]) == 6
@@ -411,15 +475,17 @@ def test_hdf5_input_end_to_end(tmp_path):
     _write_oanet_hdf5(tmp_path / "noK.hdf5", samples, intrinsics=False)
     with pytest.raises(ValueError, match="--assume-focal"):
         bm.run_benchmark([tmp_path / "noK.hdf5"], _config(methods=("opencv-ransac",)), out_dir=None)
-    res2 = bm.run_benchmark([tmp_path / "noK.hdf5"], _config(methods=("opencv-ransac",), assume_focal_px=790.0),
-                            out_dir=None)
+    res2 = bm.run_benchmark(
+        [tmp_path / "noK.hdf5"], _config(methods=("opencv-ransac",), assume_focal_px=790.0), out_dir=None
+    )
     assert res2["sets"][0]["variants"][0]["summary"]["mAP@5"] == 1.0
     # without Lowe ratios the ratio-test input is refused, the unfiltered one works
     _write_oanet_hdf5(tmp_path / "noratio.hdf5", samples, ratios=False)
     with pytest.raises(ValueError, match="no 'ratios' group"):
         bm.run_benchmark([tmp_path / "noratio.hdf5"], _config(methods=("opencv-ransac",)), out_dir=None)
-    res3 = bm.run_benchmark([tmp_path / "noratio.hdf5"], _config(methods=("opencv-ransac",), classical_input="all"),
-                            out_dir=None)
+    res3 = bm.run_benchmark(
+        [tmp_path / "noratio.hdf5"], _config(methods=("opencv-ransac",), classical_input="all"), out_dir=None
+    )
     assert res3["sets"][0]["variants"][0]["summary"]["num_pairs"] == 2
 
 
@@ -437,8 +503,13 @@ def _side_model():
 
 def _direct(model, sample):
     with torch.inference_mode():
-        return model({"x": sample["x"][None].float(), "ratios": sample["ratios"][None].float(),
-                      "mutual": sample["mutual"][None].bool()})
+        return model(
+            {
+                "x": sample["x"][None].float(),
+                "ratios": sample["ratios"][None].float(),
+                "mutual": sample["mutual"][None].bool(),
+            }
+        )
 
 
 def _direct_inliers(model, sample):
@@ -484,8 +555,9 @@ def test_side_info_model_on_hdf5(tmp_path):
     _write_oanet_hdf5(tmp_path / "side.hdf5", samples)
     ds = OANetHDF5Dataset(tmp_path / "side.hdf5", cache=False)
     model = _balance(_side_model(), ds[0])
-    res = bm.run_benchmark([tmp_path / "side.hdf5"], _config(methods=("nacnet",), resume=False), out_dir=None,
-                           model=model)
+    res = bm.run_benchmark(
+        [tmp_path / "side.hdf5"], _config(methods=("nacnet",), resume=False), out_dir=None, model=model
+    )
     recs = res["sets"][0]["variants"][0]["pairs"]
     for i, rec in enumerate(recs):
         smp = ds[i]
@@ -499,6 +571,7 @@ def test_side_info_model_on_hdf5(tmp_path):
     with pytest.raises(ValueError, match=r"reads side information \['ratio', 'mutual'\].*no 'ratios' group"):
         bm.run_benchmark([tmp_path / "noratio.hdf5"], _config(methods=("nacnet",)), out_dir=None, model=model)
     # a 4-channel model runs on it as before
-    res4 = bm.run_benchmark([tmp_path / "noratio.hdf5"], _config(methods=("nacnet",)), out_dir=None,
-                            model=_clean_model())
+    res4 = bm.run_benchmark(
+        [tmp_path / "noratio.hdf5"], _config(methods=("nacnet",)), out_dir=None, model=_clean_model()
+    )
     assert res4["sets"][0]["variants"][0]["summary"]["num_pairs"] == 2

@@ -35,7 +35,11 @@ def test_classification_scores():
     s = classification_scores(p, y)
     assert s["precision"] == pytest.approx(0.5) and s["recall"] == pytest.approx(2 / 3)
     assert s["f1"] == pytest.approx(2 * 0.5 * (2 / 3) / (0.5 + 2 / 3))
-    assert classification_scores(np.array([1, 1, 1, 0], bool), np.ones(4, bool)) == {"precision": 0.0, "recall": 0.0, "f1": 0.0}
+    assert classification_scores(np.array([1, 1, 1, 0], bool), np.ones(4, bool)) == {
+        "precision": 0.0,
+        "recall": 0.0,
+        "f1": 0.0,
+    }
     m = mean_classification_scores([p, p], [y, y])
     assert m["f1"] == pytest.approx(s["f1"])
     with pytest.raises(ValueError):

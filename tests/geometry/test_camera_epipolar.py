@@ -19,8 +19,12 @@ from nacnet.geometry import (
 @pytest.mark.parametrize("B,N", [(1, 1), (3, 50)])
 def test_to_normalized_matches_opencv(B, N, dtype, device):
     rng = np.random.default_rng(1)
-    K = np.stack([np.array([[f, 0, cx], [0, f * 1.1, cy], [0, 0, 1]])
-                  for f, cx, cy in zip(rng.uniform(300, 1500, B), rng.uniform(200, 800, B), rng.uniform(200, 600, B))])
+    K = np.stack(
+        [
+            np.array([[f, 0, cx], [0, f * 1.1, cy], [0, 0, 1]])
+            for f, cx, cy in zip(rng.uniform(300, 1500, B), rng.uniform(200, 800, B), rng.uniform(200, 600, B))
+        ]
+    )
     kpts = rng.uniform(0, 1000, (B, N, 2))
     x = to_normalized(torch.tensor(kpts, dtype=dtype, device=device), torch.tensor(K, device=device))
     assert x.shape == (B, N, 2) and x.dtype == dtype and x.device.type == device.type

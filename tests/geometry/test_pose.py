@@ -3,8 +3,14 @@ import numpy as np
 import torch
 from helpers import essential_np, rotation_np, scene_np
 
-from nacnet.geometry import (decompose_essential, pose_errors, pose_from_essential, rotation_angle,
-                             triangulate_dlt_depths, weighted_eight_point)
+from nacnet.geometry import (
+    decompose_essential,
+    pose_errors,
+    pose_from_essential,
+    rotation_angle,
+    triangulate_dlt_depths,
+    weighted_eight_point,
+)
 
 
 def test_agrees_with_cv2_recoverPose():
@@ -23,8 +29,9 @@ def test_agrees_with_cv2_recoverPose():
     R, t, good, num_good = pose_from_essential(E, x, mask)
     for b in range(B):
         m = mask[b].numpy().astype(np.uint8)[:, None] * 255
-        n, Rc, tc, mc = cv2.recoverPose(E[b].numpy(), x[b, :, :2].numpy().copy(), x[b, :, 2:].numpy().copy(),
-                                        np.eye(3), mask=m.copy())
+        n, Rc, tc, mc = cv2.recoverPose(
+            E[b].numpy(), x[b, :, :2].numpy().copy(), x[b, :, 2:].numpy().copy(), np.eye(3), mask=m.copy()
+        )
         np.testing.assert_allclose(R[b].numpy(), Rc, atol=1e-9)
         np.testing.assert_allclose(t[b].numpy(), tc[:, 0], atol=1e-9)
         assert int(num_good[b]) == n
@@ -66,11 +73,17 @@ def test_pose_errors_hand_computed():
     Rz = torch.tensor([[c, -s, 0], [s, c, 0], [0, 0, 1.0]], dtype=torch.float64)
     I = torch.eye(3, dtype=torch.float64)
     t = torch.tensor([1.0, 0, 0], dtype=torch.float64)
-    eR, et = pose_errors(torch.stack([Rz, I, I]), torch.stack([t, -3 * t, torch.tensor([0, 1.0, 0], dtype=torch.float64)]),
-                         torch.stack([I, I, I]), torch.stack([t, t, t]))
+    eR, et = pose_errors(
+        torch.stack([Rz, I, I]),
+        torch.stack([t, -3 * t, torch.tensor([0, 1.0, 0], dtype=torch.float64)]),
+        torch.stack([I, I, I]),
+        torch.stack([t, t, t]),
+    )
     np.testing.assert_allclose(eR.numpy(), [10, 0, 0], atol=1e-9)
     np.testing.assert_allclose(et.numpy(), [0, 0, 90], atol=1e-9)  # sign folded: -t is 0 deg
-    eR, et = pose_errors(torch.full((3, 3), float("nan"), dtype=torch.float64), torch.zeros(3, dtype=torch.float64), I, t)
+    eR, et = pose_errors(
+        torch.full((3, 3), float("nan"), dtype=torch.float64), torch.zeros(3, dtype=torch.float64), I, t
+    )
     assert float(eR) == 180 and float(et) == 90
 
 

@@ -2,11 +2,10 @@
 
 import numpy as np
 import torch
+from helpers import scene_np
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
-
-from helpers import scene_np
 
 from nacnet.geometry import (
     epipolar_residual,
@@ -44,8 +43,13 @@ def test_eight_point_finite_and_unit(x, data):
 
 
 @SETTINGS
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(9, 40), noise=st.floats(0.0, 0.01), data=st.data(),
-       scale=st.floats(1e-3, 1e3))
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(9, 40),
+    noise=st.floats(0.0, 0.01),
+    data=st.data(),
+    scale=st.floats(1e-3, 1e3),
+)
 def test_eight_point_invariant_to_permutation_and_weight_scale(seed, n, noise, data, scale):
     """Matches of a random scene (general position, so the smallest eigenvalue of the eight-point
     system is simple and E is unique up to sign: before, arbitrary arrays were drawn and the
@@ -55,8 +59,19 @@ def test_eight_point_invariant_to_permutation_and_weight_scale(seed, n, noise, d
     perm = np.random.default_rng(0).permutation(len(x))
     E1 = weighted_eight_point(torch.tensor(x), torch.tensor(w))
     E2 = weighted_eight_point(torch.tensor(x[perm]), torch.tensor(scale * w[perm]))
-    rows = np.column_stack([x[:, 2] * x[:, 0], x[:, 2] * x[:, 1], x[:, 2], x[:, 3] * x[:, 0], x[:, 3] * x[:, 1],
-                            x[:, 3], x[:, 0], x[:, 1], np.ones(len(x))])
+    rows = np.column_stack(
+        [
+            x[:, 2] * x[:, 0],
+            x[:, 2] * x[:, 1],
+            x[:, 2],
+            x[:, 3] * x[:, 0],
+            x[:, 3] * x[:, 1],
+            x[:, 3],
+            x[:, 0],
+            x[:, 1],
+            np.ones(len(x)),
+        ]
+    )
     ev = np.linalg.eigvalsh((rows * (w / w.sum())[:, None]).T @ rows)
     assume(ev[1] - ev[0] > 1e-6 * max(ev[-1], 1e-12))  # a simple smallest eigenvalue (else E is not unique)
     d = min((E1 - E2).abs().max().item(), (E1 + E2).abs().max().item())  # up to sign

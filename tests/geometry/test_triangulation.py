@@ -82,11 +82,14 @@ def test_inlier_labels_per_spec():
     Xb = -X0[200:]
     X1b = Xb @ R.T + t
     x_noisy[200:, 2:] = X1b[:, :2] / X1b[:, 2:]
-    labels, x_clean = inlier_labels(torch.tensor(E)[None], torch.tensor(x_noisy)[None],
-                                    torch.tensor(R)[None], torch.tensor(t)[None])
+    labels, x_clean = inlier_labels(
+        torch.tensor(E)[None], torch.tensor(x_noisy)[None], torch.tensor(R)[None], torch.tensor(t)[None]
+    )
     labels, x_clean = labels[0].numpy(), x_clean[0].numpy()
     ref = _cv_correct(E, x_noisy)
-    disp = 0.5 * (np.linalg.norm(ref[:, :2] - x_noisy[:, :2], axis=1) + np.linalg.norm(ref[:, 2:] - x_noisy[:, 2:], axis=1))
+    disp = 0.5 * (
+        np.linalg.norm(ref[:, :2] - x_noisy[:, :2], axis=1) + np.linalg.norm(ref[:, 2:] - x_noisy[:, 2:], axis=1)
+    )
     # independent depth check of the corrected points with OpenCV's triangulation
     Xh = cv2.triangulatePoints(np.eye(3, 4), np.hstack([R, t[:, None]]), ref[:, :2].T.copy(), ref[:, 2:].T.copy())
     X = (Xh[:3] / Xh[3]).T

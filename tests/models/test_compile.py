@@ -19,8 +19,8 @@ def _batch(pairs: list[torch.Tensor], n_pad: int) -> tuple[torch.Tensor, torch.T
     x = torch.randn(len(pairs), n_pad, 4) * 50.0  # garbage padding
     mask = torch.zeros(len(pairs), n_pad, dtype=torch.bool)
     for i, p in enumerate(pairs):
-        x[i, :len(p)] = p
-        mask[i, :len(p)] = True
+        x[i, : len(p)] = p
+        mask[i, : len(p)] = True
     return x, mask
 
 

@@ -17,7 +17,7 @@ def _grid() -> torch.Tensor:
     two up to the largest finite float, both signs, zeros, infinities."""
     dense = torch.linspace(-120.0, 120.0, 1_200_001)
     near = torch.cat([torch.linspace(19.0, 21.0, 20001), torch.linspace(-21.0, -19.0, 20001)])
-    powers = torch.tensor([2.0 ** e for e in range(-149, 128)])
+    powers = torch.tensor([2.0**e for e in range(-149, 128)])
     big = torch.tensor([3.4e38, 1e30, 1e10, 88.7, 89.0, 103.9, 104.0, 1e-45, 0.0])
     special = torch.tensor([float("inf"), -float("inf")])
     return torch.cat([dense, near, powers, -powers, big, -big, special])
@@ -52,7 +52,7 @@ def test_other_dtypes(dtype: torch.dtype, tol: float) -> None:
     # half types: computed in float32 and rounded once, as ATen: at most one unit in the last
     # place of the half type apart (tol 0 means "one ulp of ref")
     diff = (y.double() - ref.double()).abs()
-    bound = tol if tol else torch.finfo(dtype).eps * ref.double().abs().clamp_min(2.0 ** -14) * 1.01
+    bound = tol if tol else torch.finfo(dtype).eps * ref.double().abs().clamp_min(2.0**-14) * 1.01
     assert bool((diff <= bound).all()), float(diff.max())
 
 
@@ -110,8 +110,11 @@ def test_model_forward_against_f_softplus(monkeypatch: pytest.MonkeyPatch, preci
     torch.manual_seed(0)
     model = NACNet(dim=32, num_res_blocks=2, num_nac_blocks=2, side_info=["ratio"]).eval().set_precision(precision)
     g = torch.Generator().manual_seed(3)
-    data = {"x": torch.randn(2, 200, 4, generator=g) * 0.5, "ratios": torch.rand(2, 200, generator=g),
-            "mask": torch.rand(2, 200, generator=g) < 0.9}
+    data = {
+        "x": torch.randn(2, 200, 4, generator=g) * 0.5,
+        "ratios": torch.rand(2, 200, generator=g),
+        "mask": torch.rand(2, 200, generator=g) < 0.9,
+    }
     with torch.inference_mode():
         fast = model(data)
         _with_f_softplus(monkeypatch)
@@ -127,7 +130,7 @@ def test_model_forward_against_f_softplus(monkeypatch: pytest.MonkeyPatch, preci
 
 def _grid64() -> torch.Tensor:
     """float64's whole range: the float32 grid plus powers of two up to the largest double."""
-    powers = torch.tensor([2.0 ** e for e in range(-1074, 1024, 7)], dtype=torch.float64)
+    powers = torch.tensor([2.0**e for e in range(-1074, 1024, 7)], dtype=torch.float64)
     big = torch.tensor([1.7e308, 1e300, 1e20, 745.0, 746.0, 709.0, 710.0], dtype=torch.float64)
     return torch.cat([_grid().double(), powers, -powers, big, -big])
 

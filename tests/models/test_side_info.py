@@ -13,9 +13,11 @@ SMALL = dict(dim=32, num_res_blocks=1, num_nac_blocks=2)
 
 def _data(B, N, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return {"x": torch.rand(B, N, 4, generator=g) - 0.5,
-            "ratios": torch.rand(B, N, generator=g) * 0.9 + 0.1,
-            "mutual": torch.rand(B, N, generator=g) < 0.5}
+    return {
+        "x": torch.rand(B, N, 4, generator=g) - 0.5,
+        "ratios": torch.rand(B, N, generator=g) * 0.9 + 0.1,
+        "mutual": torch.rand(B, N, generator=g) < 0.5,
+    }
 
 
 def test_side_info_changes_the_input_width_only():
@@ -52,8 +54,12 @@ def test_side_info_padding_does_not_change_a_pair():
     torch.manual_seed(1)
     model = NACNet(**SMALL, side_info=["ratio", "mutual"]).eval()
     d0, d1 = _data(1, 40, seed=3), _data(1, 25, seed=4)
-    batch = {"x": torch.full((2, 40, 4), 7.0), "ratios": torch.full((2, 40), 5.0),
-             "mutual": torch.ones(2, 40, dtype=torch.bool), "mask": torch.zeros(2, 40, dtype=torch.bool)}
+    batch = {
+        "x": torch.full((2, 40, 4), 7.0),
+        "ratios": torch.full((2, 40), 5.0),
+        "mutual": torch.ones(2, 40, dtype=torch.bool),
+        "mask": torch.zeros(2, 40, dtype=torch.bool),
+    }
     for i, (d, n) in enumerate(((d0, 40), (d1, 25))):
         for k in ("x", "ratios", "mutual"):
             batch[k][i, :n] = d[k][0]

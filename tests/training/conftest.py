@@ -23,20 +23,32 @@ def tiny_raw(steps: int = 20, batch_size: int = 4, **train: Any) -> dict[str, An
         "loss": {"blocks": "all", "noise": False},
         "data": {
             "train": {
-                "sources": {"syn": {"type": "synthetic", "num_pairs": 32, "seed": 11,
-                                    "config": {"num_matches": [60, 120]}}},
+                "sources": {
+                    "syn": {"type": "synthetic", "num_pairs": 32, "seed": 11, "config": {"num_matches": [60, 120]}}
+                },
                 "max_matches": 100,
                 "clean_inliers": True,
             },
             "val": {
-                "sources": {"synval": {"type": "synthetic", "num_pairs": 8, "seed": 12,
-                                       "config": {"num_matches": [60, 120]}}},
+                "sources": {
+                    "synval": {"type": "synthetic", "num_pairs": 8, "seed": 12, "config": {"num_matches": [60, 120]}}
+                },
                 "batch_size": 4,
             },
         },
-        "train": {"steps": steps, "batch_size": batch_size, "lr": 1e-3, "val_every": 0,
-                  "checkpoint_every": 5, "log_every": 5, "threads": 1, "progress": False,
-                  "tensorboard": False, "device": "cpu", **train},
+        "train": {
+            "steps": steps,
+            "batch_size": batch_size,
+            "lr": 1e-3,
+            "val_every": 0,
+            "checkpoint_every": 5,
+            "log_every": 5,
+            "threads": 1,
+            "progress": False,
+            "tensorboard": False,
+            "device": "cpu",
+            **train,
+        },
     }
 
 

@@ -97,8 +97,7 @@ def test_bf16_training_is_finite_learns_and_resumes_across_precisions(tmp_path, 
     from nacnet.training import train
 
     def run(precision: str, steps: int, out: str, resume: bool = False):
-        raw = tiny_config(steps=steps, batch_size=8, lr=1e-3, log_every=5, checkpoint_every=10,
-                          precision=precision)
+        raw = tiny_config(steps=steps, batch_size=8, lr=1e-3, log_every=5, checkpoint_every=10, precision=precision)
         raw["model"] = {"dim": 32, "num_res_blocks": 1, "num_nac_blocks": 2, "mute_noise": True}
         raw["data"]["train"]["sources"]["syn"]["num_pairs"] = 64
         s = train(resolve_config(raw), out_dir=tmp_path / out, resume=resume)
@@ -128,8 +127,9 @@ def test_compiled_bf16_training_matches_eager(tmp_path, tiny_config, monkeypatch
     from nacnet.training import train
 
     def run(compile_: bool, out: str):
-        raw = tiny_config(steps=10, batch_size=4, lr=1e-3, log_every=5, checkpoint_every=10,
-                          precision="bf16", compile=compile_)
+        raw = tiny_config(
+            steps=10, batch_size=4, lr=1e-3, log_every=5, checkpoint_every=10, precision="bf16", compile=compile_
+        )
         s = train(resolve_config(raw), out_dir=tmp_path / out)
         rows = [json.loads(r) for r in (tmp_path / out / "metrics.jsonl").read_text().splitlines()]
         return s, [r["loss"] for r in rows if r["type"] == "train"]

@@ -13,8 +13,13 @@ from nacnet.training import checkpoint as ckpt
 
 
 def _obj(step):
-    return {"format": ckpt.FORMAT, "format_version": 1, "model": {"w": torch.full((50, 50), float(step))},
-            "model_conf": {"dim": 8}, "step": step}
+    return {
+        "format": ckpt.FORMAT,
+        "format_version": 1,
+        "model": {"w": torch.full((50, 50), float(step))},
+        "model_conf": {"dim": 8},
+        "step": step,
+    }
 
 
 def _failing_writer(exc):

@@ -63,8 +63,11 @@ def test_ema_resumes_exactly(tmp_path, tiny_config):
     train(resolve_config(tiny_config(steps=7, checkpoint_every=3, ema_decay=0.8)), out_dir=tmp_path / "part")
     assert "ema" in ckpt.load_checkpoint(tmp_path / "part" / "last.pt")
     with pytest.raises(ValueError, match="train.ema_decay"):  # a different average is a different run
-        train(resolve_config(tiny_config(steps=10, checkpoint_every=3, ema_decay=0.5)),
-              out_dir=tmp_path / "part", resume=True)
+        train(
+            resolve_config(tiny_config(steps=10, checkpoint_every=3, ema_decay=0.5)),
+            out_dir=tmp_path / "part",
+            resume=True,
+        )
     summary = train(conf, out_dir=tmp_path / "part", resume=True)
     assert summary["start_step"] == 7
     a, b = _weights(tmp_path / "full" / "ema.pt"), _weights(tmp_path / "part" / "ema.pt")

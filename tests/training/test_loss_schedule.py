@@ -14,8 +14,9 @@ from nacnet.training.validation import predict_batches, summarize
 
 
 def _conf(schedule, start=0):
-    return resolve_config({"loss": {"beta_in": 10.0, "beta_out": 10.0},
-                           "train": {"loss_schedule": schedule, "model_loss_start": start}})
+    return resolve_config(
+        {"loss": {"beta_in": 10.0, "beta_out": 10.0}, "train": {"loss_schedule": schedule, "model_loss_start": start}}
+    )
 
 
 def test_loss_conf_follows_the_schedule():
@@ -31,13 +32,16 @@ def test_loss_conf_follows_the_schedule():
     assert conf["loss"]["beta_in"] == 10.0  # the resolved loss section itself is not changed
 
 
-@pytest.mark.parametrize("schedule, match", [
-    ([{"beta_in": 1.0}], "'step' must be a non-negative integer"),
-    ([{"step": -1, "beta_in": 1.0}], "'step' must be a non-negative integer"),
-    ([{"step": 5, "beta_inn": 1.0}], "did you mean 'beta_in'"),
-    ([{"step": 5, "beta_in": "a lot"}], "expected a number"),
-    ([3], "expected a mapping"),
-])
+@pytest.mark.parametrize(
+    "schedule, match",
+    [
+        ([{"beta_in": 1.0}], "'step' must be a non-negative integer"),
+        ([{"step": -1, "beta_in": 1.0}], "'step' must be a non-negative integer"),
+        ([{"step": 5, "beta_inn": 1.0}], "did you mean 'beta_in'"),
+        ([{"step": 5, "beta_in": "a lot"}], "expected a number"),
+        ([3], "expected a mapping"),
+    ],
+)
 def test_bad_loss_schedules_are_rejected(schedule, match):
     with pytest.raises(ValueError, match=match):
         _conf(schedule)
@@ -57,8 +61,9 @@ class _UniformModel(torch.nn.Module):
 
 
 def test_outlier_confidence_is_the_confidence_share_of_gt_outliers():
-    ds = SyntheticPairs(SyntheticConfig.from_dict({"num_matches": [30, 60], "inlier_ratio": [0.2, 0.7]}),
-                        num_pairs=3, seed=4)
+    ds = SyntheticPairs(
+        SyntheticConfig.from_dict({"num_matches": [30, 60], "inlier_ratio": [0.2, 0.7]}), num_pairs=3, seed=4
+    )
     samples = [dict(ds[i], source="syn") for i in range(3)]
     batch = collate(samples)
     rows = predict_batches(_UniformModel(batch["E"]), [batch], torch.device("cpu"))

@@ -57,10 +57,10 @@ def test_every_item_once_per_pass():
         n = sizes[src]
         full = len(items) // n
         assert full >= 3
-        passes = [sorted(items[p * n:(p + 1) * n]) for p in range(full)]
+        passes = [sorted(items[p * n : (p + 1) * n]) for p in range(full)]
         assert all(p == list(range(n)) for p in passes)
         # the order changes between passes
-        assert items[:n] != items[n:2 * n]
+        assert items[:n] != items[n : 2 * n]
 
 
 def test_ddp_shards_are_disjoint_and_cover_the_global_batch():

@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from conftest import SHARED_DATA, require_shared
+
 from nacnet.config import load_config
 from nacnet.losses import NACNetLoss
 from nacnet.models.nacnet import NACNet
@@ -76,8 +76,14 @@ def _batch(b: np.lib.npyio.NpzFile, s: int, dtype: torch.dtype) -> dict[str, tor
         x_clean[i, :k] = torch.from_numpy(b[f"x_clean_{s}"][r]).to(dtype)
         labels[i, :k] = torch.from_numpy(b[f"labels_{s}"][r])
         mask[i, :k] = True
-    return {"x": x, "mask": mask, "labels": labels, "x_clean": x_clean,
-            "virtual": torch.from_numpy(b[f"virtual_{s}"]).to(dtype), "E": torch.from_numpy(b[f"E_gt_{s}"]).to(dtype)}
+    return {
+        "x": x,
+        "mask": mask,
+        "labels": labels,
+        "x_clean": x_clean,
+        "virtual": torch.from_numpy(b[f"virtual_{s}"]).to(dtype),
+        "E": torch.from_numpy(b[f"E_gt_{s}"]).to(dtype),
+    }
 
 
 def _rel(a: float, b: float) -> float:
@@ -96,8 +102,9 @@ def test_trainer_step_reproduces_the_official_steps(ref, stage, prec):
     tc = conf["train"]
 
     model = NACNet(**conf["model"])
-    init, _, _ = convert_state_dict({k[6:]: torch.from_numpy(states[k]) for k in states.files
-                                     if k.startswith("step0/")})
+    init, _, _ = convert_state_dict(
+        {k[6:]: torch.from_numpy(states[k]) for k in states.files if k.startswith("step0/")}
+    )
     model.load_state_dict(init, strict=True)
     model.set_precision("fp32")  # the references are float32 / float64 computations: no bf16 autocast
     model.to(dtype).train()
@@ -113,14 +120,25 @@ def test_trainer_step_reproduces_the_official_steps(ref, stage, prec):
     worst = {"loss": 0.0, "terms": 0.0, "grad": 0.0, "w": 0.0}
     for s in range(1, STEPS + 1):
         assert optimizer.param_groups[0]["lr"] == rows[s - 1].get("lr", 1e-4) == 1e-4
-        losses, gnorm, finite = train_step(model, _batch(batches, s, dtype), NACNetLoss(**loss_conf_at(conf, s - 1)),
-                                           optimizer, params, tc["grad_clip"], info)
+        losses, gnorm, finite = train_step(
+            model,
+            _batch(batches, s, dtype),
+            NACNetLoss(**loss_conf_at(conf, s - 1)),
+            optimizer,
+            params,
+            tc["grad_clip"],
+            info,
+        )
         scheduler.step()
         assert finite
         row = rows[s - 1]
         assert row["step"] == s
         worst["loss"] = max(worst["loss"], _rel(float(losses["total"].detach()), row["loss"]))
-        assert _rel(float(losses["total"].detach()), row["loss"]) < tol_loss, (s, float(losses["total"].detach()), row["loss"])
+        assert _rel(float(losses["total"].detach()), row["loss"]) < tol_loss, (
+            s,
+            float(losses["total"].detach()),
+            row["loss"],
+        )
         units = row["nacnet_units"]
         assert set(units) == {k for k in losses if k in units} | {"total"}
         for k, v in units.items():
@@ -133,12 +151,14 @@ def test_trainer_step_reproduces_the_official_steps(ref, stage, prec):
         assert _rel(float(gnorm), row["grad_norm_before_clip"]) < tol_terms, (s, float(gnorm))
         if s in want_states:
             st = want_states[s]
-            sd = {k[len(f"step{s}/"):]: torch.from_numpy(st[k]) for k in st.files if k.startswith(f"step{s}/")}
+            sd = {k[len(f"step{s}/") :]: torch.from_numpy(st[k]) for k in st.files if k.startswith(f"step{s}/")}
             want = _ported_f64(sd) if prec == "f64" else convert_state_dict(sd)[0]
             got = model.state_dict()
             assert set(got) == set(want)
             diff = max(float((got[k].double() - want[k].double()).abs().max()) for k in want)
             worst["w"] = max(worst["w"], diff)
             assert diff < tol_w, (s, diff)
-    print(f"stage {stage} {prec}: worst rel loss {worst['loss']:.2g}, terms {worst['terms']:.2g}, "
-          f"grad norm {worst['grad']:.2g}, max |dw| {worst['w']:.2g}")
+    print(
+        f"stage {stage} {prec}: worst rel loss {worst['loss']:.2g}, terms {worst['terms']:.2g}, "
+        f"grad norm {worst['grad']:.2g}, max |dw| {worst['w']:.2g}"
+    )

@@ -85,8 +85,12 @@ def test_cache_key_follows_what_changes_the_samples(tmp_path):
 
 def test_training_with_prepared_samples_gives_the_same_weights(tmp_path, tiny_config):
     raw = tiny_config(steps=4, batch_size=4)
-    raw["data"]["train"]["augment"] = {"subset": [30, 80], "swap_prob": 0.5, "rotate_prob": 0.5,
-                                       "max_rotation_deg": 30.0}
+    raw["data"]["train"]["augment"] = {
+        "subset": [30, 80],
+        "swap_prob": 0.5,
+        "rotate_prob": 0.5,
+        "max_rotation_deg": 30.0,
+    }
     plain = train(resolve_config(raw), out_dir=tmp_path / "plain")
     raw["data"]["prepare"] = True
     raw["data"]["prepare_cache_dir"] = str(tmp_path / "cache")
@@ -106,8 +110,14 @@ def test_code_digest_follows_the_sample_modules_only(tmp_path, monkeypatch):
     from nacnet.training.data import code_digest
 
     pkg = tmp_path / "nacnet"
-    for rel in ("data/sample.py", "data/synthetic.py", "data/image_pairs.py", "data/matching.py",
-                "geometry/solver.py", "data/photos.py"):
+    for rel in (
+        "data/sample.py",
+        "data/synthetic.py",
+        "data/image_pairs.py",
+        "data/matching.py",
+        "geometry/solver.py",
+        "data/photos.py",
+    ):
         (pkg / rel).parent.mkdir(parents=True, exist_ok=True)
         (pkg / rel).write_text(f"# {rel}\n")
     monkeypatch.setattr(nacnet, "__file__", str(pkg / "__init__.py"))

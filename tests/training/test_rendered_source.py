@@ -31,15 +31,25 @@ def _photo_root(tmp_path):
         for i in range(n):
             img = np.zeros((150, 200, 3), np.float32)
             for cells, amp in ((4, 90.0), (12, 60.0), (40, 40.0)):
-                img += amp * cv2.resize(rng.standard_normal((cells, cells * 4 // 3, 3)).astype(np.float32),
-                                        (200, 150), interpolation=cv2.INTER_CUBIC)
+                img += amp * cv2.resize(
+                    rng.standard_normal((cells, cells * 4 // 3, 3)).astype(np.float32),
+                    (200, 150),
+                    interpolation=cv2.INTER_CUBIC,
+                )
             cv2.imwrite(str(d / f"{i}.png"), np.clip(img + 128, 0, 255).astype(np.uint8))
     return root
 
 
 def _source(root, tmp_path, **kw):
-    return {"type": "rendered", "root": str(root), "num_pairs": 4, "seed": 5, "config": dict(SMALL),
-            "cache_dir": str(tmp_path / "cache"), **kw}
+    return {
+        "type": "rendered",
+        "root": str(root),
+        "num_pairs": 4,
+        "seed": 5,
+        "config": dict(SMALL),
+        "cache_dir": str(tmp_path / "cache"),
+        **kw,
+    }
 
 
 def test_nacnet_train_reads_a_rendered_source(tmp_path, tiny_config, capsys):
@@ -81,8 +91,10 @@ def test_rendered_source_is_weighted_and_leaves_out_the_validation_scenes(tmp_pa
     # exclude: [] keeps every set
     raw["data"]["train"]["sources"]["ren"]["exclude"] = []
     ren_all = build_train_dataset(resolve_config(raw)).sources[names.index("ren")]
-    assert {p.parent.parent.name for p in getattr(ren_all, "dataset", ren_all).photos} == {"facade",
-                                                                                          "strecha_castlep30"}
+    assert {p.parent.parent.name for p in getattr(ren_all, "dataset", ren_all).photos} == {
+        "facade",
+        "strecha_castlep30",
+    }
 
 
 def test_rendered_config_errors_name_the_key(tmp_path, tiny_config):

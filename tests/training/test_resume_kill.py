@@ -24,8 +24,12 @@ def test_sigkill_and_resume_gives_the_same_weights(tmp_path, tiny_config, write_
     cfg = write_yaml(tmp_path / "tiny.yaml", raw)
     killed = tmp_path / "killed"
 
-    proc = subprocess.Popen([python, "-m", "nacnet", "train", "--config", str(cfg), "--out", str(killed)],
-                            env=child_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [python, "-m", "nacnet", "train", "--config", str(cfg), "--out", str(killed)],
+        env=child_env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     try:
         deadline = time.time() + 120
         while not (killed / "last.pt").exists():

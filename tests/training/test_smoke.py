@@ -32,8 +32,10 @@ def test_training_learns_on_synthetic_pairs(tmp_path, tiny_config):
     ratios = np.array([float(val[i]["labels"].float().mean()) for i in range(64)])
     trivial = float(np.mean(2 * ratios / (1 + ratios)))
     f1 = summary["final_val"]["f1"]
-    print(f"smoke: loss {first:.2f} -> {last:.2f}; held-out inlier F1 {f1:.3f} "
-          f"(precision {summary['final_val']['precision']:.3f}, recall {summary['final_val']['recall']:.3f}) "
-          f"vs trivial all-inlier F1 {trivial:.3f}")
+    print(
+        f"smoke: loss {first:.2f} -> {last:.2f}; held-out inlier F1 {f1:.3f} "
+        f"(precision {summary['final_val']['precision']:.3f}, recall {summary['final_val']['recall']:.3f}) "
+        f"vs trivial all-inlier F1 {trivial:.3f}"
+    )
     assert last < 0.85 * first
     assert f1 > trivial + 0.05

@@ -34,10 +34,12 @@ def test_hdf5_source_trains_and_validates(tmp_path, tiny_config, monkeypatch):
     _write_oanet_file(tmp_path / "toy-val.hdf5", 4, seed=2)
     monkeypatch.setenv("TOY_DATA", str(tmp_path))
     raw = tiny_config(steps=3, val_every=3)
-    raw["data"]["train"]["sources"] = {"toy": {"type": "hdf5", "path": "${TOY_DATA}/toy-train.hdf5",
-                                               "cache_dir": str(tmp_path / "cache")}}
-    raw["data"]["val"]["sources"] = {"toyval": {"type": "hdf5", "path": "${TOY_DATA}/toy-val.hdf5",
-                                                "cache_dir": str(tmp_path / "cache")}}
+    raw["data"]["train"]["sources"] = {
+        "toy": {"type": "hdf5", "path": "${TOY_DATA}/toy-train.hdf5", "cache_dir": str(tmp_path / "cache")}
+    }
+    raw["data"]["val"]["sources"] = {
+        "toyval": {"type": "hdf5", "path": "${TOY_DATA}/toy-val.hdf5", "cache_dir": str(tmp_path / "cache")}
+    }
     summary = train(resolve_config(raw), out_dir=tmp_path / "run")
     assert summary["steps"] == 3 and summary["final_val"]["toyval/num_pairs"] == 4
     with pytest.raises(FileNotFoundError):

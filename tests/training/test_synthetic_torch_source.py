@@ -13,8 +13,13 @@ from nacnet.training.trainer import train
 
 
 def _with_torch_source(raw: dict, weight: float = 1.0) -> dict:
-    raw["data"]["train"]["sources"]["gpu"] = {"type": "synthetic", "generator": "torch", "seed": 21,
-                                              "weight": weight, "config": {"num_matches": [60, 140]}}
+    raw["data"]["train"]["sources"]["gpu"] = {
+        "type": "synthetic",
+        "generator": "torch",
+        "seed": 21,
+        "weight": weight,
+        "config": {"num_matches": [60, 140]},
+    }
     return raw
 
 
@@ -26,8 +31,12 @@ def test_torch_source_batches_are_mixed_at_their_places_and_reproducible(tiny_co
 
     def batches(start: int) -> list[dict]:
         loader = build_train_loader(ds, 8, 4, start, seed=conf["seed"])
-        return [complete_batch(b, streams, start + i, 0, 1, "cpu", max_matches=100, clean_inliers=True)
-                if DEFERRED in b else b for i, b in enumerate(loader)]
+        return [
+            complete_batch(b, streams, start + i, 0, 1, "cpu", max_matches=100, clean_inliers=True)
+            if DEFERRED in b
+            else b
+            for i, b in enumerate(loader)
+        ]
 
     full, resumed = batches(0), batches(2)
     seen = set()
@@ -50,8 +59,13 @@ def test_torch_source_batches_are_mixed_at_their_places_and_reproducible(tiny_co
 def test_training_with_a_torch_source_resumes_exactly(tmp_path, tiny_config):
     def conf(steps: int) -> dict:
         raw = _with_torch_source(tiny_config(steps=steps, checkpoint_every=3))
-        raw["data"]["val"]["sources"]["gpuval"] = {"type": "synthetic", "generator": "torch", "seed": 22,
-                                                   "num_pairs": 4, "config": {"num_matches": [60, 100]}}
+        raw["data"]["val"]["sources"]["gpuval"] = {
+            "type": "synthetic",
+            "generator": "torch",
+            "seed": 22,
+            "num_pairs": 4,
+            "config": {"num_matches": [60, 100]},
+        }
         return resolve_config(raw)
 
     full = train(conf(6), out_dir=tmp_path / "full")

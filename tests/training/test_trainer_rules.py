@@ -19,8 +19,8 @@ import textwrap
 import numpy as np
 import pytest
 import torch
-
 from helpers import essential_np, rotation_np
+
 from nacnet.config import resolve_config
 from nacnet.losses import NACNetLoss
 from nacnet.models.nacnet import NACNet
@@ -112,11 +112,17 @@ def test_lr_milestones_follow_multisteplr_and_survive_a_resume(tmp_path, tiny_co
 def _batch(seed: int = 1) -> dict[str, torch.Tensor]:
     rng = np.random.default_rng(seed)
     g = torch.Generator().manual_seed(seed)
-    E = torch.tensor(np.stack([essential_np(rotation_np(rng), rng.normal(size=3)) for _ in range(2)]),
-                     dtype=torch.float32)
+    E = torch.tensor(
+        np.stack([essential_np(rotation_np(rng), rng.normal(size=3)) for _ in range(2)]), dtype=torch.float32
+    )
     x = torch.rand(2, 40, 4, generator=g) - 0.5
-    return {"x": x, "x_clean": x + 1e-3, "labels": torch.rand(2, 40, generator=g) > 0.5,
-            "mask": torch.ones(2, 40, dtype=torch.bool), "E": E}
+    return {
+        "x": x,
+        "x_clean": x + 1e-3,
+        "labels": torch.rand(2, 40, generator=g) > 0.5,
+        "mask": torch.ones(2, 40, dtype=torch.bool),
+        "E": E,
+    }
 
 
 def _reference_grads(model: NACNet, batch, loss_fn) -> tuple[dict[str, torch.Tensor], float]:
@@ -192,10 +198,19 @@ def test_nan_on_one_rank_skips_the_step_on_every_rank(tmp_path):
     init = f"file://{tmp_path / 'store'}"
     here = os.path.dirname(os.path.abspath(__file__))
     tests_dir = os.path.dirname(here)
-    env = dict(os.environ, OMP_NUM_THREADS="1",
-               PYTHONPATH=os.pathsep.join([here, tests_dir, os.path.dirname(tests_dir)]))
-    procs = [subprocess.Popen([sys.executable, str(script), str(r), init, "1", here], stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True, env=env) for r in range(2)]
+    env = dict(
+        os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join([here, tests_dir, os.path.dirname(tests_dir)])
+    )
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(script), str(r), init, "1", here],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        for r in range(2)
+    ]
     outs = [p.communicate(timeout=300) for p in procs]
     for p, (_, err) in zip(procs, outs):
         assert p.returncode == 0, err[-3000:]
@@ -219,17 +234,30 @@ def test_ddp_run_resumed_matches_an_uninterrupted_run(tmp_path, tiny_config, wri
     cfg = write_yaml(tmp_path / "tiny.yaml", tiny_config(steps=2, batch_size=8, checkpoint_every=2, val_every=0))
     out = tmp_path / "ddp"
     run = [python, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "nacnet", "train"]
-    res = subprocess.run(run + ["--config", str(cfg), "--out", str(out)], env=child_env, capture_output=True,
-                         text=True, timeout=300, check=False)
+    res = subprocess.run(
+        run + ["--config", str(cfg), "--out", str(out)],
+        env=child_env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     assert ckpt.load_checkpoint(out / "last.pt")["step"] == 2
-    res = subprocess.run(run + ["--resume", "--out", str(out), "train.steps=4"], env=child_env, capture_output=True,
-                         text=True, timeout=300, check=False)
+    res = subprocess.run(
+        run + ["--resume", "--out", str(out), "train.steps=4"],
+        env=child_env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["world_size"] == 2 and summary["start_step"] == 2 and summary["steps"] == 4
-    single = train(resolve_config(tiny_config(steps=4, batch_size=8, checkpoint_every=2, val_every=0)),
-                   out_dir=tmp_path / "single")
+    single = train(
+        resolve_config(tiny_config(steps=4, batch_size=8, checkpoint_every=2, val_every=0)), out_dir=tmp_path / "single"
+    )
     assert single["world_size"] == 1
     a, b = _weights(out / "weights.pt"), _weights(tmp_path / "single" / "weights.pt")
     assert all(torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-5) for k in a)
