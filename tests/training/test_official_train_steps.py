@@ -143,10 +143,10 @@ def test_trainer_step_reproduces_the_official_steps(ref, stage, prec):
         assert set(units) == {k for k in losses if k in units} | {"total"}
         for k, v in units.items():
             if k in ("total", "noise") and v == 0.0:
-                assert float(losses[k]) == 0.0
+                assert float(losses[k].detach()) == 0.0
                 continue
-            worst["terms"] = max(worst["terms"], _rel(float(losses[k]), v))
-            assert _rel(float(losses[k]), v) < tol_terms, (s, k, float(losses[k]), v)
+            worst["terms"] = max(worst["terms"], _rel(float(losses[k].detach()), v))
+            assert _rel(float(losses[k].detach()), v) < tol_terms, (s, k, float(losses[k].detach()), v)
         worst["grad"] = max(worst["grad"], _rel(float(gnorm), row["grad_norm_before_clip"]))
         assert _rel(float(gnorm), row["grad_norm_before_clip"]) < tol_terms, (s, float(gnorm))
         if s in want_states:
