@@ -6,7 +6,8 @@ For every pair of the validation scenes (default: the four scenes no model of th
 trained on, :data:`refine_sweep.VAL`), :func:`nacnet.estimate_relative_pose` exactly as a user
 calls it (pixel SIFT-2000 matches, all of them, ``ratios`` / ``mutual``, the degeneracy checks
 on), once per RANSAC-free mode (``refine=True``, the default, and ``refine=False``, the paper's
-linear pose), with ``min_quality=0`` so that the pose and its ``quality`` come back for every
+linear pose) and once in the hybrid mode (``mode="hybrid"``, its ``success`` as the API returns
+it), the RANSAC-free modes with ``min_quality=0`` so that the pose and its ``quality`` come back for every
 pair that passes the checks; ``success`` at the shipped operating point is then
 ``success and quality >= QUALITY_MIN`` (the same rule the API applies with the default
 ``min_quality``). A pair without a pose counts as 180 deg. Reports per mode: among
@@ -87,13 +88,16 @@ def main() -> None:
     torch.set_num_threads(1)
     model = load_pretrained(args.weights, "cpu").eval()
     recs: list[dict] = []
-    t_mode = {"refine": 0.0, "linear": 0.0}
+    t_mode = {"refine": 0.0, "linear": 0.0, "hybrid": 0.0}
     for name in args.sets.split(","):
         ds = ImagePairDataset(Path(args.data) / name)
         for i in tqdm(range(len(ds)), desc=name, file=sys.stdout, mininterval=10):
             s = ds[i]
             rec = {"scene": name, "i": i}
-            for mode in ("refine", "linear"):
+            for mode in ("refine", "linear", "hybrid"):
+                # hybrid: the API's own success (PoseLib's pose; the quality gate applies to its
+                # RANSAC-free fallback only), so the default min_quality
+                extra = {"mode": "hybrid"} if mode == "hybrid" else {"refine": mode == "refine", "min_quality": 0}
                 t0 = time.perf_counter()
                 res = estimate_relative_pose(
                     s["kpts0"],
@@ -103,8 +107,7 @@ def main() -> None:
                     model=model,
                     ratios=s["ratios"],
                     mutual=s["mutual"],
-                    refine=mode == "refine",
-                    min_quality=0,
+                    **extra,
                 )
                 t_mode[mode] += time.perf_counter() - t0
                 if res["success"]:
@@ -130,11 +133,13 @@ def main() -> None:
         "pairs": len(recs),
         "ms_per_pair": {k: 1000 * v / max(len(recs), 1) for k, v in t_mode.items()},
     }
-    for mode in ("refine", "linear"):
+    for mode in ("refine", "linear", "hybrid"):
         err = np.array([r[mode]["err"] for r in recs])
         q = np.array([r[mode]["quality"] for r in recs])
         has = np.array([r[mode]["has_pose"] for r in recs])
-        succ = has & (q >= QUALITY_MIN)
+        # RANSAC-free: the shipped operating point; hybrid: the API's success as returned (its
+        # quality is the RANSAC-free pose's score, see nacnet.hybrid)
+        succ = has if mode == "hybrid" else has & (q >= QUALITY_MIN)
         out[mode] = {
             "all": shares(err, succ),
             "checks_only": shares(err, has),

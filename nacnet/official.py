@@ -504,7 +504,7 @@ def convert_checkpoint(
         the layout of :func:`nacnet.pretrained.read_weights`.
     """
     from nacnet import __version__
-    from nacnet.pretrained import FORMAT, FORMAT_VERSION
+    from nacnet.weights_file import FORMAT, FORMAT_VERSION
 
     where = str(path) if path is not None else "checkpoint"
     sd = _state_dict_of(ckpt, where)
@@ -585,7 +585,7 @@ def read_official(
     Raises ``FileNotFoundError`` for a missing file and ``ValueError`` for a truncated or
     unreadable one, or one that is not NACNet's (see :func:`convert_checkpoint`).
     """
-    from nacnet.pretrained import _load_error
+    from nacnet.weights_file import _load_error
 
     p = Path(path).expanduser()
     if not p.exists():
@@ -698,7 +698,7 @@ def convert_file(
     """
     from nacnet.io import atomic_write_text
     from nacnet.models.nacnet import NACNet
-    from nacnet.pretrained import save_weights
+    from nacnet.weights_file import save_weights
 
     out = Path(out).expanduser()
     obj = read_official(src, stage=stage, noise_scale=noise_scale, warn=False)
