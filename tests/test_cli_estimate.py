@@ -45,10 +45,11 @@ def run_cli(capsys, *argv: str) -> tuple[int, str, list[str]]:
     return rc, cap.out, cap.err.strip().splitlines()
 
 
-# nacnet-cpu-v5 (the default), measured (AMD EPYC, torch 2.16 CPU): the bundled demo pair
-# 0.475 / 2.365 deg (rotation / translation), lund_door line 1 0.061 / 0.783 deg, the same pair
-# listed swapped 0.140 / 2.295 deg. Bounds: 2x the measurement.
-MEASURED_DEG = {"demo": (0.475, 2.365), "lund": (0.061, 0.783), "lund_swapped": (0.140, 2.295)}
+# nacnet-cpu-v5 (the default, with the default refinement), measured (AMD EPYC, torch 2.16 CPU):
+# the bundled demo pair 0.100 / 0.087 deg (rotation / translation), lund_door line 1 0.031 /
+# 0.270 deg, the same pair listed swapped 0.057 / 0.114 deg (the paper's linear pose, printed
+# below it: 0.475 / 2.365, 0.061 / 0.783, 0.140 / 2.295). Bounds: 2x the measurement.
+MEASURED_DEG = {"demo": (0.100, 0.087), "lund": (0.031, 0.270), "lund_swapped": (0.057, 0.114)}
 FACTOR = 2.0
 PRINTED = re.compile(r"pose error vs ground truth \((.+)\): rotation (\d+\.\d{3}) deg, translation (\d+\.\d{3}) deg")
 

@@ -36,9 +36,10 @@ def test_meta_must_be_plain(tmp_path):
 
 
 # The shipped default on the bundled demo pair (nacnet/assets/demo, Strecha castle-P30, true GT):
-# measured 0.475 deg rotation / 2.365 deg translation error (nacnet-cpu-v5, AMD EPYC, torch 2.16
-# CPU; docs: README "Set-up", nacnet/weights/nacnet-cpu-v5.md). The bound is 2x the measurement.
-DEMO_MEASURED_DEG = (0.475, 2.365)
+# measured 0.100 deg rotation / 0.087 deg translation error with the default refinement (the
+# paper's linear pose: 0.475 / 2.365; nacnet-cpu-v5, AMD EPYC, torch 2.16 CPU; `nacnet demo`
+# prints both). The bound is 2x the measurement.
+DEMO_MEASURED_DEG = (0.100, 0.087)
 DEMO_FACTOR = 2.0
 DEMO_BOUND_DEG = tuple(DEMO_FACTOR * v for v in DEMO_MEASURED_DEG)
 
