@@ -11,7 +11,7 @@ Three entry points share one core:
   ``mask``; returns batched tensors. The CLI, the demo and the benchmark's ``nacnet`` method go
   through it (pass ``checks=False`` there to follow the lineage's evaluation protocol exactly).
 
-Pipeline (SPEC): pixels -> normalized ``K^-1 [u, v, 1]`` (once, float64) -> NACNet (under
+Pipeline (paper Sec. 3): pixels -> normalized ``K^-1 [u, v, 1]`` (once, float64) -> NACNet (under
 ``torch.inference_mode``) -> inliers = outlier probability < 0.5 -> E from the last block's
 weighted eight-point on the denoised matches -> (R, t) by the cheirality test of
 ``cv2.recoverPose`` on the inliers, in the *original* coordinates
@@ -121,7 +121,7 @@ subsampled: the network runs on a random subset of ``max_matches`` (seeded by ``
 per pair so that a pair's subset does not depend on its batch), with a ``warnings.warn``; the
 pose is recovered from the subset's inliers. Each other match gets
 ``score = 1 / (1 + d^2 / tau^2)`` from its Sampson distance ``d`` (normalized units) to the
-network's E, ``tau`` = the model's ``noise_scale`` (3e-3, the SPEC inlier threshold), so it is an
+network's E, ``tau`` = the model's ``noise_scale`` (3e-3, the paper's inlier threshold, Sec. 4.6), so it is an
 inlier iff ``d < tau``; its denoised position is its first-order (Sampson) correction onto E when
 it is an inlier, else itself; its confidence is 0. Memory stays bounded by ``max_matches``.
 """

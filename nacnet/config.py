@@ -156,7 +156,7 @@ SOURCE_SCHEMAS: dict[str, dict[str, Any]] = {
         "max_matches": None,  # first this many matches per pair, after filtering (null = all)
         "mutual_only": False,  # keep mutual nearest neighbours only
         "cache_dir": None,  # ground-truth label cache (null = $NACNET_CACHE or ~/.cache/nacnet)
-        "label_cache": True,  # cache the SPEC labels on disk (OTM is slow on 2000-match pairs)
+        "label_cache": True,  # cache the OTM labels (paper Sec. 4.1) on disk (OTM is slow on 2000-match pairs)
     },
 }
 

@@ -1,4 +1,4 @@
-"""NACNet losses (SPEC "Loss").
+"""NACNet losses (the paper, Sec. 3.1, Eq. 3-7).
 
 ``L = L_cls + a_mod L_mod + a_ns L_ns``, summed over the NAC blocks (``blocks="all"``: stage 1)
 or taken on the last block only (``blocks="last"``: stage 2). The noise loss is always on the
@@ -151,7 +151,7 @@ def outlier_mass_loss(
 
 
 def _log_score(logits: torch.Tensor, weight_logits: torch.Tensor) -> torch.Tensor:
-    """``log(Yhat exp(W))`` per match (float32): the confidence's softmax argument (SPEC eq. 2)."""
+    """``log(Yhat exp(W))`` per match (float32): the confidence's softmax argument (paper Eq. 2)."""
     return F.logsigmoid(-logits.float()) + weight_logits.float()
 
 
@@ -160,7 +160,7 @@ def inlier_spread_loss(
 ) -> torch.Tensor:
     """``KL(u || C)`` per pair: ``u`` uniform over the GT inliers, ``C`` the confidence.
 
-    ``C = softmax(log Yhat + W)`` over the pair's real matches (SPEC eq. 2), computed here in log
+    ``C = softmax(log Yhat + W)`` over the pair's real matches (paper Eq. 2), computed here in log
     space so that the term stays finite and its gradient alive where ``C`` underflows:
     ``KL = -mean_{GT inliers} log C_i - log n_in`` (0 iff ``C = u``).
 

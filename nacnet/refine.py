@@ -1,7 +1,7 @@
 """RANSAC-free refinement of the network's pose (beyond the paper; issue 28).
 
-The paper's inference ends at the weighted eight-point on the denoised matches (SPEC, Sec. 3.3
-of Moran et al. 2024). This module continues from that pose, deterministically (no hypothesis
+The paper's inference ends at the weighted eight-point on the denoised matches (Moran et al. 2024,
+Sec. 3, "Model regression block", Eq. 1-2). This module continues from that pose, deterministically (no hypothesis
 sampling): it keeps the matches the network trusts most and minimizes a robust loss of their
 Sampson error with PoseLib's Levenberg-Marquardt :func:`poselib.refine_relative_pose`,
 starting from the linear pose.

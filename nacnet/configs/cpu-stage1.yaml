@@ -1,7 +1,7 @@
 # NACNet, CPU config, stage 1 (noise-free): a smaller model that trains on a 2-core CPU.
 # Data: synthetic pairs + the shared development sets, minus the two held-out validation
 # scenes (strecha_castlep30: the demo pair comes from it; middlebury_dino).
-# Stage 1 per SPEC: GT inliers of the input replaced by their noise-free positions, noise heads
+# Stage 1 (paper Sec. 3.2, 4.6): GT inliers of the input replaced by their noise-free positions, noise heads
 # muted, loss on all NAC blocks, no noise loss.
 name: cpu-stage1
 seed: 0

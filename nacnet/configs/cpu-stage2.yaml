@@ -1,5 +1,5 @@
 # NACNet, CPU config, stage 2 (noisy, denoising): starts from the stage-1 model (weights only).
-# Per SPEC: original noisy input, noise heads on, loss on the last NAC block plus the noise loss.
+# Paper Sec. 3.2, 4.6: original noisy input, noise heads on, loss on the last NAC block plus the noise loss.
 base: cpu-stage1
 name: cpu-stage2
 model:

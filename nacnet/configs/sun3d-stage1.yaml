@@ -1,7 +1,7 @@
 # NACNet, paper setting: SUN3D / SIFT-2000, stage 1 (noise-free), paper model size.
-# SPEC "Fine-tuning to SUN3D": 5 noise-free epochs from the YFCC stage-1 model.
+# Paper Sec. 4.6 (fine-tuning to SUN3D): 5 noise-free epochs from the YFCC stage-1 model.
 # 960,568 training pairs / 32 per batch = 30,018 steps per epoch.
-# Stage 1 per SPEC: GT inliers replaced by their noise-free positions, noise heads muted, loss
+# Stage 1 (paper Sec. 3.2, 4.6): GT inliers replaced by their noise-free positions, noise heads muted, loss
 # on all three NAC blocks, no noise loss. Adam lr 1e-4, grad-norm clip 0.5.
 name: sun3d-stage1
 seed: 0
@@ -13,7 +13,7 @@ model:
 loss:
   blocks: all
   noise: false
-  beta_in: 10.0  # official code, stage 1: 10 x (mean outlier BCE + mean inlier BCE) (SPEC "Loss")
+  beta_in: 10.0  # official code, stage 1: 10 x (mean outlier BCE + mean inlier BCE) (paper Sec. 3.1)
 data:
   train:
     sources:

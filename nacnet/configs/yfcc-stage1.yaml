@@ -1,7 +1,7 @@
 # NACNet, paper setting: YFCC100M / SIFT-2000, stage 1 (noise-free), paper model size.
-# Data: OANet's dumped HDF5 files (see SPEC "Data the lineage uses"), found under $NACNET_DATA.
+# Data: OANet's dumped HDF5 files (the OANet dumps the paper uses, Sec. 4.1), found under $NACNET_DATA.
 # 541,172 training pairs / 32 per batch = 16,912 steps per epoch; 25 epochs.
-# Stage 1 per SPEC: GT inliers replaced by their noise-free positions, noise heads muted, loss
+# Stage 1 (paper Sec. 3.2, 4.6): GT inliers replaced by their noise-free positions, noise heads muted, loss
 # on all three NAC blocks, no noise loss. Adam lr 1e-4, grad-norm clip 0.5.
 name: yfcc-stage1
 seed: 0
@@ -13,7 +13,7 @@ model:
 loss:
   blocks: all
   noise: false
-  beta_in: 10.0  # official code, stage 1: 10 x (mean outlier BCE + mean inlier BCE) (SPEC "Loss")
+  beta_in: 10.0  # official code, stage 1: 10 x (mean outlier BCE + mean inlier BCE) (paper Sec. 3.1)
 data:
   train:
     sources:

@@ -10,7 +10,7 @@ stays float64); the transforms are computed in float64.
 - :func:`swap_views`: view 1 becomes view 0. ``x = (p, q, p~, q~) -> (p~, q~, p, q)`` (same
   for ``x_clean`` and ``virtual``), ``R -> R^T``, ``t -> -R^T t``, ``E -> E^T``, and
   ``K0 <-> K1``, ``kpts0 <-> kpts1``, ``image_size0 <-> image_size1``. ``labels`` are unchanged
-  (the SPEC criterion is symmetric in the two views). ``ratios`` and ``mutual`` are kept as
+  (the OTM label criterion is symmetric in the two views). ``ratios`` and ``mutual`` are kept as
   they are: ``mutual`` is symmetric; ``ratios`` still holds the Lowe ratio of the original
   view-0 -> view-1 nearest-neighbour search. The synthetic source's ``points3d`` (camera-0
   coordinates) become camera-1 coordinates ``R X + t``.
@@ -21,7 +21,7 @@ stays float64); the transforms are computed in float64.
   ``t' = Rz1 t`` and ``E' = Rz1 E Rz0^T``; ``x`` and ``x_clean`` are rotated (the OTM is
   invariant under these rotations of the image planes, and the depths do not change, so the
   ``labels`` are unchanged and ``x_clean`` is exactly the OTM correction of the new ``x`` under
-  the new ``E``); ``virtual`` is recomputed from the new ``E`` (the SPEC grid corrected onto
+  the new ``E``); ``virtual`` is recomputed from the new ``E`` (the L_mod grid (paper Sec. 3.1, k = 400) corrected onto
   it). **Intrinsics and pixels:** ``K0``/``K1`` are kept, and ``kpts0``/``kpts1`` are replaced
   by the pixels of the rotated normalized points, ``kpts' = K Rz K^-1 kpts`` (the image rotated
   about its principal point; a rigid rotation in pixels when ``fx = fy``), so
@@ -38,13 +38,13 @@ stays float64); the transforms are computed in float64.
   turn) are dropped. A kept point's depths keep their signs (new depth = old depth x the turned
   ray's ``z``), so cheirality labels stay valid. By default (``relabel=False``, fast) the
   ``labels`` are kept and ``x_clean`` is mapped by the same homographies: it lies exactly on the
-  new epipolar geometry, but the SPEC threshold (3e-3) now holds in the *original* cameras'
+  new epipolar geometry, but the label threshold (3e-3, paper Sec. 4.6) now holds in the *original* cameras'
   normalized units (the turn scales small displacements by its local Jacobian, 1 +- ~20 % for
-  tilts up to ~20 deg near the image centre), so a few borderline labels differ from the SPEC
+  tilts up to ~20 deg near the image centre), so a few borderline labels differ from the OTM
   labels of the turned matches (measured in ``tests/data/test_augment.py``). ``relabel=True``
-  recomputes ``labels`` and ``x_clean`` per SPEC (:func:`nacnet.geometry.inlier_labels`, OTM in
+  recomputes ``labels`` and ``x_clean`` as in the paper (OTM labels, Sec. 4.1) (:func:`nacnet.geometry.inlier_labels`, OTM in
   float64; ~0.2-0.4 s per 1000 matches on one core, too slow for every training sample).
-  ``virtual``: with ``relabel=True`` the SPEC grid corrected onto the new ``E``; by default the
+  ``virtual``: with ``relabel=True`` the L_mod grid (paper Sec. 3.1, k = 400) corrected onto the new ``E``; by default the
   sample's virtual matches turned with the cameras (exact matches of the new ``E``, 400 of them,
   no longer on the grid; the grid's OTM costs ~80 ms per sample). Pixel keypoints become ``K R_v K^-1 kpts`` (``K`` kept; they may
   leave the image rectangle), ``points3d`` turn with camera 0.
@@ -286,7 +286,7 @@ def rotate_cameras(
     ``x_v' ~ R_v (x_v, 1)``, ``R' = R1 R R0^T``, ``t' = R1 t``; matches whose turned unit ray
     has ``z <= min_z`` in either view are dropped (``min_z = 0.2``: at most ~78 deg off the new
     optical axis). ``relabel=False``: labels kept, ``x_clean`` and ``virtual`` mapped by the
-    homographies; ``relabel=True``: recomputed per SPEC with ``threshold`` (slow)."""
+    homographies; ``relabel=True``: recomputed as in the paper (OTM labels, Sec. 4.1) with ``threshold`` (slow)."""
     n = _check_sample(sample, ("x", "R", "t"), "rotate_cameras")
     A0, A1 = _check_rotation(R0, "R0"), _check_rotation(R1, "R1")
     if isinstance(min_z, bool) or not isinstance(min_z, (int, float)) or not 0.0 < min_z <= 1.0:
@@ -322,7 +322,7 @@ def rotate_cameras(
     elif "x_clean" in out:
         out["x_clean"] = _turn_pairs(out["x_clean"], A0, A1).to(sample["x_clean"].dtype)
     if "virtual" in sample and torch.is_tensor(sample["virtual"]):
-        if relabel:  # the SPEC grid corrected onto the new E (an OTM of 400 points: slow)
+        if relabel:  # the L_mod grid (paper Sec. 3.1, k = 400) corrected onto the new E (an OTM of 400 points: slow)
             out["virtual"] = virtual_points(E_new).to(sample["virtual"].dtype)
         else:  # the old virtual matches turned with the cameras: exact matches of the new E
             out["virtual"] = _turn_pairs(sample["virtual"], A0, A1).to(sample["virtual"].dtype)

@@ -203,7 +203,7 @@ class ImagePairDataset(Dataset):
 
     Each item is ``make_sample(...)`` of the pair's SIFT nearest-neighbour matches (all of them,
     unfiltered; ``ratios`` and ``mutual`` attached) with pixel ``kpts0/1``, ``K0/1``, the GT
-    ``R, t`` (unit t), labels by the SPEC's OTM criterion, image sizes and
+    ``R, t`` (unit t), labels by the paper's OTM criterion (Sec. 4.1), image sizes and
     ``name = "<set>/<image0 stem>-<image1 stem>"``. Features and matches are cached on disk, so
     later epochs only read small ``.npz`` files. Nothing unpicklable is held: safe with
     ``DataLoader(num_workers > 0)``.

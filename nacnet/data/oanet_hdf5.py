@@ -9,7 +9,7 @@ key         shape (per      meaning
 ==========  ==============  ===================================================================
 ``xs``      (1, N, 4)       normalized matches ``(p, q, p~, q~)`` (view 0 first), float32
 ``ys``      (N, 1)          squared symmetric epipolar distance of each match under the GT E
-                            (normalized units); not used here (labels follow the SPEC)
+                            (normalized units); not used here (labels follow the paper's OTM rule)
 ``Rs``      (3, 3)          GT rotation of ``T_0to1`` (X1 = R X0 + t)
 ``ts``      (3, 1)          GT translation of ``T_0to1``, unit length
 ``ratios``  (N,)            Lowe ratio of the nearest-neighbour match (``d1 / d2``)
@@ -30,7 +30,7 @@ and ``ts`` are required. From ``cx*/cy*/f*`` the samples get ``K0``/``K1`` (no s
 reference, the matches are already normalized); pixel keypoints are not part of the layout.
 
 :class:`OANetHDF5Dataset` yields the shared sample dict (:mod:`nacnet.data.sample`) per pair,
-built with :func:`~nacnet.data.sample.make_sample`: labels and noise-free points per SPEC (OTM
+built with :func:`~nacnet.data.sample.make_sample`: labels and noise-free points as in the paper (OTM labels, Sec. 4.1) (OTM
 displacement + cheirality). The OTM costs about 0.3 s per 2000-match pair on one CPU core, so
 the ground truth of every pair is cached on disk (see :class:`LabelCache`) and later epochs
 only read it.
@@ -104,7 +104,7 @@ def open_hdf5(path: str | os.PathLike) -> Any:
 
 
 class LabelCache:
-    """On-disk cache of the SPEC ground truth of the pairs of one HDF5 file.
+    """On-disk cache of the OTM ground truth (paper Sec. 3.1 and 4.1) of the pairs of one HDF5 file.
 
     One SQLite database per source file (``<cache root>/oanet_labels/<stem>-<key>.sqlite``; the
     key hashes the file's resolved path, size and mtime, the label threshold and a format
@@ -267,7 +267,7 @@ class OANetHDF5Dataset(Dataset):
         max_matches: keep at most this many matches per pair (after filtering).
         cache_dir: cache root (default ``$NACNET_CACHE`` or ``~/.cache/nacnet``).
         mutual_only: keep mutual nearest neighbours only.
-        threshold: label threshold in normalized units (SPEC: 3e-3).
+        threshold: label threshold in normalized units (3e-3, paper Sec. 4.6).
         cache: use the on-disk ground-truth cache.
         name: prefix of the sample names (default: the file's stem, e.g. ``yfcc-sift-2000-train``).
 
@@ -526,7 +526,7 @@ class OANetHDF5Dataset(Dataset):
         return labels, x_clean, True
 
     def ground_truth(self, index: int) -> tuple[np.ndarray, np.ndarray]:
-        """SPEC labels ``(N,)`` bool and noise-free matches ``(N, 4)`` float32 of *all* stored
+        """OTM labels (paper Sec. 4.1) ``(N,)`` bool and noise-free matches ``(N, 4)`` float32 of *all* stored
         matches of pair ``index`` (unfiltered), from the cache when present."""
         index = self._check_index(index)
         labels, x_clean, _ = self._ground_truth(index, self.read_pair(index))

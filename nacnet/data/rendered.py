@@ -43,7 +43,7 @@ How a pair is made (:func:`render_pair`; one NumPy ``Generator``, so item ``i`` 
 7. **Labels** (:func:`true_correspondences`): every view-0 keypoint is reprojected with its
    depth; it is *visible* in view 1 when it projects inside view 1, in front of the camera and is
    not hidden there (z-buffer); ``true_match`` = visible and within ``true_match_px`` of the
-   matched keypoint. ``labels`` follow the project's epipolar rule (SPEC: OTM displacement <=
+   matched keypoint. ``labels`` follow the project's epipolar rule (paper Sec. 4.1: OTM displacement <=
    3e-3 and positive depths, :func:`nacnet.data.sample.make_sample`), as for real pairs;
    ``label_rule: reprojection`` also makes every match that is not a ``true_match`` an outlier
    (occluded points, matches on the epipolar line at the wrong place).
@@ -127,8 +127,10 @@ class RenderedConfig:
     # --- matching and labels
     max_keypoints: int = 2000  # SIFT keypoints per image (nacnet.data.matching)
     true_match_px: float = 3.0  # max distance of kpts1 to the reprojection for a true match
-    label_rule: str = "epipolar"  # "epipolar" (SPEC, as real pairs) or "reprojection" (SPEC and true_match)
-    min_true_inliers: int = 30  # a pair is kept with at least this many SPEC inliers that are true matches
+    label_rule: str = "epipolar"  # "epipolar" (OTM labels, as real pairs) or "reprojection" (OTM and true_match)
+    min_true_inliers: int = (
+        30  # a pair is kept with at least this many OTM inliers (paper Sec. 4.1) that are true matches
+    )
     max_tries: int = 5  # draws per item before giving up (the last draw is returned, kept = False)
     pose_tries: int = 50  # pose draws per scene before the scene is redrawn
 
@@ -767,7 +769,7 @@ def render_pair(
     return_scene: bool = False,
 ) -> dict[str, Any] | None:
     """One rendered pair of ``photo`` (module docstring): the sample dict of
-    :func:`nacnet.data.sample.make_sample` (pixel ``kpts0/1``, ``K0/1``, unit ``t``, SPEC
+    :func:`nacnet.data.sample.make_sample` (pixel ``kpts0/1``, ``K0/1``, unit ``t``, OTM
     ``labels``, ``ratios``, ``mutual``, image sizes) plus ``true_match``, ``visible``,
     ``reproj_px`` and the scene info, and ``kept`` (enough true inliers); ``None`` if no pose
     passed the checks. The rendered views are returned under ``image0`` / ``image1`` (uint8 BGR);

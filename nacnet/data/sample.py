@@ -14,7 +14,7 @@ key                 shape       meaning
 ``K0, K1``          (3, 3)      intrinsics in pixels (float64)
 ``R, t``            (3,3), (3,) ground-truth ``T_0to1``: X1 = R X0 + t, ``|t| = 1`` (float64)
 ``E``               (3, 3)      ``[t]x R`` with unit Frobenius norm (float64)
-``labels``          (N,) bool   ground-truth inliers per SPEC: mean OTM displacement over the
+``labels``          (N,) bool   ground-truth inliers as in the paper (OTM labels, Sec. 4.1): mean OTM displacement over the
                                 two views <= 3e-3 (normalized units) and positive depth in
                                 both views
 ``x_clean``         (N, 4)      noise-free matches: OTM-corrected for the GT inliers, equal to
@@ -46,7 +46,7 @@ from nacnet.geometry import (
     virtual_points,
 )
 
-INLIER_THRESHOLD = 3e-3  # normalized units, SPEC
+INLIER_THRESHOLD = 3e-3  # normalized units, the paper's label threshold (Sec. 4.6)
 
 ArrayLike = Any  # numpy array or torch tensor
 
@@ -83,7 +83,7 @@ def make_sample(
     Give either pixel keypoints ``kpts0, kpts1 (N, 2)`` with intrinsics ``K0, K1 (3, 3)``, or
     normalized matches ``x (N, 4)`` directly (then K may be given for reference).
     ``R (3, 3)``, ``t (3,)`` is the ground-truth ``T_0to1`` (X1 = R X0 + t); t is normalized
-    to unit length. Labels and noise-free points are computed in float64 per SPEC.
+    to unit length. Labels and noise-free points are computed in float64 as in the paper (OTM labels, Sec. 4.1).
     Extra keyword arguments are stored as they are.
     """
     R64 = _tensor(R, torch.float64, "R", (3, 3))

@@ -27,15 +27,15 @@ is 1; only ratios matter since ``|t|`` is normalized):
   * ``uniform``: ``kpts1`` uniform in image 1;
   * ``near_epipolar``: ``kpts1`` on the true epipolar line of ``kpts0`` (within
     ``near_epipolar_offset_px``) but at least ``near_epipolar_min_shift_px`` away from the true
-    position along it. These agree with E, so the SPEC labels (OTM distance + cheirality) call
+    position along it. These agree with E, so the OTM labels (paper Sec. 4.1) (OTM distance + cheirality) call
     them inliers unless the triangulated point lies behind a camera; only ``gen_inlier`` knows.
-    ``near_epipolar_side="behind"`` keeps only positions behind a camera (SPEC outliers by
+    ``near_epipolar_side="behind"`` keeps only positions behind a camera (OTM outliers (paper Sec. 4.1) by
     cheirality alone);
   * ``clustered``: several ``kpts0`` matched into one small blob of image 1 (one-to-many
     matches onto a textured spot);
   * ``repeated``: a compact group of ``kpts0`` whose true correspondences are all shifted by the
     same image translation (repeated windows on a facade); a shift along the epipolar lines
-    makes them agree with E (SPEC inliers), as on real facades;
+    makes them agree with E (OTM inliers (paper Sec. 4.1)), as on real facades;
   * ``near_miss``: the true correspondence pushed off the epipolar line so that the mean OTM
     displacement is ``near_miss_range`` times the inlier threshold: just beyond it.
 
@@ -44,7 +44,7 @@ is 1; only ratios matter since ``|t|`` is normalized):
   filtering behaves roughly like on real SIFT matches.
 
 The sample dict is the shared one of :mod:`nacnet.data.sample` (built by ``make_sample``, which
-computes ``labels`` and ``x_clean`` per SPEC) with these extra keys:
+computes ``labels`` and ``x_clean`` as in the paper (OTM labels, Sec. 4.1)) with these extra keys:
 
 ====================  ==========  ==========================================================
 ``gen_inlier``        (N,) bool   generated as a true correspondence (before noise)
@@ -69,7 +69,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-INLIER_THRESHOLD = 3e-3  # normalized units (SPEC); mirrors nacnet.data.sample.INLIER_THRESHOLD
+INLIER_THRESHOLD = 3e-3  # normalized units (paper Sec. 4.6); mirrors nacnet.data.sample.INLIER_THRESHOLD
 
 OUTLIER_KINDS: tuple[str, ...] = ("uniform", "near_epipolar", "clustered", "repeated", "near_miss")
 GEN_KINDS: tuple[str, ...] = ("inlier",) + OUTLIER_KINDS  # codes of ``gen_kind``
@@ -135,16 +135,16 @@ class SyntheticConfig:
     near_epipolar_offset_px: float = 0.5  # max distance of near-epipolar outliers to the line
     near_epipolar_min_shift_px: float = 10.0  # min distance along the line to the true position
     near_epipolar_side: str = "any"  # where along the line: "any" (as real mismatches; the part
-    # whose triangulated point lies in front of both cameras is labelled inlier by SPEC, being
+    # whose triangulated point lies in front of both cameras is labelled inlier by the OTM rule, being
     # consistent with E), or "behind" (only where that point is behind a camera: on the line,
-    # yet SPEC outliers by cheirality alone)
+    # yet OTM outliers (paper Sec. 4.1) by cheirality alone)
     cluster_size: tuple[int, int] = (5, 30)  # matches per clustered-outlier blob
     cluster_radius_px: tuple[float, float] = (1.0, 10.0)  # std of a blob's spread in image 1
     repeated_group_size: tuple[int, int] = (5, 40)  # matches per repeated-structure group
     repeated_shift_px: tuple[float, float] = (15.0, 150.0)  # length of a group's shift
     near_miss_range: tuple[float, float] = (1.5, 5.0)  # mean OTM displacement of near-miss
     # outliers, in multiples of the inlier threshold
-    inlier_threshold: float = INLIER_THRESHOLD  # normalized units: the SPEC label threshold,
+    inlier_threshold: float = INLIER_THRESHOLD  # normalized units: the label threshold of the paper (Sec. 4.6),
     # used by near_miss and passed to make_sample for ``labels``
     # --- matcher side information
     ratio_beta_inlier: tuple[float, float] = (4.0, 3.0)  # Beta(a, b) of inlier Lowe ratios
@@ -740,7 +740,7 @@ def generate_pair(
 ) -> dict[str, Any]:
     """Generate one pair as the shared sample dict (see module docstring).
 
-    ``labels`` and ``x_clean`` come from :func:`nacnet.data.sample.make_sample` (SPEC: OTM
+    ``labels`` and ``x_clean`` come from :func:`nacnet.data.sample.make_sample` (paper Sec. 4.1: OTM
     distance and cheirality); ``gen_inlier`` is the generator's own truth. Uses only ``rng``.
     """
     from nacnet.data.sample import make_sample

@@ -19,7 +19,7 @@ Randomness comes only from a ``torch.Generator`` derived from ``(seed, index)``
 resume on the same device type (CPU and CUDA generators give different numbers).
 
 :func:`generate_batch` returns a batch in the format of :func:`nacnet.data.sample.collate`
-(padded per-match tensors with ``mask``; here without padding), with the labels of SPEC
+(padded per-match tensors with ``mask``; here without padding), with the OTM labels of the paper (Sec. 4.1)
 computed on the device by :func:`nacnet.geometry.inlier_labels` in float64:
 
 ====================  =============  =======================================================
@@ -28,7 +28,7 @@ computed on the device by :func:`nacnet.geometry.inlier_labels` in float64:
 ``K0, K1``            (B, 3, 3) f64  intrinsics in pixels
 ``R, t``              (B, 3, 3), (B, 3) f64  ``T_0to1``: X1 = R X0 + t, ``|t| = 1``
 ``E``                 (B, 3, 3) f64  ``[t]x R``, unit Frobenius norm
-``labels``            (B, N) bool    SPEC inliers (OTM displacement <= threshold, cheirality)
+``labels``            (B, N) bool    OTM inliers (paper Sec. 4.1) (OTM displacement <= threshold, cheirality)
 ``x_clean``           (B, N, 4) f32  OTM-corrected for the labelled inliers, else ``x``
 ``ratios``            (B, N) f32     Lowe ratios
 ``mutual``            (B, N) bool    mutual-nearest-neighbour flags
@@ -601,7 +601,7 @@ def generate_batch(
 
 
 def label_batch(x: torch.Tensor, R: torch.Tensor, t: torch.Tensor, threshold: float = 3e-3) -> dict[str, torch.Tensor]:
-    """SPEC ground truth of a batch, on ``x``'s device: ``E (B, 3, 3)`` f64 (unit norm),
+    """OTM ground truth (paper Sec. 3.1 and 4.1) of a batch, on ``x``'s device: ``E (B, 3, 3)`` f64 (unit norm),
     ``labels (B, N)`` bool, ``x_clean (B, N, 4)`` f32 and ``virtual (B, 400, 4)`` f32, from
     normalized matches ``x (B, N, 4)`` and ``T_0to1`` ``R (B, 3, 3)``, ``t (B, 3)`` (float64)."""
     E = essential_from_pose(R.double(), t.double())

@@ -126,7 +126,7 @@ RANSAC_FREE_METHODS: tuple[str, ...] = ("nacnet", "nacnet+refine")  # no thresho
 METHODS: tuple[str, ...] = CLASSICAL_METHODS + NETWORK_METHODS
 INPUTS: tuple[str, ...] = ("ratio", "all")  # ratio-test filtered matches, or all of them
 HDF5_SUFFIXES = (".h5", ".hdf5", ".hdf")
-MIN_INLIERS = 5  # fewer predicted inliers: the pair fails (SPEC)
+MIN_INLIERS = 5  # fewer predicted inliers: the pair fails (docs/benchmark.md, protocol)
 _RESULTS_VERSION = 2  # bump when a record's content or its computation changes
 
 
@@ -788,7 +788,7 @@ def evaluate_pair(estimate: PairEstimate, sample: Mapping[str, Any]) -> dict[str
 
     ``err_R`` = angle of ``R R_gt^T``, ``err_t`` = angle between ``t`` and ``t_gt`` folded to
     [0, 90] deg (:func:`nacnet.geometry.pose_errors`); failures get 180 / 90. Precision, recall
-    and F1 of ``estimate["inliers"]`` against the SPEC labels over *all* N matches (0 when fewer
+    and F1 of ``estimate["inliers"]`` against the OTM labels (paper Sec. 4.1) over *all* N matches (0 when fewer
     than 4 predicted inliers), None without labels.
     """
     from nacnet.geometry import pose_errors
@@ -1324,7 +1324,7 @@ def render_markdown(result: Mapping[str, Any]) -> str:
         f"seed {cfg['seed']}. MAGSAC++'s threshold is its maximum noise scale.",
         "- Metrics: mAP@T as OANet (mean of the fractions of all pairs with max(err_R, err_t) < 5, 10, .. T deg), "
         "AUC@T as SuperGlue, in %; median errors over all pairs (failures as 180 / 90 deg); "
-        "P / R / F1 (%) of the method's inlier mask against the SPEC labels over all matches of the pair, "
+        "P / R / F1 (%) of the method's inlier mask against the OTM labels (paper Sec. 4.1) over all matches of the pair, "
         "averaged over pairs; time: estimation alone (not SIFT), batch 1; peak MiB: "
         + "; ".join(f"{k}: {v}" for k, v in meta["memory"].items())
         + ".",

@@ -67,7 +67,7 @@ def pose_auc(errors: Sequence[float], thresholds: Sequence[float] = (5, 10, 20))
 def classification_scores(pred_inliers: np.ndarray, labels: np.ndarray, min_predicted: int = 4) -> dict[str, float]:
     """Precision, recall and F1 of one pair's predicted inlier mask against GT labels.
 
-    All three are 0 when fewer than ``min_predicted`` matches are predicted inliers (SPEC).
+    All three are 0 when fewer than ``min_predicted`` matches are predicted inliers (the protocol, docs/benchmark.md).
     """
     p = np.asarray(pred_inliers, dtype=bool).reshape(-1)
     y = np.asarray(labels, dtype=bool).reshape(-1)

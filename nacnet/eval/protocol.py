@@ -1,6 +1,6 @@
 """The lineage's evaluation protocol: from a network's prediction to a pose and its errors.
 
-SPEC "Evaluation": the pose is recovered from E on the predicted inliers (outlier probability
+The paper, Sec. 4.1 (mAP over the max of the rotation and translation errors): the pose is recovered from E on the predicted inliers (outlier probability
 < 0.5), in the original (not denoised) coordinates, with the cheirality test of
 ``cv2.recoverPose`` (reimplemented batched and exactly in :func:`nacnet.geometry.pose_from_essential`).
 A pair with fewer than ``min_inliers`` (5) predicted inliers, or a non-finite E, fails:

@@ -73,7 +73,7 @@ def _exporting() -> bool:
 
 
 def weighted_eight_point(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """Weighted eight-point algorithm (weighted DLT), per SPEC.
+    """Weighted eight-point algorithm (weighted DLT), as in the paper (OTM labels, Sec. 4.1).
 
     ``M = sum_i w_i r_i r_i^T`` (9 x 9), E = eigenvector of the smallest eigenvalue of M,
     reshaped row-major to 3 x 3, unit Frobenius norm. No Hartley normalization and no rank-2

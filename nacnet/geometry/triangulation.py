@@ -244,7 +244,7 @@ def inlier_labels(
     t: torch.Tensor,
     threshold: float = 3e-3,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Ground-truth inlier labels and noise-free matches, per SPEC.
+    """Ground-truth inlier labels and noise-free matches, as in the paper (OTM labels, Sec. 4.1).
 
     A match is an inlier when the mean over the two views of its OTM displacement
     ``|x_v - x_v'|`` (normalized units) is at most ``threshold`` and the point triangulated from
@@ -254,7 +254,7 @@ def inlier_labels(
         E: ``(B, 3, 3)`` ground-truth essential matrix (``[t]x R``).
         x: ``(B, N, 4)`` normalized matches.
         R, t: ``(B, 3, 3)``, ``(B, 3)`` ground-truth ``T_0to1``.
-        threshold: displacement threshold in normalized units (SPEC: 3e-3).
+        threshold: displacement threshold in normalized units (3e-3, paper Sec. 4.6).
     Returns:
         ``labels (B, N)`` bool (True = inlier) and ``x_clean (B, N, 4)``: the OTM-corrected
         matches for inliers, the input matches for outliers (same dtype as ``x``).

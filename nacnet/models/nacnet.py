@@ -1,6 +1,6 @@
 """NACNet: Noise-Aware Consensus Network (Moran et al., NeurIPS 2024).
 
-Architecture (SPEC "Network"):
+Architecture (the paper, Sec. 3 "Network architecture"):
 
 - Set layer (Deep Sets, permutation-equivariant):
   ``y_i = LayerNorm(Softplus(A x_i + B mean_j x_j))``; the mean runs over the real matches of
@@ -301,7 +301,7 @@ class _FastSoftplus(torch.autograd.Function):
 
 def softplus(x: torch.Tensor) -> torch.Tensor:
     """``torch.nn.functional.softplus(x)`` (beta 1, threshold 20): the set layers' activation
-    (SPEC "Network"), any shape, same dtype and device as ``x``.
+    (the paper, Sec. 3 "Network architecture"), any shape, same dtype and device as ``x``.
 
     On the CPU, ATen's softplus kernel evaluates ``log1p(exp(x))`` one element at a time (no
     SIMD ``log1p``): it took 69 % of the shipped model's forward on an AVX-512 EPYC. This runs the

@@ -3,7 +3,7 @@
 For every validation pair: a forward pass (``torch.inference_mode``), the pose from the
 predicted E on the predicted inliers (outlier probability < 0.5, original coordinates), the
 pair error ``max(err_R, err_t)`` (degrees; 180 on failure), and the classification scores
-against the SPEC labels. Metrics (fractions in [0, 1]):
+against the OTM labels (paper Sec. 4.1). Metrics (fractions in [0, 1]):
 
 - ``mAP@5``, ``mAP@10``, ``mAP@20`` (OANet, :func:`nacnet.eval.metrics.pose_map`);
 - ``AUC@5``, ``AUC@10``, ``AUC@20`` (SuperGlue, :func:`nacnet.eval.metrics.pose_auc`);
