@@ -19,7 +19,7 @@ load hits all alike):
 
 - nacnet end to end (:func:`nacnet.estimate_relative_pose`: pixels in, result dict out) for each
   model (``shipped``: the shipped weights; ``paper``: ``NACNet()``, dim 512 / 6 residual blocks /
-  3 NAC blocks, SPEC "Network", random init, seeded: its network time does not depend on the
+  3 NAC blocks, the paper's Sec. 4.6 "Architecture details", random init, seeded: its network time does not depend on the
   weights) x precision x eager / ``torch.compile`` (``--compile``; the compile happens in the
   warm-up call, its time is reported); ``--softplus aten`` adds each model with
   ``torch.nn.functional.softplus`` patched in for :func:`nacnet.models.nacnet.softplus` (ATen's

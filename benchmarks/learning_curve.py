@@ -8,7 +8,7 @@ given validation sets (image-pair folders or OANet HDF5 files, the ``nacnet benc
   :func:`nacnet.eval.benchmark.run_benchmark` (the same protocol, matches and code as
   ``nacnet benchmark``): mAP@5/10/20 and AUC@5/10/20 over all validation pairs pooled and per set;
 - the *outlier weight mass*: the share of the weighted eight-point's confidence that lies on
-  GT outliers (SPEC labels), per pair, averaged (:mod:`nacnet.training.validation`);
+  GT outliers (OTM labels), per pair, averaged (:mod:`nacnet.training.validation`);
 - the classical estimators once, on the same pairs (OpenCV RANSAC and PoseLib on ratio-test
   matches, OpenCV RANSAC on all matches): horizontal lines.
 

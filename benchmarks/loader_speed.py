@@ -20,7 +20,7 @@ training source (defaults if none; ``max_matches`` not applied): the NumPy gener
 uncached step costs) and the batched torch generator
 (:func:`nacnet.data.synthetic_torch.generate_batch`, ``--batch`` pairs per call, one warm-up
 call untimed) on the CPU and, when available, on CUDA (``--device``; synchronized before the
-clock stops). Both include the SPEC labels (OTM) and the virtual points, i.e. a complete
+clock stops). Both include the OTM labels (OTM) and the virtual points, i.e. a complete
 training sample. ``--generators-only`` skips the stream timings.
 """
 

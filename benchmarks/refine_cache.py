@@ -4,7 +4,7 @@ and quality (issue 26) sweeps: one forward per pair, then every option is swept 
     python benchmarks/refine_cache.py [--sets a,b] [--out ~/.cache/nacnet/refine-v5]
 
 Per set, ``<out>/<set>.npz`` (written atomically) holds for pair ``i``: ``x{i}`` (N, 4) float64
-normalized matches, ``labels{i}`` (N,) GT inlier labels (SPEC OTM), ``p{i}`` outlier probability,
+normalized matches, ``labels{i}`` (N,) GT inlier labels (OTM, paper Sec. 4.1), ``p{i}`` outlier probability,
 ``w{i}`` confidence (last block), ``xd{i}`` denoised matches, ``E{i}`` (3, 3) last block's E,
 ``Ep{i}`` the block before's E, ``R{i}``, ``t{i}`` GT, ``f{i}`` mean focal (px). A set already
 written is skipped (resumable).

@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """The picture of rendered pairs in the docs (``docs/rendered_pairs.png``): a few pairs of the
-``rendered`` source with their SIFT matches, inliers (the SPEC labels the network is trained
+``rendered`` source with their SIFT matches, inliers (the OTM labels the network is trained
 on) green, outliers red, one row per pair.
 
     OMP_NUM_THREADS=1 nice -n 10 python benchmarks/rendered_figure.py [--items 0 3 7] [--seed 0] \\

@@ -8,10 +8,10 @@ rendered from real and coordinate-synthetic pairs.
 1. **Throughput**: :meth:`nacnet.data.rendered.RenderedPairs.fill` of ``--pairs`` items (default
    config, photos of every set under ``--root`` except the validation scenes) into a fresh cache
    folder under ``--cache-dir``: everything a pair costs (photo read, scene, pose, z-buffer
-   render, photometry, SIFT-2000 on both views, matching, SPEC labels by OTM, reprojection
+   render, photometry, SIFT-2000 on both views, matching, OTM labels by OTM, reprojection
    labels, npz write), one torch thread and one OpenCV thread, so pairs/s is *per core*.
    Kept share = kept draws / all draws (a draw is kept with at least ``min_true_inliers``
-   SPEC inliers that are true matches; items whose draws all fail are returned unkept).
+   OTM inliers that are true matches; items whose draws all fail are returned unkept).
 2. **Statistics**, side by side for the rendered pairs (the cache just filled), real pairs
    (:class:`nacnet.data.image_pairs.ImagePairDataset` of the GT scenes under ``--root``, at most
    ``--real-per-set`` random pairs per set; SIFT from the disk cache when there) and
