@@ -34,6 +34,43 @@ def scene_np(rng: np.random.Generator, n: int = 200, noise: float = 0.0, max_deg
     return x, R, t, X0
 
 
+# Two cameras of different intrinsics (pixels, OpenCV convention) for pixel-space API tests.
+K_A = np.array([[800.0, 0.0, 319.5], [0.0, 780.0, 239.5], [0.0, 0.0, 1.0]])
+K_B = np.array([[950.0, 0.0, 330.0], [0.0, 950.0, 250.0], [0.0, 0.0, 1.0]])
+
+
+def project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pinhole projection of camera-frame points ``X (n, 3)`` to pixels ``(n, 2)``."""
+    return (X[:, :2] / X[:, 2:]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+
+
+def pixel_scene(
+    rng: np.random.Generator, n: int = 200, noise_px: float = 0.0, kind: str = "general", max_deg: float = 20.0
+):
+    """Pixel matches (numpy) of ``n`` points seen by ``K_A`` and ``K_B``: ``(kpts0, kpts1, R, t)``,
+    X1 = R X0 + t, |t| = 1 (t = 0 for ``kind="rotation"``). ``kind``: ``"general"``, ``"plane"``
+    (all points on one plane), ``"line"`` (on one 3-D line), ``"rotation"`` (pure rotation)."""
+    R = rotation_np(rng, max_deg)
+    t = rng.normal(size=3)
+    t /= np.linalg.norm(t)
+    X = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(4, 8, n)])
+    if kind == "plane":
+        X[:, 2] = 5.0 + 0.3 * X[:, 0] - 0.2 * X[:, 1]
+    elif kind == "line":
+        s = rng.uniform(-1, 1, n)
+        X = np.column_stack([2.0 * s, 0.5 * s, 6.0 + s])
+    elif kind == "rotation":
+        t = np.zeros(3)
+    k0 = project(X, K_A) + noise_px * rng.normal(size=(n, 2))
+    k1 = project(X @ R.T + t, K_B) + noise_px * rng.normal(size=(n, 2))
+    return k0, k1, R, t
+
+
+def scene(n: int = 200, seed: int = 0, noise_px: float = 0.0, kind: str = "general", max_deg: float = 20.0):
+    """:func:`pixel_scene` with its own generator seeded by ``seed``."""
+    return pixel_scene(np.random.default_rng(seed), n, noise_px, kind, max_deg)
+
+
 def essential_np(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
     E = tx @ R

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import rotation_np, tiny_model
+from helpers import K_A, K_B, scene, tiny_model
 
 from nacnet.api import (
     RESULT_KEYS,
@@ -33,32 +33,6 @@ from nacnet.geometry import pose_errors
 from nacnet.pretrained import FORMAT, load_pretrained, save_weights
 
 REPO = Path(__file__).resolve().parents[1]
-K_A = np.array([[800.0, 0.0, 319.5], [0.0, 780.0, 239.5], [0.0, 0.0, 1.0]])
-K_B = np.array([[950.0, 0.0, 330.0], [0.0, 950.0, 250.0], [0.0, 0.0, 1.0]])
-
-
-def project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
-    return (X[:, :2] / X[:, 2:]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-
-
-def scene(n: int = 200, seed: int = 0, noise_px: float = 0.0, kind: str = "general", max_deg: float = 20.0):
-    """Pixel matches of a synthetic scene: (kpts0, kpts1, R, t) with X1 = R X0 + t, |t| = 1."""
-    rng = np.random.default_rng(seed)
-    R = rotation_np(rng, max_deg)
-    t = rng.normal(size=3)
-    t /= np.linalg.norm(t)
-    X = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(4, 8, n)])
-    if kind == "plane":
-        X[:, 2] = 5.0 + 0.3 * X[:, 0] - 0.2 * X[:, 1]
-    elif kind == "line":
-        s = rng.uniform(-1, 1, n)
-        X = np.column_stack([s * 2.0, 0.5 * s, 6.0 + s])
-    elif kind == "rotation":
-        t = np.zeros(3)
-    X1 = X @ R.T + t
-    k0 = project(X, K_A) + noise_px * rng.normal(size=(n, 2))
-    k1 = project(X1, K_B) + noise_px * rng.normal(size=(n, 2))
-    return k0, k1, R, t
 
 
 def errors(res, R, t) -> tuple[float, float]:

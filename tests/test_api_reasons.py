@@ -24,38 +24,13 @@ import warnings
 import numpy as np
 import pytest
 import torch
-from helpers import rotation_np, tiny_model
+from helpers import K_A, K_B, project, rotation_np, scene, tiny_model
 
 import nacnet.models.nacnet as nacnet_model
 from nacnet.api import estimate_relative_pose, estimate_relative_pose_batch
 
-K_A = np.array([[800.0, 0.0, 319.5], [0.0, 780.0, 239.5], [0.0, 0.0, 1.0]])
-K_B = np.array([[950.0, 0.0, 330.0], [0.0, 950.0, 250.0], [0.0, 0.0, 1.0]])
 FOCAL = 0.25 * (800.0 + 780.0 + 950.0 + 950.0)  # the mean focal length the reasons quote pixels at
 NUM = r"(\d\.\d\de[+-]\d\d) normalized \((\d+\.\d\d) px\)"  # api._fmt with a focal length
-
-
-def project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
-    return (X[:, :2] / X[:, 2:]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-
-
-def scene(n: int, seed: int, kind: str = "general", noise_px: float = 0.0):
-    """Pixel matches (numpy) of ``n`` points in front of both cameras: ``(kpts0, kpts1, R, t)``."""
-    rng = np.random.default_rng(seed)
-    R = rotation_np(rng, 20.0)
-    t = rng.normal(size=3)
-    t /= np.linalg.norm(t)
-    X = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(4, 8, n)])
-    if kind == "plane":
-        X[:, 2] = 5.0 + 0.3 * X[:, 0] - 0.2 * X[:, 1]
-    elif kind == "line":
-        s = rng.uniform(-1, 1, n)
-        X = np.column_stack([2.0 * s, 0.5 * s, 6.0 + s])
-    elif kind == "rotation":
-        t = np.zeros(3)
-    k0 = project(X, K_A) + noise_px * rng.normal(size=(n, 2))
-    k1 = project(X @ R.T + t, K_B) + noise_px * rng.normal(size=(n, 2))
-    return k0, k1, R, t
 
 
 def behind_scene(n_front: int, n_behind: int, seed: int = 0):

@@ -35,7 +35,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from helpers import rotation_np, tiny_model, write_odd_images
+from helpers import K_A, K_B, rotation_np, scene, tiny_model, write_odd_images
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -71,8 +71,6 @@ from nacnet.pretrained import DEFAULT_WEIGHTS, FORMAT, WEIGHTS_DIR, load_pretrai
 REPO = Path(__file__).resolve().parents[1]
 DEMO0, DEMO1 = DEMO_DIR / "castle_0003.jpg", DEMO_DIR / "castle_0006.jpg"
 DEMO_K = "919.8266667 921.8365625 506.5633333 335.4339502"
-K_A = np.array([[800.0, 0.0, 319.5], [0.0, 780.0, 239.5], [0.0, 0.0, 1.0]])
-K_B = np.array([[950.0, 0.0, 330.0], [0.0, 950.0, 250.0], [0.0, 0.0, 1.0]])
 PROPS = settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck))
 
 
@@ -85,29 +83,6 @@ def shipped() -> NACNet:
     if not (WEIGHTS_DIR / f"{DEFAULT_WEIGHTS}.pt").is_file():
         pytest.skip("no shipped weights in this build")
     return nacnet.load_pretrained(device="cpu")
-
-
-def project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
-    return (X[:, :2] / X[:, 2:]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-
-
-def scene(n: int = 200, seed: int = 0, noise_px: float = 0.0, kind: str = "general"):
-    """Pixel matches of a synthetic scene (numpy): ``(kpts0, kpts1, R, t)``, X1 = R X0 + t."""
-    rng = np.random.default_rng(seed)
-    R = rotation_np(rng, 20.0)
-    t = rng.normal(size=3)
-    t /= np.linalg.norm(t)
-    X = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(4, 8, n)])
-    if kind == "plane":
-        X[:, 2] = 5.0 + 0.3 * X[:, 0] - 0.2 * X[:, 1]
-    elif kind == "line":
-        s = rng.uniform(-1, 1, n)
-        X = np.column_stack([2.0 * s, 0.5 * s, 6.0 + s])
-    elif kind == "rotation":
-        t = np.zeros(3)
-    k0 = project(X, K_A) + noise_px * rng.normal(size=(n, 2))
-    k1 = project(X @ R.T + t, K_B) + noise_px * rng.normal(size=(n, 2))
-    return k0, k1, R, t
 
 
 def pose_error(res, R, t) -> float:

@@ -10,29 +10,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from helpers import rotation_np, tiny_model
+from helpers import K_A, K_B, pixel_scene, rotation_np, tiny_model
 
 from nacnet.api import estimate_relative_pose
 from nacnet.quality import QUALITY_MIN, quality_features, quality_score
 from nacnet.refine import SUPPORT_PX, support_counts
 
-K_A = np.array([[800.0, 0.0, 319.5], [0.0, 780.0, 239.5], [0.0, 0.0, 1.0]])
-K_B = np.array([[950.0, 0.0, 330.0], [0.0, 950.0, 250.0], [0.0, 0.0, 1.0]])
 FOCAL = 0.25 * (800 + 780 + 950 + 950)
-
-
-def project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
-    return (X[:, :2] / X[:, 2:]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
 
 
 def pair(seed: int, n: int = 1000, noise_px: float = 0.5, outliers: float = 0.3):
     rng = np.random.default_rng(seed)
-    R = rotation_np(rng, 20.0)
-    t = rng.normal(size=3)
-    t /= np.linalg.norm(t)
-    X = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(4, 8, n)])
-    k0 = project(X, K_A) + noise_px * rng.normal(size=(n, 2))
-    k1 = project(X @ R.T + t, K_B) + noise_px * rng.normal(size=(n, 2))
+    k0, k1, R, t = pixel_scene(rng, n, noise_px)
     out = rng.random(n) < outliers
     k1[out] = rng.uniform([0, 0], [640, 480], size=(int(out.sum()), 2))
     # side information of a SIFT matcher: good matches pass the ratio test, outliers mostly not

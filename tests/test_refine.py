@@ -12,29 +12,17 @@ import numpy as np
 import poselib
 import pytest
 import torch
-from helpers import rotation_np, tiny_model
+from helpers import K_A, K_B, pixel_scene, rotation_np, tiny_model
 
 from nacnet.api import estimate_relative_pose, estimate_relative_pose_batch
 from nacnet.geometry import pose_errors
 from nacnet.refine import REFINE_LOSS, REFINE_SCALE_PX, refine_poses, select_trusted
 
-K_A = np.array([[800.0, 0.0, 319.5], [0.0, 780.0, 239.5], [0.0, 0.0, 1.0]])
-K_B = np.array([[950.0, 0.0, 330.0], [0.0, 950.0, 250.0], [0.0, 0.0, 1.0]])
-
-
-def project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
-    return (X[:, :2] / X[:, 2:]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-
 
 def noisy_pair(seed: int = 0, n: int = 300, noise_px: float = 1.0, outliers: float = 0.3):
     """Pixel matches of a general scene with Gaussian noise and a share of uniform outliers."""
     rng = np.random.default_rng(seed)
-    R = rotation_np(rng, 20.0)
-    t = rng.normal(size=3)
-    t /= np.linalg.norm(t)
-    X = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(4, 8, n)])
-    k0 = project(X, K_A) + noise_px * rng.normal(size=(n, 2))
-    k1 = project(X @ R.T + t, K_B) + noise_px * rng.normal(size=(n, 2))
+    k0, k1, R, t = pixel_scene(rng, n, noise_px)
     out = rng.random(n) < outliers
     k1[out] = rng.uniform([0, 0], [640, 480], size=(int(out.sum()), 2))
     return k0, k1, R, t, ~out
@@ -158,7 +146,7 @@ def test_batched_equals_single(oracle):
 
 @pytest.mark.parametrize("kind, reason", [("plane", "planar"), ("rotation", "pure rotation"), ("line", "collinear")])
 def test_degenerate_inputs_keep_their_errors(oracle, kind, reason):
-    from test_api import scene
+    from helpers import scene
 
     k0, k1, _, _ = scene(200, seed=7, kind=kind)
     for refine in (True, False):
