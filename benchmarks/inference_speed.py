@@ -78,6 +78,7 @@ from nacnet import NACNet, estimate_relative_pose, load_pretrained
 from nacnet.eval.baselines import estimate as classical
 from nacnet.eval.baselines import ratio_filter
 from nacnet.geometry import weighted_eight_point
+from nacnet.io import atomic_write_text
 from nacnet.timing import record
 
 VAL_SCENES = ("strecha_castlep30", "middlebury_dino", "sceaux_castle", "bundler_kermit")
@@ -611,9 +612,7 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     for path, body in ((args.json, json.dumps({"meta": meta, "result": res}, indent=1, default=str)), (args.md, text)):
         if path:
-            tmp = Path(path).with_name(Path(path).name + ".tmp")
-            tmp.write_text(body + "\n")
-            os.replace(tmp, path)
+            atomic_write_text(path, body + "\n")
     return 0
 
 

@@ -31,6 +31,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from refine_sweep import TRAIN, VAL, err, linear_pose, load  # noqa: E402
 
+from nacnet.io import atomic_write_text
+
 
 def pair_features(pair: dict[str, np.ndarray]) -> tuple[dict[str, float], float, float, bool]:
     """(features, error of the returned pose, error of the linear pose, has a pose)."""
@@ -220,10 +222,7 @@ def main() -> None:
     out["train_rows"], out["val_rows"] = tr, va
     print(json.dumps({k: v for k, v in out.items() if k not in ("val_pairs", "train_rows", "val_rows")}, indent=1))
     print(f"nacnet/quality.py: WEIGHTS = ({', '.join(f'{v:.6g}' for v in W)})  BIAS = {b:.6g}  QUALITY_MIN = {thr:g}")
-    tmp = args.out + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(out, fh)
-    os.replace(tmp, args.out)
+    atomic_write_text(args.out, json.dumps(out))
 
 
 if __name__ == "__main__":

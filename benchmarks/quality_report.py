@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -31,6 +30,8 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from refine_sweep import VAL, maps  # noqa: E402
+
+from nacnet.io import atomic_write_text
 
 BINS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 
@@ -152,10 +153,7 @@ def main() -> None:
         }
     out["pairs_detail"] = recs
     print(json.dumps({k: v for k, v in out.items() if k != "pairs_detail"}, indent=1))
-    tmp = args.out + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(out, fh)
-    os.replace(tmp, args.out)
+    atomic_write_text(args.out, json.dumps(out))
 
 
 if __name__ == "__main__":

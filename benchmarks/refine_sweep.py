@@ -24,6 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from nacnet.io import atomic_write_text
+
 VAL = ("strecha_castlep30", "middlebury_dino", "sceaux_castle", "bundler_kermit")
 TRAIN = ("instantngp_fox", "lund_door", "strecha_herzjesusp25", "astrovision_vesta", "ethiopianhead")
 
@@ -168,10 +170,7 @@ def main() -> None:
             + " ".join(f"{v:5.1f}" for v in r["per_scene_mAP5"].values())
             + f" | {r['ms_per_pair']:.2f} ms"
         )
-    tmp = args.out + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump({"split": args.split, "pairs": npairs, "rows": rows, "errors": res}, fh)
-    os.replace(tmp, args.out)
+    atomic_write_text(args.out, json.dumps({"split": args.split, "pairs": npairs, "rows": rows, "errors": res}))
 
 
 if __name__ == "__main__":

@@ -173,6 +173,16 @@ RANK_RTOL = 1e-12  # second-smallest / largest eigenvalue of the inliers' DLT mo
 INCONSISTENT_MIN = 1e-2  # normalized: median Sampson distance of the inliers to E
 WEAK_CHEIRALITY = 0.5  # warn when fewer than this share of the inliers is in front
 FEW_INLIERS = 30  # warn below this many inliers: an eight-point fit to so few can fit pure noise
+
+
+def few_inliers_warning(n: int) -> str:
+    """The warning on a pose resting on ``n < FEW_INLIERS`` inliers (also the hybrid mode's)."""
+    return (
+        f"only {n} inliers: too few to tell a geometry from noise (an E can fit up to ~{FEW_INLIERS} random "
+        "matches); verify the pose"
+    )
+
+
 RATIO_TOL = 1e-6  # Lowe ratios in (1, 1 + RATIO_TOL] are float rounding of d1 / d2 <= 1: taken as 1
 
 RESULT_KEYS = (
@@ -942,10 +952,7 @@ def estimate_from_normalized(
                     "the pose may be unreliable"
                 )
             if n_in_l[b] < FEW_INLIERS:
-                few = (
-                    f"only {n_in_l[b]} inliers: too few to tell a geometry from noise (an E can fit "
-                    f"up to ~{FEW_INLIERS} random matches); verify the pose"
-                )
+                few = few_inliers_warning(n_in_l[b])
                 warn = f"{warn}; {few}" if warn else few
         if order is not None and max_matches is not None and n > max_matches:
             note = (

@@ -471,7 +471,7 @@ def apply_hybrid(
     counts where it finds a model, else the RANSAC-free pose with a warning. A pair the network
     did not run on (fewer than 8 matches) is returned as it is (``solver = "none"``).
     """
-    from nacnet.api import FEW_INLIERS, MIN_MATCHES
+    from nacnet.api import FEW_INLIERS, MIN_MATCHES, few_inliers_warning
 
     res = dict(result)
     res.update(mode="hybrid", solver="none", num_selected=0, ransac_iterations=None, time_ransac_s=0.0)
@@ -492,7 +492,7 @@ def apply_hybrid(
     if h["success"]:
         warn = ""
         if h["num_inliers"] < FEW_INLIERS:
-            warn = f"only {h['num_inliers']} inliers: too few to tell a geometry from noise; verify the pose"
+            warn = few_inliers_warning(h["num_inliers"])
         if result["reason"].startswith("degenerate"):
             note = f"the RANSAC-free checks flagged the network's inliers: {result['reason']}"
             warn = f"{warn}; {note}" if warn else note

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from nacnet.hybrid import HYBRID_KEYS
 from nacnet.io import atomic_write_text
 
 HELP = "estimate the relative pose (E, R, t) of two images with NACNet"
@@ -524,11 +525,7 @@ def run(args: argparse.Namespace) -> int:
                 )
             },
             "mode": args.mode,
-            **(
-                {k: _jsonable(res[k]) for k in ("solver", "num_selected", "ransac_iterations", "time_ransac_s")}
-                if args.mode == "hybrid"
-                else {}
-            ),
+            **({k: _jsonable(res[k]) for k in HYBRID_KEYS if k != "mode"} if args.mode == "hybrid" else {}),
             "matches": {
                 "kpts0": m["kpts0"].tolist(),
                 "kpts1": m["kpts1"].tolist(),

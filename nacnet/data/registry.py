@@ -84,6 +84,13 @@ def default_shared_data() -> Path:
     return Path(__file__).resolve().parents[2].parent / "shared" / "data"
 
 
+def _replace_dir(tmp: Path, dst: Path) -> None:
+    """Put the finished folder ``tmp`` in place of ``dst`` (removed first if it exists)."""
+    if dst.exists():
+        shutil.rmtree(dst)
+    os.replace(tmp, dst)
+
+
 def sha256_file(path: str | os.PathLike) -> str:
     """Hex SHA-256 of a file's bytes."""
     h = hashlib.sha256()
@@ -304,9 +311,7 @@ def export_entry(
     }
     atomic_write_text(tmp / "entry.json", json.dumps(entry, indent=1) + "\n")
     atomic_write_text(tmp / "pairs.jsonl", "".join(json.dumps(r) + "\n" for r in records))
-    if entry_dir.exists():
-        shutil.rmtree(entry_dir)
-    os.replace(tmp, entry_dir)
+    _replace_dir(tmp, entry_dir)
     return entry_dir
 
 
@@ -506,9 +511,7 @@ def build_scene(
         ),
     )
     atomic_write_text(tmp / BUILD_STAMP, json.dumps({"entry_sha256": digest, "scene": name}) + "\n")
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    _replace_dir(tmp, out)
     return out
 
 
@@ -547,9 +550,7 @@ def build_wide_set(
         f"copied from `{src}` by `nacnet prepare --from registry`; see `datasets/README.md`.\n",
     )
     atomic_write_text(tmp / BUILD_STAMP, json.dumps({"entry_sha256": digest, "scene": WIDE_SET}) + "\n")
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    _replace_dir(tmp, out)
     return out
 
 

@@ -68,7 +68,7 @@ import math
 import os
 import sys
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -77,7 +77,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from nacnet.data.synthetic import _int_range, _prob, _range, _scalar, _set
+from nacnet.data.synthetic import DictConfig, _int_range, _prob, _range, _scalar, _set
+from nacnet.data.synthetic import _rotation as _unit_rotation
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 LABEL_RULES = ("epipolar", "reprojection")
@@ -86,7 +87,7 @@ _CACHE_VERSION = 1
 
 
 @dataclass(frozen=True)
-class RenderedConfig:
+class RenderedConfig(DictConfig):
     """Distribution of rendered pairs (module docstring). Ranges are ``(low, high)``, drawn
     uniformly per pair (integers inclusive). Use :meth:`from_dict` for YAML configs."""
 
@@ -193,22 +194,6 @@ class RenderedConfig:
         if self.label_rule not in LABEL_RULES:
             raise ValueError(f"label_rule: expected one of {LABEL_RULES}, got {self.label_rule!r}")
 
-    @classmethod
-    def from_dict(cls, conf: Mapping[str, Any] | None) -> RenderedConfig:
-        """Build from a (YAML) mapping; unknown keys raise ValueError, missing ones keep defaults."""
-        if conf is not None and not isinstance(conf, Mapping):
-            raise ValueError(f"RenderedConfig: expected a mapping of field -> value, got {type(conf).__name__}")
-        conf = dict(conf or {})
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(conf) - names)
-        if unknown:
-            raise ValueError(f"RenderedConfig: unknown keys {unknown}; known keys: {sorted(names)}")
-        return cls(**conf)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain-Python view (tuples become lists)."""
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
-
 
 # ----------------------------------------------------------------------------- photos
 
@@ -270,10 +255,8 @@ def read_photo(path: str | os.PathLike) -> np.ndarray:
 
 
 def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rodrigues: rotation by ``angle`` (rad) about the unit ``axis``."""
-    a = axis / np.linalg.norm(axis)
-    k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * k + (1.0 - math.cos(angle)) * (k @ k)
+    """Rodrigues: rotation by ``angle`` (rad) about ``axis`` (normalized here)."""
+    return _unit_rotation(axis / np.linalg.norm(axis), angle)
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:

@@ -94,8 +94,37 @@ def _default_outlier_mix() -> dict[str, float]:
     return {"uniform": 0.45, "near_epipolar": 0.15, "clustered": 0.15, "repeated": 0.15, "near_miss": 0.10}
 
 
+class DictConfig:
+    """``from_dict`` / ``to_dict`` of a (frozen) config dataclass: shared by
+    :class:`SyntheticConfig` and :class:`nacnet.data.rendered.RenderedConfig`."""
+
+    @classmethod
+    def from_dict(cls, conf: Mapping[str, Any] | None):
+        """Build from a (YAML) mapping; unknown keys raise ValueError, missing ones keep defaults."""
+        if conf is not None and not isinstance(conf, Mapping):
+            raise ValueError(f"{cls.__name__}: expected a mapping of field -> value, got {type(conf).__name__}")
+        conf = dict(conf or {})
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(conf) - names)
+        if unknown:
+            raise ValueError(f"{cls.__name__}: unknown keys {unknown}; known keys: {sorted(names)}")
+        return cls(**conf)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-Python view (tuples become lists), e.g. to save beside a checkpoint."""
+
+        def plain(v: Any) -> Any:
+            if isinstance(v, (tuple, list)):
+                return [plain(u) for u in v]
+            if isinstance(v, Mapping):
+                return {k: plain(u) for k, u in v.items()}
+            return v
+
+        return {k: plain(v) for k, v in asdict(self).items()}
+
+
 @dataclass(frozen=True)
-class SyntheticConfig:
+class SyntheticConfig(DictConfig):
     """Distribution of synthetic pairs. Ranges are ``(low, high)``, sampled uniformly per pair
     (integers inclusive). Lengths without a unit are relative to the distance from camera 0 to
     the scene centre. Use :meth:`from_dict` for YAML/dict configs (unknown keys are errors).
@@ -244,30 +273,6 @@ class SyntheticConfig:
         f_wide = half / math.tan(math.radians(self.fov_range_deg[1]) / 2)
         f_narrow = half / math.tan(math.radians(self.fov_range_deg[0]) / 2)
         return max(self.focal_range[0], f_wide), min(self.focal_range[1], f_narrow)
-
-    @classmethod
-    def from_dict(cls, conf: Mapping[str, Any] | None) -> SyntheticConfig:
-        """Build from a (YAML) mapping; unknown keys raise ValueError, missing ones keep defaults."""
-        if conf is not None and not isinstance(conf, Mapping):
-            raise ValueError(f"SyntheticConfig: expected a mapping of field -> value, got {type(conf).__name__}")
-        conf = dict(conf or {})
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(conf) - names)
-        if unknown:
-            raise ValueError(f"SyntheticConfig: unknown keys {unknown}; known keys: {sorted(names)}")
-        return cls(**conf)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain-Python view (tuples become lists), e.g. to save beside a checkpoint."""
-
-        def plain(v: Any) -> Any:
-            if isinstance(v, (tuple, list)):
-                return [plain(u) for u in v]
-            if isinstance(v, Mapping):
-                return {k: plain(u) for k, u in v.items()}
-            return v
-
-        return {k: plain(v) for k, v in asdict(self).items()}
 
 
 # ----------------------------------------------------------------------------- validation helpers
