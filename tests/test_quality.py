@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from helpers import K_A, K_B, pixel_scene, rotation_np, tiny_model
+from helpers import K_A, K_B, pixel_scene, rotation_np, scene, tiny_model
 
 from nacnet.api import estimate_relative_pose
 from nacnet.quality import QUALITY_MIN, quality_features, quality_score
@@ -143,10 +143,15 @@ def test_a_known_wrong_E_gets_a_low_score(shipped):
     assert brute_support(k0, k1, skew(tw) @ Rw) < 0.1 * brute_support(k0, k1, skew(t) @ R)  # it is wrong
 
 
-def test_quality_is_reported_for_every_result():
-    model = tiny_model()
+def test_quality_is_reported_for_every_result(oracle):
+    """With a pose: ``support`` is the brute-force Sampson count of the returned E and ``quality``
+    lies in [0, 1]; without one (a random tiny model fails this pair): quality 0, support 0, and
+    with ``min_quality=0`` never the quality gate's reason."""
+    k0, k1, _, _ = scene(200, seed=6)
+    res = estimate_relative_pose(k0, k1, K_A, K_B, model=oracle, min_quality=0)
+    assert res["success"] and 0.0 <= res["quality"] <= 1.0
+    assert isinstance(res["support"], int) and res["support"] == brute_support(k0, k1, res["E"])
     k0, k1, _, _, _, _ = pair(6, n=200)
-    res = estimate_relative_pose(k0, k1, K_A, K_B, model=model, min_quality=0)
-    assert 0.0 <= res["quality"] <= 1.0 and isinstance(res["support"], int)
-    if not res["success"]:
-        assert res["quality"] == 0.0 or "untrusted" not in res["reason"]
+    res = estimate_relative_pose(k0, k1, K_A, K_B, model=tiny_model(), min_quality=0)
+    assert not res["success"] and res["reason"] and not res["reason"].startswith("untrusted")
+    assert res["quality"] == 0.0 and res["support"] == 0
