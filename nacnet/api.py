@@ -1547,12 +1547,7 @@ def _timed_stages() -> None:
     ):
         if name in g:  # a renamed function loses its mark, not the import (tests/test_timing.py checks the stages)
             g[name] = stage(label)(g[name])
-    import nacnet.refine as _refine  # imported by the core at call time: mark the module's function
-
-    _refine.refine_poses = stage("refinement (PoseLib)")(_refine.refine_poses)
-    import nacnet.hybrid as _hybrid  # likewise (mode="hybrid")
-
-    _hybrid.apply_hybrid = stage("hybrid: PoseLib LO-RANSAC")(_hybrid.apply_hybrid)
+    # nacnet.refine.refine_poses and nacnet.hybrid.apply_hybrid carry their own stage marks
 
 
 _timed_stages()

@@ -55,6 +55,8 @@ from typing import Any
 
 import numpy as np
 
+from nacnet.timing import stage
+
 __all__ = [
     "MODES",
     "SELECTIONS",
@@ -450,6 +452,7 @@ def _solve(
     return out
 
 
+@stage("hybrid: PoseLib LO-RANSAC")  # nacnet.timing (--verbose)
 def apply_hybrid(
     result: dict[str, Any],
     kpts0: Any,

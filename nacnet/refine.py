@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from nacnet.geometry import essential_from_pose, sampson_distance
+from nacnet.timing import stage
 
 __all__ = [
     "REFINE_SELECT",
@@ -132,6 +133,7 @@ def _poselib_refine(
     return np.asarray(out.R, dtype=np.float64), np.asarray(out.t, dtype=np.float64), dict(info)
 
 
+@stage("refinement (PoseLib)")  # nacnet.timing (--verbose)
 def refine_poses(
     x: torch.Tensor,
     R: torch.Tensor,
