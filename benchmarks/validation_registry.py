@@ -25,6 +25,7 @@ read from ``--sets``, the shared GT sets from ``--shared-data``) and ``--sets/wi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -62,7 +63,9 @@ def validation_sets(
     return out
 
 
-def run_stage(stage: str, sets: list[tuple[str, str, Path]], out: Path) -> None:
+def run_stage(stage: str, sets: list[tuple[str, str, Path]], out: Path, weights: str | None = None) -> None:
+    """Run one stage of the benchmark; ``weights`` (name or path) replaces the shipped default for the
+    nacnet stages (``nacnet``, ``modes``)."""
     from nacnet.eval.benchmark import BenchmarkConfig, run_benchmark
 
     cfg = {
@@ -71,6 +74,8 @@ def run_stage(stage: str, sets: list[tuple[str, str, Path]], out: Path) -> None:
         "nacnet": BenchmarkConfig(methods=("nacnet",)),
         "modes": BenchmarkConfig(methods=("nacnet+refine", "nacnet+poselib")),
     }[stage]
+    if weights is not None:
+        cfg = dataclasses.replace(cfg, weights=weights)
     cmd = " ".join([Path(sys.argv[0]).name] + sys.argv[1:]) + f"  (stage {stage})"
     run_benchmark([str(p) for _, _, p in sets], cfg, out_dir=out / stage, command=cmd)
 
@@ -137,6 +142,9 @@ def main() -> None:
     ap.add_argument("--registry", type=Path, default=None)
     ap.add_argument("--shared-data", type=Path, default=None)
     ap.add_argument("--stage", choices=("ratio", "all", "nacnet", "modes", "table"), default=None)
+    ap.add_argument(
+        "--weights", default=None, help="nacnet weights (name or .pt path) for the nacnet stages; default: shipped"
+    )
     ap.add_argument("--partial", action="store_true", help="leave out validation sets not built yet")
     a = ap.parse_args()
     sets = validation_sets(
@@ -147,7 +155,7 @@ def main() -> None:
         if st == "table":
             print(table(sets, a.out))
         else:
-            run_stage(st, sets, a.out)
+            run_stage(st, sets, a.out, a.weights)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,205 @@
+# Campaign 2 scene-scaling run (issue 22): 21 training scenes, seed 0.
+# Written by `python benchmarks/scene_scaling.py configs`; scenes: strecha_herzjesusp25, bundler_et, kitti_seq1, ericxu_bonsai, vork_statue_of_liberty, instantngp_fox, opensfm_lund, lund_door, ethiopianhead, photogrammetry_saharov, alicevision_monstree, dim_cyprus, astrovision_vesta, nle_tower, vggsfm_statue, vork_duck_queen, scodive_tea_box, nerfdb_beer, vork_blowtorch, zhouyou_milk, alexander_bust.
+name: scenes-21-seed0
+seed: 0
+model:
+  dim: 128
+  num_res_blocks: 4
+  num_nac_blocks: 3
+  mute_noise: false
+  side_info:
+  - ratio
+  - mutual
+loss:
+  blocks: last
+  noise: true
+  beta_in: 10.0
+  beta_out: 10.0
+  weight_noise: 100.0
+  weight_mass: 1.0
+  model_clamp: 0.1
+data:
+  root: ${NACNET_SHARED_DATA:-../shared/data}
+  prepare: true
+  train:
+    sources:
+      synthetic:
+        type: synthetic
+        weight: 0.2
+        num_pairs: 4000
+        seed: 1000
+      strecha_herzjesusp25:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - strecha_herzjesusp25
+      bundler_et:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - bundler_et
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+      kitti_seq1:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - kitti_seq1
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+      ericxu_bonsai:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - ericxu_bonsai
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+      vork_statue_of_liberty:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - vork_statue_of_liberty
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+      instantngp_fox:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - instantngp_fox
+      opensfm_lund:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - opensfm_lund
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+      lund_door:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - lund_door
+      ethiopianhead:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - ethiopianhead
+      photogrammetry_saharov:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - photogrammetry_saharov
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+      alicevision_monstree:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - alicevision_monstree
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+      dim_cyprus:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - dim_cyprus
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+      astrovision_vesta:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - astrovision_vesta
+      nle_tower:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - nle_tower
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+      vggsfm_statue:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - vggsfm_statue
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+      vork_duck_queen:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - vork_duck_queen
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+      scodive_tea_box:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - scodive_tea_box
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+      nerfdb_beer:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - nerfdb_beer
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+      vork_blowtorch:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - vork_blowtorch
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+      zhouyou_milk:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - zhouyou_milk
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+      alexander_bust:
+        type: image_pairs
+        weight: 0.038095
+        sets:
+        - alexander_bust
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+    max_matches: 1000
+    clean_inliers: false
+    augment:
+      subset:
+      - 500
+      - 1000
+      swap_prob: 0.5
+      tilt_prob: 0.5
+      max_tilt_deg: 15
+  val:
+    sources:
+      heldout:
+        type: image_pairs
+        sets:
+        - strecha_castlep30
+        - sceaux_castle
+        - middlebury_dino
+        - bundler_kermit
+      photos:
+        type: image_pairs
+        root: ${NACNET_REGISTRY_SETS:-~/.cache/nacnet/registry_sets}
+        sets:
+        - hloc_sacre_coeur
+        - vggsfm_british_museum
+        - kitti_seq2
+        - vork_mother_child
+        - vggsfm_kitchen
+        - gsdata_room
+        - odm_cmvs_hall
+        - snowmiku_plush
+      synthetic:
+        type: synthetic
+        num_pairs: 64
+        seed: 9000
+    batch_size: 8
+train:
+  steps: 1000
+  batch_size: 16
+  lr: 0.0001
+  lr_milestones:
+  - 800
+  lr_gamma: 0.3
+  ema_decay: 0.999
+  grad_clip: 0.5
+  val_every: 500
+  checkpoint_every: 100
+  log_every: 10
+  threads: 1
+  precision: fp32
+  snapshots: true
+  select_metric: photos/mAP@5
+  init_from: ${NACNET_RUNS:-~/.cache/nacnet/runs}/campaign2-stage1-synthetic/weights.pt
+  progress: false
+  out_dir: ${NACNET_RUNS:-~/.cache/nacnet/runs}/campaign2-scaling/scenes-21-seed0
