@@ -235,8 +235,34 @@ def _eval_map(eval_dir: Path, stage: str, method: str) -> tuple[float, float] | 
     return pose_map(e, (5,))["mAP@5"], pose_auc(e, (5,))["AUC@5"]
 
 
-def report(runs: Path, evals: Path | None, classical: Path | None, out: Path) -> str:
-    """Table (Markdown), figure (PNG) and trend of the scaling runs found under ``runs``."""
+def parse_line(text: str) -> tuple[str, tuple[float, float]]:
+    """``"LABEL=MAP/AUC"`` (percent, e.g. ``"opencv-ransac (ratio)=86.1/66.6"``) -> (label, fractions)."""
+    label, sep, vals = text.rpartition("=")
+    parts = vals.split("/")
+    try:
+        m, a = (float(v) / 100 for v in parts)
+    except ValueError:
+        m = a = float("nan")
+    if not sep or not label or len(parts) != 2 or not (0 <= m <= 1 and 0 <= a <= 1):
+        raise ValueError(
+            f"classical line must be LABEL=MAP/AUC in percent (e.g. 'poselib (ratio)=92.4/78.6'), got {text!r}"
+        )
+    return label, (m, a)
+
+
+def report(
+    runs: Path,
+    evals: Path | None,
+    classical: Path | None,
+    out: Path,
+    lines: dict[str, tuple[float, float]] | None = None,
+) -> str:
+    """Table (Markdown), figure (PNG) and trend of the scaling runs found under ``runs``.
+
+    The classical horizontal lines come from ``classical`` (a ``validation_registry.py`` output
+    with stage ``ratio``, same pairs) and/or ``lines`` (label -> (mAP@5, AUC@5) fractions, e.g.
+    recorded in benchmarks/RESULTS.md for the same 433 pairs); the trend's target is the line
+    labelled ``opencv-ransac (ratio)``."""
     rows = []
     for n in SUBSETS:
         for seed in SEEDS[n]:
@@ -256,7 +282,7 @@ def report(runs: Path, evals: Path | None, classical: Path | None, out: Path) ->
             rows.append(row)
     if not rows:
         raise ValueError(f"no finished scaling run under {runs}")
-    lines_h = {}
+    lines_h = dict(lines or {})
     if classical is not None:
         for m in ("opencv-ransac", "poselib"):
             r = _eval_map(classical, "ratio", m)
@@ -380,13 +406,24 @@ def main() -> None:
     r.add_argument("--runs", type=Path, required=True, help="folder of the run folders")
     r.add_argument("--evals", type=Path, default=None, help="folder of validation_registry.py outputs per run")
     r.add_argument("--classical", type=Path, default=None, help="validation_registry.py output with --stage ratio")
+    r.add_argument(
+        "--line",
+        action="append",
+        default=[],
+        metavar="LABEL=MAP/AUC",
+        help="a classical line in percent (repeatable), e.g. 'opencv-ransac (ratio)=86.1/66.6'",
+    )
     r.add_argument("--out", type=Path, default=Path("docs/models/campaign2"))
     a = ap.parse_args()
     if a.cmd == "configs":
         for p in write_configs(a.out, a.steps):
             print(p)
     else:
-        print(report(a.runs.expanduser(), a.evals, a.classical, a.out))
+        try:
+            lines = dict(parse_line(t) for t in a.line)
+        except ValueError as exc:
+            ap.error(str(exc))
+        print(report(a.runs.expanduser(), a.evals, a.classical, a.out, lines))
 
 
 if __name__ == "__main__":

@@ -102,3 +102,12 @@ def test_report_fits_the_log_trend_and_extrapolates(tmp_path):
     assert (tmp_path / "out" / "scene-scaling.png").stat().st_size > 0
     assert "| 21 | 1 | 1000 |" in text
     np.testing.assert_allclose([r["ema/mAP@5"] for r in out["rows"][:2]], [(a + b * math.log10(3)) / 100] * 2)
+
+
+def test_classical_line_parsing():
+    ss = _module()
+    label, vals = ss.parse_line("opencv-ransac (ratio)=86.1/66.6")
+    assert label == "opencv-ransac (ratio)" and vals == pytest.approx((0.861, 0.666))
+    for bad in ("poselib=92.4", "=1/2", "x=a/b", "x=120/3"):
+        with pytest.raises(ValueError, match="LABEL=MAP/AUC"):
+            ss.parse_line(bad)
