@@ -77,7 +77,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from nacnet.data.synthetic import DictConfig, _int_range, _prob, _range, _scalar, _set
+from nacnet.data.synthetic_config import DictConfig, _int_range, _prob, _range, _scalar, _set
 from nacnet.data.synthetic import _rotation as _unit_rotation
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")

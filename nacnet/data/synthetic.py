@@ -62,276 +62,33 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-INLIER_THRESHOLD = 3e-3  # normalized units (paper Sec. 4.6); mirrors nacnet.data.sample.INLIER_THRESHOLD
-
-OUTLIER_KINDS: tuple[str, ...] = ("uniform", "near_epipolar", "clustered", "repeated", "near_miss")
-GEN_KINDS: tuple[str, ...] = ("inlier",) + OUTLIER_KINDS  # codes of ``gen_kind``
-
-# Sizes (width, height) of real photos and of common dataset resizes (landscape; portrait is
-# made by swapping with probability ``portrait_prob``).
-REAL_PHOTO_SIZES: tuple[tuple[int, int], ...] = (
-    (640, 480),
-    (800, 600),
-    (1024, 768),
-    (1024, 685),
-    (1024, 576),
-    (1280, 720),
-    (1280, 960),
-    (1600, 1200),
-    (1920, 1080),
-    (2048, 1536),
+from nacnet.data.sample import make_sample
+from nacnet.data.synthetic_config import (  # re-exported: public names of this module
+    GEN_KINDS,
+    INLIER_THRESHOLD,
+    OUTLIER_KINDS,
+    REAL_PHOTO_SIZES,
+    DictConfig,
+    SyntheticConfig,
 )
 
-
-def _default_outlier_mix() -> dict[str, float]:
-    return {"uniform": 0.45, "near_epipolar": 0.15, "clustered": 0.15, "repeated": 0.15, "near_miss": 0.10}
-
-
-class DictConfig:
-    """``from_dict`` / ``to_dict`` of a (frozen) config dataclass: shared by
-    :class:`SyntheticConfig` and :class:`nacnet.data.rendered.RenderedConfig`."""
-
-    @classmethod
-    def from_dict(cls, conf: Mapping[str, Any] | None):
-        """Build from a (YAML) mapping; unknown keys raise ValueError, missing ones keep defaults."""
-        if conf is not None and not isinstance(conf, Mapping):
-            raise ValueError(f"{cls.__name__}: expected a mapping of field -> value, got {type(conf).__name__}")
-        conf = dict(conf or {})
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(conf) - names)
-        if unknown:
-            raise ValueError(f"{cls.__name__}: unknown keys {unknown}; known keys: {sorted(names)}")
-        return cls(**conf)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain-Python view (tuples become lists), e.g. to save beside a checkpoint."""
-
-        def plain(v: Any) -> Any:
-            if isinstance(v, (tuple, list)):
-                return [plain(u) for u in v]
-            if isinstance(v, Mapping):
-                return {k: plain(u) for k, u in v.items()}
-            return v
-
-        return {k: plain(v) for k, v in asdict(self).items()}
-
-
-@dataclass(frozen=True)
-class SyntheticConfig(DictConfig):
-    """Distribution of synthetic pairs. Ranges are ``(low, high)``, sampled uniformly per pair
-    (integers inclusive). Lengths without a unit are relative to the distance from camera 0 to
-    the scene centre. Use :meth:`from_dict` for YAML/dict configs (unknown keys are errors).
-    Frozen: derive variants with ``dataclasses.replace(config, field=value)`` (validated again)."""
-
-    # --- matches
-    num_matches: tuple[int, int] = (500, 2000)  # matches per pair N (inliers + outliers)
-    inlier_ratio: tuple[float, float] = (0.05, 0.9)  # share of generated inliers, in (0, 1]
-    # --- relative pose
-    max_rotation_deg: float = 30.0  # rotation angle of R drawn uniformly in [0, max]
-    baseline_range: tuple[float, float] = (0.02, 1.0)  # camera-centre distance / scene distance
-    camera_distance_ratio: tuple[float, float] = (0.75, 1.33)  # camera 1's distance to what it
-    # looks at, over camera 0's (forward / backward motion)
-    look_at_jitter: float = 0.25  # camera 1 looks at the scene centre moved by up to this much
-    # (sideways, in the plane orthogonal to its optical axis)
-    # --- scene
-    depth_range: tuple[float, float] = (0.4, 3.0)  # depth of scene points in camera 0
-    num_planes: tuple[int, int] = (1, 4)  # planar patches (facades, ground) per scene
-    plane_share: tuple[float, float] = (0.3, 0.8)  # share of scene points on the planes
-    max_plane_tilt_deg: float = 70.0  # angle between a plane normal and camera 0's axis
-    # --- intrinsics and images
-    focal_range: tuple[float, float] = (300.0, 1500.0)  # focal length in pixels (fx = fy)
-    fov_range_deg: tuple[float, float] = (30.0, 100.0)  # field of view along the long side;
-    # intersected with focal_range per image size, so a 1920 px image does not get f = 300
-    image_sizes: tuple[tuple[int, int], ...] = REAL_PHOTO_SIZES  # (width, height) candidates
-    portrait_prob: float = 0.2  # probability that an image is portrait (width, height swapped)
-    same_camera_prob: float = 0.3  # probability that both views share K and image size
-    principal_point_jitter: float = 0.02  # principal-point offset from the centre, up to this
-    # fraction of the image width / height
-    # --- noise
-    noise_sigma_px: tuple[float, float] = (0.0, 2.0)  # per-pair pixel-noise scale on inliers
-    noise_dof: float | None = None  # None: Gaussian noise; a number: Student-t with that many
-    # degrees of freedom, scaled by sigma (heavier tails, e.g. 3)
-    # --- outliers
-    outlier_mix: Mapping[str, float] = field(default_factory=_default_outlier_mix)  # relative
-    # share of each kind in OUTLIER_KINDS (normalized to sum 1; missing kinds are 0)
-    near_epipolar_offset_px: float = 0.5  # max distance of near-epipolar outliers to the line
-    near_epipolar_min_shift_px: float = 10.0  # min distance along the line to the true position
-    near_epipolar_side: str = "any"  # where along the line: "any" (as real mismatches; the part
-    # whose triangulated point lies in front of both cameras is labelled inlier by the OTM rule, being
-    # consistent with E), or "behind" (only where that point is behind a camera: on the line,
-    # yet OTM outliers (paper Sec. 4.1) by cheirality alone)
-    cluster_size: tuple[int, int] = (5, 30)  # matches per clustered-outlier blob
-    cluster_radius_px: tuple[float, float] = (1.0, 10.0)  # std of a blob's spread in image 1
-    repeated_group_size: tuple[int, int] = (5, 40)  # matches per repeated-structure group
-    repeated_shift_px: tuple[float, float] = (15.0, 150.0)  # length of a group's shift
-    near_miss_range: tuple[float, float] = (1.5, 5.0)  # mean OTM displacement of near-miss
-    # outliers, in multiples of the inlier threshold
-    inlier_threshold: float = INLIER_THRESHOLD  # normalized units: the label threshold of the paper (Sec. 4.6),
-    # used by near_miss and passed to make_sample for ``labels``
-    # --- matcher side information
-    ratio_beta_inlier: tuple[float, float] = (4.0, 3.0)  # Beta(a, b) of inlier Lowe ratios
-    ratio_beta_outlier: tuple[float, float] = (6.0, 1.2)  # Beta(a, b) of outlier Lowe ratios
-    mutual_prob_inlier: float = 0.8  # P(mutual nearest neighbour) for inliers
-    mutual_prob_outlier: float = 0.3  # ... for outliers
-
-    def __post_init__(self) -> None:
-        _set(self, "num_matches", _int_range(self.num_matches, "num_matches", minimum=1))
-        _set(self, "inlier_ratio", _range(self.inlier_ratio, "inlier_ratio"))
-        if not (0.0 < self.inlier_ratio[0] and self.inlier_ratio[1] <= 1.0):
-            raise ValueError(f"inlier_ratio: expected a range inside (0, 1], got {self.inlier_ratio}")
-        _set(self, "max_rotation_deg", _scalar(self.max_rotation_deg, "max_rotation_deg"))
-        if not 0.0 <= self.max_rotation_deg <= 90.0:
-            raise ValueError(f"max_rotation_deg: expected a value in [0, 90], got {self.max_rotation_deg}")
-        _set(self, "baseline_range", _range(self.baseline_range, "baseline_range", positive=True))
-        _set(self, "camera_distance_ratio", _range(self.camera_distance_ratio, "camera_distance_ratio", positive=True))
-        _set(self, "look_at_jitter", _scalar(self.look_at_jitter, "look_at_jitter", nonneg=True))
-        _set(self, "depth_range", _range(self.depth_range, "depth_range", positive=True))
-        if not self.depth_range[0] <= 1.0 <= self.depth_range[1]:
-            raise ValueError(
-                f"depth_range: must contain 1 (the scene-centre distance, the unit of lengths), got {self.depth_range}"
-            )
-        _set(self, "num_planes", _int_range(self.num_planes, "num_planes", minimum=0))
-        _set(self, "plane_share", _prob_range(self.plane_share, "plane_share"))
-        _set(self, "max_plane_tilt_deg", _scalar(self.max_plane_tilt_deg, "max_plane_tilt_deg"))
-        if not 0.0 <= self.max_plane_tilt_deg < 90.0:
-            raise ValueError(f"max_plane_tilt_deg: expected a value in [0, 90), got {self.max_plane_tilt_deg}")
-        _set(self, "focal_range", _range(self.focal_range, "focal_range", positive=True))
-        _set(self, "fov_range_deg", _range(self.fov_range_deg, "fov_range_deg", positive=True))
-        if self.fov_range_deg[1] >= 180.0:
-            raise ValueError(f"fov_range_deg: expected values below 180, got {self.fov_range_deg}")
-        try:
-            sizes = tuple((int(w), int(h)) for w, h in self.image_sizes)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"image_sizes: expected a list of (width, height), got {self.image_sizes!r}") from exc
-        if not sizes or any(w < 16 or h < 16 for w, h in sizes):
-            raise ValueError(f"image_sizes: expected a non-empty list of (width, height) >= 16 px, got {sizes}")
-        _set(self, "image_sizes", sizes)
-        for w, h in sizes:  # every size must admit a focal length
-            lo, hi = self._focal_interval(w, h)
-            if lo > hi:
-                raise ValueError(
-                    f"focal_range {self.focal_range} and fov_range_deg {self.fov_range_deg} admit no "
-                    f"focal length for a {w}x{h} image"
-                )
-        _set(self, "portrait_prob", _prob(self.portrait_prob, "portrait_prob"))
-        _set(self, "same_camera_prob", _prob(self.same_camera_prob, "same_camera_prob"))
-        _set(
-            self, "principal_point_jitter", _scalar(self.principal_point_jitter, "principal_point_jitter", nonneg=True)
-        )
-        if self.principal_point_jitter > 0.25:
-            raise ValueError(f"principal_point_jitter: expected at most 0.25, got {self.principal_point_jitter}")
-        _set(self, "noise_sigma_px", _range(self.noise_sigma_px, "noise_sigma_px", nonneg=True))
-        if self.noise_dof is not None:
-            _set(self, "noise_dof", _scalar(self.noise_dof, "noise_dof"))
-            if self.noise_dof <= 0:
-                raise ValueError(f"noise_dof: expected None or a positive number, got {self.noise_dof}")
-        if not isinstance(self.outlier_mix, Mapping):
-            raise ValueError(f"outlier_mix: expected a mapping kind -> share, got {self.outlier_mix!r}")
-        unknown = set(self.outlier_mix) - set(OUTLIER_KINDS)
-        if unknown:
-            raise ValueError(f"outlier_mix: unknown kinds {sorted(unknown)}; expected some of {OUTLIER_KINDS}")
-        mix = {k: _scalar(self.outlier_mix.get(k, 0.0), f"outlier_mix[{k}]", nonneg=True) for k in OUTLIER_KINDS}
-        if sum(mix.values()) <= 0:
-            raise ValueError("outlier_mix: the shares must not all be zero")
-        _set(self, "outlier_mix", mix)
-        _set(
-            self,
-            "near_epipolar_offset_px",
-            _scalar(self.near_epipolar_offset_px, "near_epipolar_offset_px", nonneg=True),
-        )
-        _set(
-            self,
-            "near_epipolar_min_shift_px",
-            _scalar(self.near_epipolar_min_shift_px, "near_epipolar_min_shift_px", nonneg=True),
-        )
-        if self.near_epipolar_side not in ("any", "behind"):
-            raise ValueError(f"near_epipolar_side: expected 'any' or 'behind', got {self.near_epipolar_side!r}")
-        _set(self, "cluster_size", _int_range(self.cluster_size, "cluster_size", minimum=1))
-        _set(self, "cluster_radius_px", _range(self.cluster_radius_px, "cluster_radius_px", nonneg=True))
-        _set(self, "repeated_group_size", _int_range(self.repeated_group_size, "repeated_group_size", minimum=1))
-        _set(self, "repeated_shift_px", _range(self.repeated_shift_px, "repeated_shift_px", positive=True))
-        _set(self, "near_miss_range", _range(self.near_miss_range, "near_miss_range", positive=True))
-        _set(self, "inlier_threshold", _scalar(self.inlier_threshold, "inlier_threshold"))
-        if self.inlier_threshold <= 0:
-            raise ValueError(f"inlier_threshold: expected a positive value, got {self.inlier_threshold}")
-        for name in ("ratio_beta_inlier", "ratio_beta_outlier"):
-            a, b = _range(getattr(self, name), name, positive=True, ordered=False)
-            _set(self, name, (a, b))
-        _set(self, "mutual_prob_inlier", _prob(self.mutual_prob_inlier, "mutual_prob_inlier"))
-        _set(self, "mutual_prob_outlier", _prob(self.mutual_prob_outlier, "mutual_prob_outlier"))
-
-    def _focal_interval(self, w: int, h: int) -> tuple[float, float]:
-        """Focal lengths (px) allowed for a ``w x h`` image by focal_range and fov_range_deg."""
-        half = 0.5 * max(w, h)
-        f_wide = half / math.tan(math.radians(self.fov_range_deg[1]) / 2)
-        f_narrow = half / math.tan(math.radians(self.fov_range_deg[0]) / 2)
-        return max(self.focal_range[0], f_wide), min(self.focal_range[1], f_narrow)
-
-
-# ----------------------------------------------------------------------------- validation helpers
-
-
-def _set(obj: Any, name: str, value: Any) -> None:
-    object.__setattr__(obj, name, value)  # the config is frozen; validation normalizes fields
-
-
-def _scalar(v: Any, name: str, nonneg: bool = False) -> float:
-    try:
-        x = float(v)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name}: expected a number, got {v!r}") from exc
-    if not math.isfinite(x):
-        raise ValueError(f"{name}: expected a finite number, got {v!r}")
-    if nonneg and x < 0:
-        raise ValueError(f"{name}: expected a non-negative number, got {x}")
-    return x
-
-
-def _range(
-    v: Any, name: str, positive: bool = False, nonneg: bool = False, ordered: bool = True
-) -> tuple[float, float]:
-    try:
-        lo, hi = v
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name}: expected a (low, high) pair, got {v!r}") from exc
-    lo, hi = _scalar(lo, name), _scalar(hi, name)
-    if ordered and lo > hi:
-        raise ValueError(f"{name}: low must not exceed high, got ({lo}, {hi})")
-    if positive and min(lo, hi) <= 0:
-        raise ValueError(f"{name}: expected positive values, got ({lo}, {hi})")
-    if nonneg and min(lo, hi) < 0:
-        raise ValueError(f"{name}: expected non-negative values, got ({lo}, {hi})")
-    return lo, hi
-
-
-def _int_range(v: Any, name: str, minimum: int) -> tuple[int, int]:
-    lo, hi = _range(v, name)
-    if lo != int(lo) or hi != int(hi):
-        raise ValueError(f"{name}: expected integers, got ({lo}, {hi})")
-    if lo < minimum:
-        raise ValueError(f"{name}: expected values >= {minimum}, got ({int(lo)}, {int(hi)})")
-    return int(lo), int(hi)
-
-
-def _prob(v: Any, name: str) -> float:
-    x = _scalar(v, name)
-    if not 0.0 <= x <= 1.0:
-        raise ValueError(f"{name}: expected a probability in [0, 1], got {x}")
-    return x
-
-
-def _prob_range(v: Any, name: str) -> tuple[float, float]:
-    lo, hi = _range(v, name)
-    if lo < 0 or hi > 1:
-        raise ValueError(f"{name}: expected a range inside [0, 1], got ({lo}, {hi})")
-    return lo, hi
+__all__ = [
+    "GEN_KINDS",
+    "INLIER_THRESHOLD",
+    "OUTLIER_KINDS",
+    "REAL_PHOTO_SIZES",
+    "DictConfig",
+    "SyntheticConfig",
+    "SyntheticPairs",
+    "generate_arrays",
+    "generate_pair",
+]
 
 
 # ----------------------------------------------------------------------------- geometry helpers
@@ -582,15 +339,8 @@ def _split(rng: np.random.Generator, total: int, size_range: tuple[int, int]) ->
 # ----------------------------------------------------------------------------- public generation
 
 
-def generate_arrays(rng: np.random.Generator, config: SyntheticConfig | None = None) -> dict[str, Any]:
-    """Generate one pair as float64 NumPy arrays, before ``make_sample``.
-
-    Returns a dict with ``kpts0, kpts1 (N, 2)`` pixels (OpenCV convention), ``K0, K1 (3, 3)``,
-    ``R (3, 3)``, ``t (3,)`` unit (X1 = R X0 + t), ``image_size0/1`` ``(w, h)`` ints,
-    ``gen_inlier (N,) bool``, ``gen_kind (N,) int8`` (index into :data:`GEN_KINDS`),
-    ``points3d (N, 3)`` (camera-0 coordinates, scaled with ``t``), ``ratios (N,)``,
-    ``mutual (N,) bool``, ``noise_sigma_px`` float. Uses only ``rng``.
-    """
+def _check_generate_args(rng: Any, config: SyntheticConfig | None) -> SyntheticConfig:
+    """The config (default: ``SyntheticConfig()``); ValueError on a wrong type of either argument."""
     cfg = config if config is not None else SyntheticConfig()
     if not isinstance(cfg, SyntheticConfig):
         raise ValueError(f"config: expected a SyntheticConfig, got {type(cfg).__name__}")
@@ -598,20 +348,32 @@ def generate_arrays(rng: np.random.Generator, config: SyntheticConfig | None = N
         raise ValueError(
             f"rng: expected a numpy.random.Generator (np.random.default_rng(seed)), got {type(rng).__name__}"
         )
+    return cfg
 
-    K0, size0 = _sample_camera(rng, cfg)
-    if rng.random() < cfg.same_camera_prob:
-        K1, size1 = K0.copy(), size0
-    else:
-        K1, size1 = _sample_camera(rng, cfg)
-    n = int(rng.integers(cfg.num_matches[0], cfg.num_matches[1] + 1))
+
+def _draw_counts(rng: np.random.Generator, cfg: SyntheticConfig, n: int) -> tuple[int, dict[str, int], int]:
+    """``(n_in, counts, need_both)``: the number of inliers among ``n`` matches, the number of
+    outliers of each kind of :data:`OUTLIER_KINDS`, and how many matches need a true
+    correspondence (inliers, repeated and near-miss outliers)."""
     n_in = min(n, max(1, int(round(n * rng.uniform(*cfg.inlier_ratio)))))
     n_out = n - n_in
     mix = np.array([cfg.outlier_mix[k] for k in OUTLIER_KINDS])
     counts = dict(zip(OUTLIER_KINDS, rng.multinomial(n_out, mix / mix.sum())))
     need_both = n_in + counts["repeated"] + counts["near_miss"]  # need a true correspondence
+    return n_in, counts, need_both
 
-    # pose and scene: draw scene points until enough are visible in both views
+
+def _draw_pose_and_points(
+    rng: np.random.Generator,
+    cfg: SyntheticConfig,
+    cams: tuple[np.ndarray, tuple[int, int], np.ndarray, tuple[int, int]],
+    n: int,
+    need_both: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(R, t, pts, both)``: a pose and scene points (camera 0, ``(M, 3)``) with at least
+    ``need_both`` of them visible in both views (``both``, ``(M,)`` bool) and at least ``n`` in
+    all; ValueError if 20 poses give (almost) no overlap."""
+    K0, size0, K1, size1 = cams
     for _ in range(20):
         R, t = _sample_pose(rng, cfg)
         scene = _Scene(rng, cfg, K0, size0)
@@ -625,12 +387,76 @@ def generate_arrays(rng: np.random.Generator, config: SyntheticConfig | None = N
             if len(pts) >= 4000 and both.mean() < 0.02:
                 break  # (almost) no overlap: draw another pose
         if both.sum() >= need_both and len(pts) >= n:
-            break
+            return R, t, pts, both
+    raise ValueError(
+        "could not generate enough points visible in both views; the config gives "
+        "(almost) no overlap (check max_rotation_deg, baseline_range, depth_range)"
+    )
+
+
+def _repeated_outliers(
+    rng: np.random.Generator,
+    cfg: SyntheticConfig,
+    uv0: np.ndarray,
+    true1: np.ndarray,
+    size1: tuple[int, int],
+    code: dict[str, np.int8],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Repeated structures: compact groups of ``uv0`` (``(M, 2)`` px, ``M >= 1``), each group's
+    true correspondences ``true1`` shifted by one translation in image 1 (or the opposite one
+    when it leaves the image; uniform where both do). Returns ``(kpts1, kind)``."""
+    n_rep = len(uv0)
+    n_groups = max(1, -(-n_rep // int(rng.integers(cfg.repeated_group_size[0], cfg.repeated_group_size[1] + 1))))
+    seeds = uv0[rng.choice(n_rep, size=min(n_groups, n_rep), replace=False)]
+    d2 = ((uv0[:, None, :] - seeds[None]) ** 2).sum(-1)
+    group = d2.argmin(1)
+    length = rng.uniform(*cfg.repeated_shift_px, len(seeds))
+    ang = np.where(
+        rng.random(len(seeds)) < 0.5,  # facades: mostly horizontal / vertical
+        rng.integers(4, size=len(seeds)) * (math.pi / 2),
+        rng.uniform(0, 2 * math.pi, len(seeds)),
+    )
+    shift = (length[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1))[group]
+    k1 = true1 + shift
+    bad = ~_inside(k1, size1)
+    k1[bad] = true1[bad] - shift[bad]  # the repetition on the other side
+    bad = ~_inside(k1, size1)
+    k1[bad] = _uniform_pixels(rng, int(bad.sum()), size1)
+    kind = np.where(bad, code["uniform"], code["repeated"]).astype(np.int8)
+    return k1, kind
+
+
+def _clustered_outliers(
+    rng: np.random.Generator, cfg: SyntheticConfig, n_cl: int, size1: tuple[int, int]
+) -> np.ndarray:
+    """``(n_cl, 2)`` px in image 1: blobs of ``cluster_size`` matches around uniform centres."""
+    group = _split(rng, n_cl, cfg.cluster_size)
+    n_groups = int(group.max()) + 1
+    centres = _uniform_pixels(rng, n_groups, size1)
+    radius = rng.uniform(*cfg.cluster_radius_px, n_groups)
+    k1 = centres[group] + radius[group, None] * rng.standard_normal((n_cl, 2))
+    return np.clip(k1, 0.0, np.array(size1) - 1.0)
+
+
+def generate_arrays(rng: np.random.Generator, config: SyntheticConfig | None = None) -> dict[str, Any]:
+    """Generate one pair as float64 NumPy arrays, before ``make_sample``.
+
+    Returns a dict with ``kpts0, kpts1 (N, 2)`` pixels (OpenCV convention), ``K0, K1 (3, 3)``,
+    ``R (3, 3)``, ``t (3,)`` unit (X1 = R X0 + t), ``image_size0/1`` ``(w, h)`` ints,
+    ``gen_inlier (N,) bool``, ``gen_kind (N,) int8`` (index into :data:`GEN_KINDS`),
+    ``points3d (N, 3)`` (camera-0 coordinates, scaled with ``t``), ``ratios (N,)``,
+    ``mutual (N,) bool``, ``noise_sigma_px`` float. Uses only ``rng``; ValueError on a wrong
+    argument type or a config without overlap.
+    """
+    cfg = _check_generate_args(rng, config)
+    K0, size0 = _sample_camera(rng, cfg)
+    if rng.random() < cfg.same_camera_prob:
+        K1, size1 = K0.copy(), size0
     else:
-        raise ValueError(
-            "could not generate enough points visible in both views; the config gives "
-            "(almost) no overlap (check max_rotation_deg, baseline_range, depth_range)"
-        )
+        K1, size1 = _sample_camera(rng, cfg)
+    n = int(rng.integers(cfg.num_matches[0], cfg.num_matches[1] + 1))
+    n_in, counts, need_both = _draw_counts(rng, cfg, n)
+    R, t, pts, both = _draw_pose_and_points(rng, cfg, (K0, size0, K1, size1), n, need_both)
 
     idx_both = rng.permutation(np.flatnonzero(both))
     i_in = idx_both[:n_in]
@@ -662,25 +488,7 @@ def generate_arrays(rng: np.random.Generator, config: SyntheticConfig | None = N
     n_rep = counts["repeated"]
     i_rep_pool, i_nm = i_rn[:n_rep], i_rn[n_rep:]
     if n_rep:
-        pool_uv = uv0_all[i_rep_pool]
-        n_groups = max(1, -(-n_rep // int(rng.integers(cfg.repeated_group_size[0], cfg.repeated_group_size[1] + 1))))
-        seeds = pool_uv[rng.choice(n_rep, size=min(n_groups, n_rep), replace=False)]
-        d2 = ((pool_uv[:, None, :] - seeds[None]) ** 2).sum(-1)
-        group = d2.argmin(1)
-        length = rng.uniform(*cfg.repeated_shift_px, len(seeds))
-        ang = np.where(
-            rng.random(len(seeds)) < 0.5,  # facades: mostly horizontal / vertical
-            rng.integers(4, size=len(seeds)) * (math.pi / 2),
-            rng.uniform(0, 2 * math.pi, len(seeds)),
-        )
-        shift = (length[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1))[group]
-        true1 = uv1_all[i_rep_pool]
-        k1 = true1 + shift
-        bad = ~_inside(k1, size1)
-        k1[bad] = true1[bad] - shift[bad]  # the repetition on the other side
-        bad = ~_inside(k1, size1)
-        k1[bad] = _uniform_pixels(rng, int(bad.sum()), size1)
-        kind = np.where(bad, code["uniform"], code["repeated"]).astype(np.int8)
+        k1, kind = _repeated_outliers(rng, cfg, uv0_all[i_rep_pool], uv1_all[i_rep_pool], size1, code)
         kinds.append(kind), k0s.append(uv0_all[i_rep_pool]), k1s.append(k1), idx.append(i_rep_pool)
 
     # near-miss: just beyond the inlier threshold
@@ -704,14 +512,8 @@ def generate_arrays(rng: np.random.Generator, config: SyntheticConfig | None = N
         kind = np.where(ok, code["near_epipolar"], code["uniform"]).astype(np.int8)
         kinds.append(kind), k0s.append(uv0_all[i_ne]), k1s.append(k1), idx.append(i_ne)
     if n_cl:
-        group = _split(rng, n_cl, cfg.cluster_size)
-        n_groups = int(group.max()) + 1
-        centres = _uniform_pixels(rng, n_groups, size1)
-        radius = rng.uniform(*cfg.cluster_radius_px, n_groups)
-        k1 = centres[group] + radius[group, None] * rng.standard_normal((n_cl, 2))
-        k1 = np.clip(k1, 0.0, np.array(size1) - 1.0)
         kinds.append(np.full(n_cl, code["clustered"], dtype=np.int8)), k0s.append(uv0_all[i_cl])
-        k1s.append(k1), idx.append(i_cl)
+        k1s.append(_clustered_outliers(rng, cfg, n_cl, size1)), idx.append(i_cl)
 
     kind = np.concatenate(kinds)
     kpts0, kpts1, pid = np.concatenate(k0s), np.concatenate(k1s), np.concatenate(idx)
@@ -748,8 +550,6 @@ def generate_pair(
     ``labels`` and ``x_clean`` come from :func:`nacnet.data.sample.make_sample` (paper Sec. 4.1: OTM
     distance and cheirality); ``gen_inlier`` is the generator's own truth. Uses only ``rng``.
     """
-    from nacnet.data.sample import make_sample
-
     cfg = config if config is not None else SyntheticConfig()
     a = generate_arrays(rng, cfg)
     return make_sample(

@@ -57,7 +57,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from nacnet.data.synthetic import GEN_KINDS, OUTLIER_KINDS, SyntheticConfig
+from nacnet.data.synthetic_config import GEN_KINDS, OUTLIER_KINDS, SyntheticConfig
 from nacnet.geometry import essential_from_pose, inlier_labels, skew, to_normalized, virtual_points
 
 F64 = torch.float64
@@ -385,6 +385,137 @@ def _check_args(batch_size: int, config: SyntheticConfig | Mapping[str, Any] | N
     return config
 
 
+def _resolve_generator(
+    device: torch.device | str | None, generator: torch.Generator | None, seed: int, index: int
+) -> tuple[torch.device, torch.Generator]:
+    """The device and the generator of :func:`generate_batch` (ValueError on a wrong type or a
+    generator on another device type)."""
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise ValueError(f"generator: expected a torch.Generator, got {type(generator).__name__}")
+    if device is None:
+        device = generator.dev if generator is not None else torch.device("cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"device: expected a torch device (e.g. 'cpu', 'cuda:0'), got {device!r}") from exc
+    if generator is None:
+        generator = batch_generator(seed, index, dev)
+    elif generator.dev.type != dev.type:
+        raise ValueError(f"generator: lives on {generator.dev}, but device is {dev}")
+    return dev, generator
+
+
+def _draw_kinds(r: _Rand, cfg: SyntheticConfig, B: int, N: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(kind, needs_both, need)``: the kind code (:data:`GEN_KINDS`) of the ``(B, N)`` match
+    slots (the first ``n_in`` are inliers, the others drawn from ``outlier_mix``), whether a slot
+    needs a point visible in both views, and how many per pair."""
+    n_in = torch.round(N * r.uniform(*cfg.inlier_ratio, B)).clamp(1, N).long()
+    mix = torch.tensor([cfg.outlier_mix[k] for k in OUTLIER_KINDS], dtype=F64, device=r.dev)
+    drawn = torch.multinomial(mix / mix.sum(), B * N, replacement=True, generator=r.g).view(B, N) + 1
+    slot = torch.arange(N, device=r.dev)
+    kind = torch.where(slot[None] < n_in[:, None], torch.zeros_like(drawn), drawn)
+    needs_both = (kind == 0) | (kind == _CODE["repeated"]) | (kind == _CODE["near_miss"])
+    return kind, needs_both, needs_both.sum(1)
+
+
+def _draw_pose_and_scene(
+    r: _Rand,
+    cfg: SyntheticConfig,
+    cams: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+    N: int,
+    need: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(R, t, X, valid, both)``: per pair a pose and ``M = OVERSAMPLE * N`` scene points
+    (camera 0) with at least ``need`` visible in both views and ``N`` valid, redrawn (up to 20
+    times) for the pairs whose overlap is too small; ValueError if some pair never gets one."""
+    K0, wh0, K1, wh1 = cams
+    B, dev = K0.shape[0], r.dev
+    M = OVERSAMPLE * N
+    R = torch.zeros(B, 3, 3, dtype=F64, device=dev)
+    t = torch.zeros(B, 3, dtype=F64, device=dev)
+    X = torch.zeros(B, M, 3, dtype=F64, device=dev)
+    valid = torch.zeros(B, M, dtype=torch.bool, device=dev)
+    both = torch.zeros_like(valid)
+    todo = torch.ones(B, dtype=torch.bool, device=dev)
+    for _ in range(20):
+        Rn, tn = _poses(r, cfg, B)
+        Xn, vn = _scene(r, cfg, K0, wh0, M)
+        X1 = Xn @ Rn.transpose(-1, -2) + tn[:, None]
+        bn = vn & (X1[..., 2] > 1e-9) & _inside(_project(X1, K1), wh1)
+        take = todo & (bn.sum(1) >= need) & (vn.sum(1) >= N)
+        R = torch.where(take[:, None, None], Rn, R)
+        t = torch.where(take[:, None], tn, t)
+        X = torch.where(take[:, None, None], Xn, X)
+        valid = torch.where(take[:, None], vn, valid)
+        both = torch.where(take[:, None], bn, both)
+        todo = todo & ~take
+        if not bool(todo.any()):
+            return R, t, X, valid, both
+    raise ValueError(
+        "could not generate enough points visible in both views; the config gives "
+        "(almost) no overlap (check max_rotation_deg, baseline_range, depth_range)"
+    )
+
+
+def _assign_points(
+    r: _Rand, both: torch.Tensor, valid: torch.Tensor, needs_both: torch.Tensor, need: torch.Tensor
+) -> torch.Tensor:
+    """``(B, N)`` index of the scene point of each slot: a random point visible in both views
+    where the slot needs one, else a random unused valid point."""
+    B, M = both.shape
+    dev = both.device
+    two = torch.full((B, M), 2.0, dtype=F64, device=dev)
+    order1 = torch.argsort(torch.where(both, r.rand(B, M), two), dim=1)
+    rank_both = (needs_both.long().cumsum(1) - 1).clamp_min(0)
+    sel_both = order1.gather(1, rank_both)
+    first_need = torch.arange(M, device=dev)[None] < need[:, None]  # order1's first need[b] are taken
+    used = torch.zeros(B, M, dtype=torch.bool, device=dev).scatter_(1, order1, first_need)
+    order2 = torch.argsort(torch.where(valid & ~used, r.rand(B, M), two), dim=1)
+    rank_other = ((~needs_both).long().cumsum(1) - 1).clamp_min(0)
+    return torch.where(needs_both, sel_both, order2.gather(1, rank_other))
+
+
+def _repeated_outliers(
+    r: _Rand, cfg: SyntheticConfig, rep: torch.Tensor, uv0: torch.Tensor, uv1: torch.Tensor, wh1: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Repeated structures on the ``(B, N)`` slots ``rep``: compact groups in image 0, each
+    group's true correspondences ``uv1`` shifted by one translation in image 1 (or the opposite
+    one when it leaves the image). Returns ``(kpts1, good)``; ``good`` False: both leave it."""
+    B, N = rep.shape
+    n_rep = rep.sum(1)
+    gsize = r.randint(cfg.repeated_group_size[0], cfg.repeated_group_size[1], B)
+    n_groups = torch.minimum(torch.div(n_rep + gsize - 1, gsize, rounding_mode="floor").clamp_min(1), n_rep)
+    G = int(n_groups.max().item())
+    seed_slot = torch.argsort(
+        torch.where(rep, r.rand(B, N), torch.full((B, N), 2.0, dtype=F64, device=rep.device)), dim=1
+    )[:, :G]
+    seed_ok = torch.arange(G, device=rep.device)[None] < n_groups[:, None]
+    seeds = _gather(uv0, seed_slot)  # (B, G, 2)
+    d2 = ((uv0[:, :, None] - seeds[:, None]) ** 2).sum(-1)
+    group = torch.where(seed_ok[:, None], d2, torch.full_like(d2, math.inf)).argmin(-1)  # (B, N)
+    length = r.uniform(*cfg.repeated_shift_px, B, G)
+    ang = torch.where(
+        r.rand(B, G) < 0.5, r.randint(0, 3, B, G).to(F64) * (math.pi / 2), r.uniform(0.0, 2 * math.pi, B, G)
+    )
+    shift = _gather(length[..., None] * torch.stack([torch.cos(ang), torch.sin(ang)], -1), group)
+    k1 = uv1 + shift
+    k1 = torch.where(_inside(k1, wh1)[..., None], k1, uv1 - shift)  # the repetition on the other side
+    return k1, _inside(k1, wh1)
+
+
+def _clustered_outliers(r: _Rand, cfg: SyntheticConfig, cl: torch.Tensor, wh1: torch.Tensor) -> torch.Tensor:
+    """``(B, N, 2)`` px in image 1 (unclamped) for the slots ``cl``: consecutive groups of
+    ``cluster_size`` slots matched into one blob around a uniform centre."""
+    B, N = cl.shape
+    kmax = N // cfg.cluster_size[0] + 1
+    ends = r.randint(cfg.cluster_size[0], cfg.cluster_size[1], B, kmax).cumsum(1)
+    rank = (cl.long().cumsum(1) - 1).clamp_min(0)
+    group = torch.searchsorted(ends, rank, right=True).clamp_max(kmax - 1)
+    centres = r.rand(B, kmax, 2) * (wh1 - 1.0)[:, None]
+    radius = r.uniform(*cfg.cluster_radius_px, B, kmax)
+    return _gather(centres, group) + _gather(radius, group)[..., None] * r.randn(B, N, 2)
+
+
 def generate_batch(
     batch_size: int,
     config: SyntheticConfig | Mapping[str, Any] | None = None,
@@ -410,21 +541,13 @@ def generate_batch(
         num_matches: N of every pair (default: drawn from ``config.num_matches``).
         with_labels: compute ``labels``, ``x_clean``, ``E`` and ``virtual`` (the OTM, the
             costly part); without, the batch holds the generated matches and poses only.
+
+    Raises:
+        ValueError: a wrong argument, or a config whose views (almost) never overlap.
     """
     cfg = _check_args(batch_size, config)
     B = int(batch_size)
-    if generator is not None and not isinstance(generator, torch.Generator):
-        raise ValueError(f"generator: expected a torch.Generator, got {type(generator).__name__}")
-    if device is None:
-        device = generator.device if generator is not None else torch.device("cpu")
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as exc:
-        raise ValueError(f"device: expected a torch device (e.g. 'cpu', 'cuda:0'), got {device!r}") from exc
-    if generator is None:
-        generator = batch_generator(seed, index, dev)
-    elif generator.device.type != dev.type:
-        raise ValueError(f"generator: lives on {generator.device}, but device is {dev}")
+    dev, generator = _resolve_generator(device, generator, seed, index)
     r = _Rand(generator, dev)
 
     K0, wh0 = _cameras(r, cfg, B)
@@ -439,65 +562,17 @@ def generate_batch(
     else:
         N = int(num_matches)
 
-    # kinds of the N match slots: the first n_in are inliers, the others drawn from outlier_mix
-    n_in = torch.round(N * r.uniform(*cfg.inlier_ratio, B)).clamp(1, N).long()
-    mix = torch.tensor([cfg.outlier_mix[k] for k in OUTLIER_KINDS], dtype=F64, device=dev)
-    drawn = torch.multinomial(mix / mix.sum(), B * N, replacement=True, generator=generator).view(B, N) + 1
-    slot = torch.arange(N, device=dev)
-    kind = torch.where(slot[None] < n_in[:, None], torch.zeros_like(drawn), drawn)
-    needs_both = (kind == 0) | (kind == _CODE["repeated"]) | (kind == _CODE["near_miss"])
-    need = needs_both.sum(1)
-
-    # pose and scene, redrawn for the pairs whose overlap is too small
-    M = OVERSAMPLE * N
-    R = torch.zeros(B, 3, 3, dtype=F64, device=dev)
-    t = torch.zeros(B, 3, dtype=F64, device=dev)
-    X = torch.zeros(B, M, 3, dtype=F64, device=dev)
-    valid = torch.zeros(B, M, dtype=torch.bool, device=dev)
-    both = torch.zeros_like(valid)
-    todo = torch.ones(B, dtype=torch.bool, device=dev)
-    for _ in range(20):
-        Rn, tn = _poses(r, cfg, B)
-        Xn, vn = _scene(r, cfg, K0, wh0, M)
-        X1 = Xn @ Rn.transpose(-1, -2) + tn[:, None]
-        bn = vn & (X1[..., 2] > 1e-9) & _inside(_project(X1, K1), wh1)
-        take = todo & (bn.sum(1) >= need) & (vn.sum(1) >= N)
-        R = torch.where(take[:, None, None], Rn, R)
-        t = torch.where(take[:, None], tn, t)
-        X = torch.where(take[:, None, None], Xn, X)
-        valid = torch.where(take[:, None], vn, valid)
-        both = torch.where(take[:, None], bn, both)
-        todo = todo & ~take
-        if not bool(todo.any()):
-            break
-    else:
-        raise ValueError(
-            "could not generate enough points visible in both views; the config gives "
-            "(almost) no overlap (check max_rotation_deg, baseline_range, depth_range)"
-        )
-
-    # scene point of each slot: visible in both views where needed, else any unused valid point
-    two = torch.full((B, M), 2.0, dtype=F64, device=dev)
-    order1 = torch.argsort(torch.where(both, r.rand(B, M), two), dim=1)
-    rank_both = (needs_both.long().cumsum(1) - 1).clamp_min(0)
-    sel_both = order1.gather(1, rank_both)
-    first_need = torch.arange(M, device=dev)[None] < need[:, None]  # order1's first need[b] are taken
-    used = torch.zeros(B, M, dtype=torch.bool, device=dev).scatter_(1, order1, first_need)
-    order2 = torch.argsort(torch.where(valid & ~used, r.rand(B, M), two), dim=1)
-    rank_other = ((~needs_both).long().cumsum(1) - 1).clamp_min(0)
-    pid = torch.where(needs_both, sel_both, order2.gather(1, rank_other))
-    pts = _gather(X, pid)  # (B, N, 3)
+    kind, needs_both, need = _draw_kinds(r, cfg, B, N)
+    R, t, X, valid, both = _draw_pose_and_scene(r, cfg, (K0, wh0, K1, wh1), N, need)
+    pts = _gather(X, _assign_points(r, both, valid, needs_both, need))  # (B, N, 3)
     X1 = pts @ R.transpose(-1, -2) + t[:, None]
     uv0 = _project(pts, K0)
     uv1 = _project(X1, K1)
     lo0, hi0 = torch.zeros_like(uv0), (wh0 - 1.0)[:, None].expand_as(uv0)
     lo1, hi1 = torch.zeros_like(uv1), (wh1 - 1.0)[:, None].expand_as(uv1)
 
-    def uniform1() -> torch.Tensor:
-        return r.rand(B, N, 2) * (wh1 - 1.0)[:, None]
-
     kpts0 = uv0.clone()
-    kpts1 = uniform1()  # the uniform outliers, and the fallback of the other kinds
+    kpts1 = r.rand(B, N, 2) * (wh1 - 1.0)[:, None]  # the uniform outliers, and the fallback of the other kinds
 
     # inliers: both projections plus pixel noise
     sigma = r.uniform(*cfg.noise_sigma_px, B)
@@ -511,26 +586,8 @@ def generate_batch(
 
     # repeated structures: compact groups in image 0, each shifted by one translation in image 1
     rep = kind == _CODE["repeated"]
-    n_rep = rep.sum(1)
     if bool(rep.any()):
-        gsize = r.randint(cfg.repeated_group_size[0], cfg.repeated_group_size[1], B)
-        n_groups = torch.minimum(torch.div(n_rep + gsize - 1, gsize, rounding_mode="floor").clamp_min(1), n_rep)
-        G = int(n_groups.max().item())
-        seed_slot = torch.argsort(
-            torch.where(rep, r.rand(B, N), torch.full((B, N), 2.0, dtype=F64, device=dev)), dim=1
-        )[:, :G]
-        seed_ok = torch.arange(G, device=dev)[None] < n_groups[:, None]
-        seeds = _gather(uv0, seed_slot)  # (B, G, 2)
-        d2 = ((uv0[:, :, None] - seeds[:, None]) ** 2).sum(-1)
-        group = torch.where(seed_ok[:, None], d2, torch.full_like(d2, math.inf)).argmin(-1)  # (B, N)
-        length = r.uniform(*cfg.repeated_shift_px, B, G)
-        ang = torch.where(
-            r.rand(B, G) < 0.5, r.randint(0, 3, B, G).to(F64) * (math.pi / 2), r.uniform(0.0, 2 * math.pi, B, G)
-        )
-        shift = _gather(length[..., None] * torch.stack([torch.cos(ang), torch.sin(ang)], -1), group)
-        k1 = uv1 + shift
-        k1 = torch.where(_inside(k1, wh1)[..., None], k1, uv1 - shift)  # the repetition on the other side
-        good = _inside(k1, wh1)
+        k1, good = _repeated_outliers(r, cfg, rep, uv0, uv1, wh1)
         kpts1 = torch.where((rep & good)[..., None], k1, kpts1)
         kind = torch.where(rep & ~good, _CODE["uniform"], kind)
 
@@ -552,15 +609,26 @@ def generate_batch(
     # clustered: consecutive groups of cluster_size slots matched into one blob of image 1
     cl = kind == _CODE["clustered"]
     if bool(cl.any()):
-        kmax = N // cfg.cluster_size[0] + 1
-        ends = r.randint(cfg.cluster_size[0], cfg.cluster_size[1], B, kmax).cumsum(1)
-        rank = (cl.long().cumsum(1) - 1).clamp_min(0)
-        group = torch.searchsorted(ends, rank, right=True).clamp_max(kmax - 1)
-        centres = r.rand(B, kmax, 2) * (wh1 - 1.0)[:, None]
-        radius = r.uniform(*cfg.cluster_radius_px, B, kmax)
-        k1 = _gather(centres, group) + _gather(radius, group)[..., None] * r.randn(B, N, 2)
-        kpts1 = torch.where(cl[..., None], torch.clamp(k1, lo1, hi1), kpts1)
+        kpts1 = torch.where(cl[..., None], torch.clamp(_clustered_outliers(r, cfg, cl, wh1), lo1, hi1), kpts1)
 
+    return _finish_batch(r, cfg, (seed, index), (kpts0, kpts1, pts, kind, sigma), (K0, K1, R, t, wh0, wh1), with_labels)
+
+
+def _finish_batch(
+    r: _Rand,
+    cfg: SyntheticConfig,
+    seed_index: tuple[int, int],
+    matches: tuple[torch.Tensor, ...],
+    geometry: tuple[torch.Tensor, ...],
+    with_labels: bool,
+) -> dict[str, Any]:
+    """Side information (Lowe ratios, mutual flags), the shuffle of the matches, the unit ``t``
+    and the labels: the batch dict of :func:`generate_batch`."""
+    kpts0, kpts1, pts, kind, sigma = matches
+    K0, K1, R, t, wh0, wh1 = geometry
+    B, N = kind.shape
+    dev = kind.device
+    seed, index = seed_index
     gen_inlier = kind == 0
     ratios = torch.where(gen_inlier, r.beta(*cfg.ratio_beta_inlier, B, N), r.beta(*cfg.ratio_beta_outlier, B, N))
     ratios = ratios.clamp(1e-3, 1.0)
