@@ -10,7 +10,7 @@ The check of a pair with candidate pose ``T_0to1 = (R, t)`` and intrinsics ``K0,
 1. SIFT matches of the two stored images (:func:`nacnet.data.matching.match_images`,
    :data:`CHECK_KEYPOINTS` keypoints, Lowe ratio < :data:`CHECK_RATIO`), not the
    reconstruction's own matches;
-2. PoseLib's 5-point LO-RANSAC (:func:`nacnet.eval.baselines.estimate`, ``poselib``, threshold
+2. PoseLib's 5-point LO-RANSAC (:func:`nacnet.geometry.classical.estimate`, ``poselib``, threshold
    :data:`CHECK_THRESHOLD_PX` px, fixed seed) on them: the images' own pose;
 3. agreement of the candidate with that estimate: rotation error ``err_R`` and translation
    direction error ``err_t`` (degrees, :func:`nacnet.geometry.pose.pose_errors`), and the
@@ -19,11 +19,9 @@ The check of a pair with candidate pose ``T_0to1 = (R, t)`` and intrinsics ``K0,
 
 A pair passes (:func:`passes`) when PoseLib found at least ``min_inliers`` inliers and the
 support ratio is at least ``min_support_ratio`` (0.8); angle thresholds on ``err_R`` / ``err_t``
-are optional and off by default. Measured on 367 pairs of the 9 shared sets with true GT
-(``benchmarks/RESULTS.md``, *Pseudo-GT check*): the rule keeps 92.1% of the true GT poses and
-none of 7340 wrong poses near them (R off 1-10 deg, t off 2-20 deg; the largest wrong support
-ratio was 0.714); rotation thresholds of 1-5 deg only removed true-GT pairs (3-9 points more)
-and no wrong pose. Coordinates: pixels, OpenCV convention.
+are optional and off by default. How well the default rule separates true GT poses from wrong
+poses near them is measured in ``benchmarks/RESULTS.md`` (*Pseudo-GT check*). Coordinates:
+pixels, OpenCV convention.
 """
 
 from __future__ import annotations
@@ -32,7 +30,13 @@ import os
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import cv2
 import numpy as np
+import torch
+
+from nacnet.data.matching import match_images
+from nacnet.geometry.classical import estimate
+from nacnet.geometry.pose import pose_errors
 
 CHECK_KEYPOINTS = 4000  # SIFT keypoints per image for the check (as the shared sets' verify.json)
 CHECK_RATIO = 0.8  # Lowe ratio of the check's matches
@@ -103,10 +107,6 @@ def sampson_px(F: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray) -> np.ndarra
 
 def pose_angles(R: np.ndarray, t: np.ndarray, R_ref: np.ndarray, t_ref: np.ndarray) -> tuple[float, float]:
     """``(err_R, err_t)`` degrees between two relative poses (t direction folded to [0, 90])."""
-    import torch
-
-    from nacnet.geometry.pose import pose_errors
-
     eR, et = pose_errors(
         torch.as_tensor(np.asarray(R, np.float64)),
         torch.as_tensor(np.asarray(t, np.float64)),
@@ -125,8 +125,6 @@ def ratio_matches(
     ratio: float = CHECK_RATIO,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Ratio-test SIFT matches ``(kpts0 (M, 2), kpts1 (M, 2))`` of two image files (pixels, cached)."""
-    from nacnet.data.matching import match_images
-
     m = match_images(path0, path1, max_keypoints, max_size=None, cache_dir=cache_dir)
     keep = m["ratios"] < ratio
     return m["kpts0"][keep].astype(np.float64), m["kpts1"][keep].astype(np.float64)
@@ -137,8 +135,6 @@ def estimate_pose(
 ) -> dict[str, Any]:
     """PoseLib 5-point LO-RANSAC at :data:`CHECK_THRESHOLD_PX`: ``{"success", "R", "t",
     "num_inliers", "reason"}`` (R, t: ``T_0to1``, unit t)."""
-    from nacnet.eval.baselines import estimate
-
     if len(kpts0) < MIN_CHECK_MATCHES:
         return {
             "success": False,
@@ -213,8 +209,6 @@ def perturb(
 ) -> tuple[np.ndarray, np.ndarray]:
     """A wrong pose near ``(R, t)``: R rotated by an angle uniform in ``rot_deg`` about a random
     axis, the direction of t by one uniform in ``trans_deg`` (the shared sets' null test)."""
-    import cv2
-
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
     dR = cv2.Rodrigues(axis * np.deg2rad(rng.uniform(*rot_deg)))[0]
