@@ -23,6 +23,12 @@ without SfM. See ``docs/data.md``.
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
+from pathlib import Path
+
+# The nacnet.data imports of this module are inside the functions on purpose: ``nacnet --help``
+# imports every command module (nacnet.cli), and nacnet.data pulls in torch and OpenCV
+# (tests/test_cli_estimate.py checks that the CLI starts without torch).
 
 HELP = (
     "write an OANet-layout HDF5 training/test file from an image-pair folder or a COLMAP reconstruction, "
@@ -31,7 +37,16 @@ HELP = (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from nacnet.data.matching import DEFAULT_MAX_KEYPOINTS, MAX_IMAGE_SIZE
+    """The flags of ``nacnet prepare``: the source and output, the matching options, and the
+    ``--from photos`` and ``--from registry`` groups."""
+    _add_source_arguments(parser)
+    _add_photos_arguments(parser.add_argument_group("--from photos"))
+    _add_registry_arguments(parser.add_argument_group("--from registry"))
+
+
+def _add_source_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--from``, the input, ``--out`` and the options of ``--from pairs / colmap`` (SIFT, cache)."""
+    from nacnet.data.matching import DEFAULT_MAX_KEYPOINTS, MAX_IMAGE_SIZE  # lazy: see the note at the top
 
     parser.add_argument(
         "--from",
@@ -91,7 +106,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--overwrite", action="store_true", help="replace FILE.hdf5 if it exists")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-    g = parser.add_argument_group("--from photos")
+
+
+def _add_photos_arguments(g: argparse._ArgumentGroup) -> None:
+    """``--from photos``: reconstruction, pair selection, pseudo-GT check, registry entry."""
     g.add_argument(
         "--format",
         choices=("pairs", "hdf5"),
@@ -183,7 +201,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--registry", metavar="DIR", help="registry folder for --export-entry (default: the repository's datasets/)"
     )
-    r = parser.add_argument_group("--from registry")
+
+
+def _add_registry_arguments(r: argparse._ArgumentGroup) -> None:
+    """``--from registry``: which scenes, and the shared data root."""
     r.add_argument(
         "--scenes", metavar="NAMES", help="comma-separated scene names (default: every scene and the wide-baseline set)"
     )
@@ -195,9 +216,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_photos(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
-    from nacnet.data.photos import PairSelection, build_photo_set
+    from nacnet.data.photos import PairSelection, build_photo_set  # lazy: see the note at the top
     from nacnet.data.pose_check import CheckRule
 
     for flag, given in (("--images", args.images is not None), ("--pairs-file", args.pairs_file is not None)):
@@ -206,9 +225,7 @@ def _run_photos(args: argparse.Namespace) -> int:
     if args.max_side < 64:
         raise ValueError(f"--max-side must be at least 64 px, got {args.max_side}")
     if args.model is not None:
-        from pathlib import Path
-
-        from nacnet.data.registry import build_scene
+        from nacnet.data.registry import build_scene  # lazy: see the note at the top
 
         entry = Path(args.model)
         if not (entry / "entry.json").is_file():
@@ -261,7 +278,7 @@ def _run_photos(args: argparse.Namespace) -> int:
     for line in summary.lines():
         print(line)
     if args.export_entry is not None:
-        from nacnet.data.registry import default_registry, export_entry
+        from nacnet.data.registry import default_registry, export_entry  # lazy: see the note at the top
 
         d = export_entry(args.out, args.registry or default_registry(), args.export_entry, args.input)
         print(f"wrote the registry entry {d} (add its record to registry.json: kind, role, source, licence)")
@@ -269,7 +286,7 @@ def _run_photos(args: argparse.Namespace) -> int:
 
 
 def _run_registry(args: argparse.Namespace) -> int:
-    from nacnet.data.registry import build_registry
+    from nacnet.data.registry import build_registry  # lazy: see the note at the top
 
     scenes = [s.strip() for s in args.scenes.split(",") if s.strip()] if args.scenes else None
     done = build_registry(
@@ -281,7 +298,7 @@ def _run_registry(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from nacnet.data.prepare import prepare_from_colmap, prepare_from_pairs
+    from nacnet.data.prepare import prepare_from_colmap, prepare_from_pairs  # lazy: see the note at the top
 
     if args.max_keypoints < 1:
         raise ValueError(f"--max-keypoints must be positive, got {args.max_keypoints}")
