@@ -32,7 +32,7 @@ COLMAP_PIXEL_OFFSET = 0.5  # COLMAP pixel coordinate = OpenCV pixel coordinate +
 def import_pycolmap() -> Any:
     """Import pycolmap, with an install hint when it is missing."""
     try:
-        import pycolmap
+        import pycolmap  # lazy: pycolmap is optional (nacnet[colmap])
     except ImportError as exc:
         raise ImportError(
             "reading COLMAP reconstructions needs pycolmap: pip install 'nacnet[colmap]' (or pip install pycolmap)"

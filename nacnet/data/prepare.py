@@ -32,8 +32,20 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm import tqdm  # not tqdm.auto: its asyncio class calls iter() in __init__, which starts a DataLoader twice
 
+from nacnet.data.colmap import (
+    covisibility,
+    load_reconstruction,
+    normalize_keypoints,
+    pinhole_K,
+    posed_views,
+    relative_pose,
+    select_pairs,
+)
+from nacnet.data.image_pairs import PAIRS_FILE, read_pairs_file
 from nacnet.data.matching import DEFAULT_MAX_KEYPOINTS, MAX_IMAGE_SIZE, match_images
+from nacnet.data.oanet_hdf5 import OANET_KEYS
 from nacnet.geometry import essential_from_pose, symmetric_epipolar_distance, to_normalized
 from nacnet.io import atomic_path
 
@@ -159,10 +171,7 @@ def write_oanet_hdf5(
         the number of pairs written. Nothing is written (and ``out`` is left untouched) if an
         error occurs before the end, or if there is no record (:class:`NoPairsError`).
     """
-    import h5py
-    from tqdm import tqdm  # not tqdm.auto: its asyncio class calls iter() in __init__, which starts a DataLoader twice
-
-    from nacnet.data.oanet_hdf5 import OANET_KEYS
+    import h5py  # lazy: h5py (and the HDF5 library) is loaded only when a file is written
 
     out = _check_out(out, overwrite)
     names: list[str] = []
@@ -235,8 +244,6 @@ def prepare_from_pairs(
     Returns:
         a :class:`PrepareSummary`. Pairs without any match are skipped (counted).
     """
-    from nacnet.data.image_pairs import PAIRS_FILE, read_pairs_file
-
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"image-pair folder not found: {folder}")
@@ -336,16 +343,6 @@ def prepare_from_colmap(
         FileNotFoundError / ValueError: missing folders or images, unreadable model, an image
         whose size differs from its camera, no pair reaching ``min_covisibility``.
     """
-    from nacnet.data.colmap import (
-        covisibility,
-        load_reconstruction,
-        normalize_keypoints,
-        pinhole_K,
-        posed_views,
-        relative_pose,
-        select_pairs,
-    )
-
     image_dir = Path(image_dir)
     if not image_dir.is_dir():
         raise FileNotFoundError(f"image folder not found: {image_dir}")

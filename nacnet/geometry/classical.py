@@ -488,7 +488,7 @@ def _estimate_opencv(
 
 def _import_poselib() -> Any:
     try:
-        import poselib
+        import poselib  # lazy: PoseLib is optional (nacnet[baselines])
     except ImportError as exc:
         raise ImportError(_POSELIB_INSTALL_HINT) from exc
     version = getattr(poselib, "__version__", "")
