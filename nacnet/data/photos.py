@@ -73,7 +73,7 @@ from nacnet.data.photo_sfm import (  # re-exported: public names of this module 
 )
 from nacnet.data.pose_check import CheckRule, null_test
 from nacnet.data.prepare import prepare_from_pairs
-from nacnet.io import atomic_write_text
+from nacnet.io import atomic_path, atomic_write_bytes, atomic_write_text
 
 SETTINGS_FILE = "settings.json"
 _SETTINGS_VERSION = 1
@@ -141,9 +141,7 @@ def clear_exif_orientation(path: str | os.PathLike) -> bool:
                 if int.from_bytes(data[e + 2 : e + 4], order) != 3 or int.from_bytes(data[e + 8 : e + 10], order) == 1:
                     return False  # not a SHORT (malformed), or already 1
                 data[e + 8 : e + 10] = (1).to_bytes(2, order)
-                tmp = path.with_name(f".{path.name}.orient.tmp")
-                tmp.write_bytes(bytes(data))
-                os.replace(tmp, path)
+                atomic_write_bytes(path, bytes(data))
                 return True
             return False
         i = seg_end
@@ -227,11 +225,9 @@ def _copy_images(views: dict[int, Any], work: Path, img_out: Path) -> None:
         src = work / "undistorted" / "images" / v.name
         dst = img_out / v.name
         if not dst.is_file() or dst.stat().st_size != src.stat().st_size:
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            tmp = dst.with_name(f".{dst.name}.tmp")
-            shutil.copyfile(src, tmp)
-            clear_exif_orientation(tmp)  # the pixels as stored, as the model has them
-            os.replace(tmp, dst)
+            with atomic_path(dst) as tmp:
+                shutil.copyfile(src, tmp)
+                clear_exif_orientation(tmp)  # the pixels as stored, as the model has them
 
 
 def build_photo_set(

@@ -166,7 +166,7 @@ def _write_model(rec: Any, model_dir: Path) -> None:
         p = model_dir / f
         if p.is_file():
             lines = [ln for ln in p.read_text().splitlines() if not ln.startswith("#")]
-            p.write_text("\n".join(lines) + ("\n" if lines else ""))
+            atomic_write_text(p, "\n".join(lines) + ("\n" if lines else ""))
 
 
 def _pair_records(set_dir: Path) -> tuple[list[dict[str, Any]], dict[str, Any]]:
