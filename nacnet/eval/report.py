@@ -156,17 +156,17 @@ def _json_default(o: Any) -> Any:
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
     """Write ``obj`` as indented JSON, atomically (NaN/inf are written as null)."""
-    return atomic_write_text(path, json.dumps(_finite(obj), indent=1, default=_json_default) + "\n")
+    return atomic_write_text(path, json.dumps(finite(obj), indent=1, default=_json_default) + "\n")
 
 
-def _finite(o: Any) -> Any:
+def finite(o: Any) -> Any:
     """Replace non-finite floats by None (JSON has no NaN)."""
     if isinstance(o, float):
         return o if math.isfinite(o) else None
     if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
+        return {k: finite(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
-        return [_finite(v) for v in o]
+        return [finite(v) for v in o]
     return o
 
 
