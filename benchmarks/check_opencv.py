@@ -108,8 +108,7 @@ def run_set(set_dir, matches="own", shuffles=0):
     cv2.setNumThreads(1)
     dataset = None
     if matches == "nacnet":
-        sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))  # the repo
-        from nacnet.data.image_pairs import ImagePairDataset
+        from nacnet.data.image_pairs import ImagePairDataset  # lazy: the check runs on OpenCV alone otherwise
 
         dataset = ImagePairDataset(set_dir)
     errors, shuffled = [], [[] for _ in range(shuffles)]

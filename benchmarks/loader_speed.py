@@ -34,7 +34,6 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 def time_stream(conf, batches: int, device: str = "cpu") -> tuple[float, float]:

@@ -22,14 +22,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from refine_sweep import TRAIN, VAL, err, linear_pose, load  # noqa: E402
+from refine_sweep import TRAIN, VAL, err, linear_pose, load  # a sibling script (its folder is on sys.path)
 
 from nacnet.io import atomic_write_text
 

@@ -26,10 +26,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from refine_sweep import VAL, maps  # a sibling script (its folder is on sys.path)
 from tqdm import tqdm
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from refine_sweep import VAL, maps  # noqa: E402
 
 from nacnet.io import atomic_write_text
 

@@ -38,7 +38,6 @@ from pathlib import Path
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 VAL_SETS = ["strecha_castlep30", "middlebury_dino", "sceaux_castle", "bundler_kermit"]
 

@@ -38,7 +38,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 def spread(x0: np.ndarray, inl: np.ndarray, cells: int = 8) -> float:

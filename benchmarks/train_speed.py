@@ -40,7 +40,6 @@ def child(dim: int, n: int, batch: int, variant: str, steps: int, threads: int) 
     import torch
     import torch.distributed as dist
 
-    sys.path.insert(0, str(REPO))
     from nacnet import NACNet
     from nacnet.losses import NACNetLoss
 
