@@ -406,7 +406,7 @@ def test_speed_section_merge_keeps_notes():
     """A rerun replaces only the generated block of '## Speed'; notes after it survive."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("speed", REPO / "benchmarks" / "speed.py")
+    spec = importlib.util.spec_from_file_location("inference_speed", REPO / "benchmarks" / "inference_speed.py")
     speed = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(speed)
     first = speed.merge_section("# r\n\n## A\n\nx\n", "table one")
