@@ -202,13 +202,10 @@ class NACNetEstimator:
     def _predict(
         self, x: torch.Tensor, side: Mapping[str, torch.Tensor] | None = None, focal: float | None = None
     ) -> dict[str, Any]:
-        """The api's core on ``x (1, N, 4)`` (and ``side``: ``ratios`` / ``mutual (1, N)`` for a
-        side-information model): the lineage's protocol (no degeneracy checks, no
-        subsampling): inliers = outlier probability < 0.5, pose from the last block's E on the
-        original coordinates, fewer than 5 predicted inliers = failure; ``nacnet+refine`` then
-        refines that pose (and so does ``nacnet+poselib``, whose fallback is the API's default
-        RANSAC-free pose; ``focal``: the pair's mean focal length in pixels, for the
-        refinement's pixel scale)."""
+        """:func:`network_estimate` on ``x (1, N, 4)`` (and ``side``: ``ratios`` / ``mutual (1, N)``
+        for a side-information model); ``nacnet+refine`` and ``nacnet+poselib`` (whose fallback is
+        the API's default RANSAC-free pose) refine the pose, with ``focal`` (the pair's mean focal
+        length in pixels) as the refinement's pixel scale."""
         f = None if focal is None else torch.tensor([float(focal)], dtype=torch.float64, device=x.device)
         return network_estimate(
             x,
