@@ -1,6 +1,6 @@
 """Benchmark report: per-method summaries, Markdown tables, cumulative error curves, atomic writes.
 
-Used by :mod:`nacnet.eval.benchmark`; kept separate so that the metrics of a report can be
+Used by the benchmark (:mod:`nacnet.eval.benchmark`, :mod:`nacnet.eval.bench_report`); kept separate so that the metrics of a report can be
 checked on hand-made per-pair records without running any estimator.
 
 A *pair record* is a plain dict (JSON-serializable) with at least
