@@ -7,7 +7,7 @@ alone, scored on the validation scenes without RANSAC.
         [--lr 3e-5] [--rendered-pairs 120] [--rendered-cache out/rendered-bench] [--out out/rendered-exp]
 
 Every run starts from ``nacnet/weights/nacnet-cpu-v5.pt`` with v5's own config
-(``nacnet/weights/nacnet-cpu-v5-run/config.yaml``: model, loss, augmentation, ``max_matches``
+(``docs/models/nacnet-cpu-v5-run/config.yaml``: model, loss, augmentation, ``max_matches``
 1000) and differs from the others only in ``data.train.sources``:
 
 - ``real+coord``: the dev scenes (``image_pairs``, weight 0.8) + coordinate synthetic (0.2);
@@ -43,7 +43,7 @@ VAL_SETS = ["strecha_castlep30", "middlebury_dino", "sceaux_castle", "bundler_ke
 
 
 def base_config(a) -> dict:
-    raw = yaml.safe_load((REPO / "nacnet/weights/nacnet-cpu-v5-run/config.yaml").read_text())
+    raw = yaml.safe_load((REPO / "docs/models/nacnet-cpu-v5-run/config.yaml").read_text())
     raw["name"] = "rendered-exp"
     raw["data"]["root"] = a.root
     raw["data"]["val"]["sources"] = {s: {"type": "image_pairs", "sets": [s]} for s in VAL_SETS}
