@@ -29,12 +29,17 @@ import copy
 import difflib
 import os
 import re
+import warnings
 from collections.abc import Mapping, Sequence
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from nacnet.data.augment import Augment
+from nacnet.data.rendered import RenderedConfig
+from nacnet.data.synthetic import SyntheticConfig
 from nacnet.io import atomic_write_text
 from nacnet.losses import default_loss_conf
 from nacnet.models.nacnet import default_conf as default_model_conf
@@ -52,11 +57,12 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "data": {
         "root": "${NACNET_SHARED_DATA:-../shared/data}",  # root of the image-pair set folders
         # (``image_pairs`` sources whose ``root`` is null use it)
-        "prepare": False,  # compute every sample of the synthetic / image_pairs sources (with
+        "precompute": False,  # compute every sample of the synthetic / image_pairs sources (with
         # cache: true; training and validation) once at the start and keep them in memory, read
-        # from / written to a disk cache, so no step computes labels (nacnet.training.data)
-        "prepare_cache_dir": None,  # where prepared samples are cached (null = $NACNET_CACHE
-        # or ~/.cache/nacnet; entries under train-samples/)
+        # from / written to a disk cache, so no step computes labels (nacnet.data.precompute);
+        # the deprecated name ``prepare`` is accepted (DEPRECATED_KEYS)
+        "precompute_cache_dir": None,  # where precomputed samples are cached (null = $NACNET_CACHE
+        # or ~/.cache/nacnet; entries under train-samples/); deprecated name ``prepare_cache_dir``
         "train": {
             "sources": {},  # name -> source (SOURCE_SCHEMAS); mixed by their ``weight``
             "max_matches": 0,  # random subset of at most this many matches per pair (0 = all)
@@ -161,6 +167,13 @@ SOURCE_SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 SYNTHETIC_GENERATORS = ("numpy", "torch")  # values of a synthetic source's ``generator``
+
+# Deprecated key -> its new name (same section). Read with a DeprecationWarning; the resolved
+# config holds only the new name.
+DEPRECATED_KEYS: dict[str, str] = {
+    "data.prepare": "data.precompute",
+    "data.prepare_cache_dir": "data.precompute_cache_dir",
+}
 
 _OPEN_MAPPINGS = (
     "data.train.augment",  # checked against nacnet.data.augment.Augment's fields
@@ -276,10 +289,6 @@ def _check_sources(conf: dict[str, Any]) -> None:
             for k, v in src.items():
                 merged[k] = _check_type(f"{path}.{k}", schema[k], v) if schema[k] is not None else v
             if kind == "synthetic":
-                from dataclasses import fields
-
-                from nacnet.data.synthetic import SyntheticConfig
-
                 known = [f.name for f in fields(SyntheticConfig)]
                 for k in merged["config"]:
                     if k not in known:
@@ -290,10 +299,6 @@ def _check_sources(conf: dict[str, Any]) -> None:
                         f"got {merged['generator']!r}"
                     )
             if kind == "rendered":
-                from dataclasses import fields
-
-                from nacnet.data.rendered import RenderedConfig
-
                 known = [f.name for f in fields(RenderedConfig)]
                 if not isinstance(merged["config"], Mapping):
                     raise ValueError(
@@ -419,7 +424,7 @@ def read_yaml(path: str | os.PathLike, _seen: tuple[Path, ...] = ()) -> dict[str
         conf = {}
     if not isinstance(conf, dict):
         raise ValueError(f"config {p}: expected a mapping at the top level, got {type(conf).__name__}")
-    conf = _fix_floats(conf)
+    conf = _rename_deprecated(_fix_floats(conf), f"config {p}")
     base = conf.pop("base", None)
     if base is None:
         return conf
@@ -441,11 +446,47 @@ def resolve_config(
     if conf is not None and not isinstance(conf, Mapping):
         raise ValueError(f"config: expected a mapping, got {type(conf).__name__}")
     ov = parse_overrides(overrides) if not isinstance(overrides, Mapping) else dict(overrides)
-    out = _merge(DEFAULT_CONFIG, _fix_floats(dict(conf or {})), "", strict=True)
-    out = _merge(out, ov, "", strict=True)
+    raw = _rename_deprecated(_fix_floats(dict(conf or {})), "the config")
+    out = _merge(DEFAULT_CONFIG, raw, "", strict=True)
+    out = _merge(out, _rename_deprecated(ov, "the overrides"), "", strict=True)
     _check_sources(out)
     out = expand_env(out)
     _check_values(out)
+    return out
+
+
+def _rename_deprecated(conf: dict[str, Any], where: str) -> dict[str, Any]:
+    """``conf`` (a raw config or overrides) with the :data:`DEPRECATED_KEYS` renamed to their new
+    names, each with a :exc:`DeprecationWarning`. Both names in one mapping: an error if their
+    values differ (a later file or the overrides may still set either name)."""
+    out = conf
+    for old, new in DEPRECATED_KEYS.items():
+        *parents, old_leaf = old.split(".")
+        new_leaf = new.split(".")[-1]
+        node: Any = out
+        for p in parents:
+            node = node.get(p) if isinstance(node, Mapping) else None
+        if not isinstance(node, Mapping) or old_leaf not in node:
+            continue
+        warnings.warn(
+            f"config key {old!r} is deprecated (in {where}); use {new!r} (the in-memory 'prepare' "
+            "step is now called 'precompute'; 'nacnet prepare' writes HDF5 files)",
+            DeprecationWarning,
+            stacklevel=4,
+        )
+        if new_leaf in node and node[new_leaf] != node[old_leaf]:
+            raise ValueError(
+                f"config keys {old!r} (deprecated) and {new!r} are both set, to different values "
+                f"({node[old_leaf]!r}, {node[new_leaf]!r}) in {where}; keep only {new!r}"
+            )
+        if out is conf:
+            out = copy.deepcopy(dict(conf))
+        node = out
+        for p in parents:
+            child = dict(node[p])
+            node[p] = child
+            node = child
+        node[new_leaf] = node.pop(old_leaf)
     return out
 
 
@@ -487,6 +528,10 @@ def _check_values(conf: dict[str, Any]) -> None:
     aug = conf["data"]["train"]["augment"]
     if aug is not None and not isinstance(aug, Mapping):
         raise ValueError(f"config key 'data.train.augment': expected a mapping or null, got {aug!r}")
+    known = [f.name for f in fields(Augment)]
+    for k in aug or {}:
+        if k not in known:
+            raise ValueError(f"unknown config key 'data.train.augment.{k}'{close_matches_hint(k, known)}")
 
 
 def _check_loss_schedule(schedule: Any) -> None:

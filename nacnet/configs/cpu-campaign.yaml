@@ -10,7 +10,7 @@ seed: 0
 model:
   side_info: []  # the paper's 4-channel input; the side-information variant sets [ratio, mutual]
 data:
-  prepare: true
+  precompute: true
   train:
     sources:
       synthetic:

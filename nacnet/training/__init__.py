@@ -1,7 +1,8 @@
 """Training NACNet: config-driven two-stage training with fault-tolerant checkpoints and DDP.
 
 - :func:`train` (:mod:`nacnet.training.trainer`): the loop that ``nacnet train`` runs.
-- :mod:`nacnet.training.data`: datasets / loaders from the config (mixed sources, transforms).
+- :mod:`nacnet.data.sources` (re-exported by :mod:`nacnet.training.data`): datasets / loaders
+  from the config (mixed sources, transforms); :mod:`nacnet.data.precompute`: precomputed samples.
 - :mod:`nacnet.training.validation`: validation metrics (mAP, AUC, inlier F1).
 - :mod:`nacnet.training.checkpoint`: atomic checkpoint writes, loading, RNG states.
 - :mod:`nacnet.training.distributed`: DistributedDataParallel helpers (``torchrun``).

@@ -50,11 +50,7 @@ import torch
 
 from nacnet.config import diff_configs, save_config
 from nacnet.data.sample import to_device
-from nacnet.losses import NACNetLoss
-from nacnet.models.nacnet import NACNet, bf16_supported
-from nacnet.training import checkpoint as ckpt
-from nacnet.training import distributed as ddp
-from nacnet.training.data import (
+from nacnet.data.sources import (
     DEFERRED,
     build_train_dataset,
     build_train_loader,
@@ -62,6 +58,10 @@ from nacnet.training.data import (
     complete_batch,
     deferred_streams,
 )
+from nacnet.losses import NACNetLoss
+from nacnet.models.nacnet import NACNet, bf16_supported
+from nacnet.training import checkpoint as ckpt
+from nacnet.training import distributed as ddp
 from nacnet.training.validation import validate
 
 LOGGER = logging.getLogger("nacnet.training")
@@ -80,11 +80,13 @@ RESUME_MUTABLE = (
     "train.threads",
     "train.precision",
     "train.compile",
-    "data.prepare",
+    "data.precompute",
+    "data.precompute_cache_dir",
+    "data.prepare",  # the deprecated names of the two keys above, in the configs of older runs
     "data.prepare_cache_dir",
     "train.snapshots",
 )
-# (train.threads changes only the floating-point summation order; data.prepare gives the same
+# (train.threads changes only the floating-point summation order; data.precompute gives the same
 # samples, computed up front; train.precision changes the rounding of the forward pass, and the
 # weights and optimizer state are float32 in both, so a run may switch at a resume)
 

@@ -93,5 +93,5 @@ def summarize(rows: Sequence[dict[str, Any]]) -> dict[str, float]:
 
 def validate(model: torch.nn.Module, batches: Sequence[dict[str, Any]], device: torch.device) -> dict[str, float]:
     """Validation metrics of ``model`` on collated ``batches`` (from
-    :func:`nacnet.training.data.build_val_batches`)."""
+    :func:`nacnet.data.sources.build_val_batches`)."""
     return summarize(predict_batches(model, batches, device))

@@ -15,7 +15,7 @@ import yaml
 from nacnet.cli import main
 from nacnet.config import resolve_config
 from nacnet.data import rendered as rd
-from nacnet.training.data import build_train_dataset
+from nacnet.data.sources import build_train_dataset
 
 # small, fast pairs (the tests' budget: a few seconds)
 SMALL = {"size0": [110, 120], "max_keypoints": 150, "min_true_inliers": 5, "max_tries": 2}

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from nacnet.config import load_config, resolve_config
+from nacnet.data.sources import build_train_dataset
 from nacnet.data.synthetic import SyntheticConfig, SyntheticPairs
 from nacnet.training import train
-from nacnet.training.data import build_train_dataset
 
 
 def _write_oanet_file(path, n_pairs, seed):
@@ -86,7 +86,7 @@ def test_cpu_config_data_from_the_shared_sets(shared_data, monkeypatch):
     """The CPU config's sources resolve against the shared data (no training: SIFT may be slow)."""
     monkeypatch.setenv("NACNET_SHARED_DATA", shared_data)
     conf = load_config("cpu-stage1")
-    from nacnet.training.data import _sets_of
+    from nacnet.data.sources import _sets_of
 
     dev = conf["data"]["train"]["sources"]["dev"]
     names = [p.name for p in _sets_of(dev, conf["data"]["root"])]

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from nacnet.config import resolve_config
+from nacnet.data.sources import DEFERRED, build_train_dataset, build_train_loader, complete_batch, deferred_streams
 from nacnet.training import checkpoint as ckpt
-from nacnet.training.data import DEFERRED, build_train_dataset, build_train_loader, complete_batch, deferred_streams
 from nacnet.training.trainer import train
 
 
