@@ -37,7 +37,6 @@ import logging
 import os
 import platform
 import random
-import resource
 import sys
 import time
 import warnings
@@ -47,8 +46,11 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.nn.parallel import DistributedDataParallel
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from tqdm.auto import tqdm
 
-from nacnet.config import diff_configs, save_config
+from nacnet.config import save_config
 from nacnet.data.sample import to_device
 from nacnet.data.sources import (
     DEFERRED,
@@ -58,64 +60,30 @@ from nacnet.data.sources import (
     complete_batch,
     deferred_streams,
 )
+from nacnet.io import atomic_write_text
 from nacnet.losses import NACNetLoss
 from nacnet.models.nacnet import NACNet, bf16_supported
+from nacnet.pretrained import save_weights
 from nacnet.training import checkpoint as ckpt
 from nacnet.training import distributed as ddp
+from nacnet.training import run_log
+from nacnet.training.model_state import cpu_state, export_model, init_from
+from nacnet.training.resume import RESUME_MUTABLE, check_resumable
 from nacnet.training.validation import validate
 
-LOGGER = logging.getLogger("nacnet.training")
+LOGGER = run_log.LOGGER  # the "nacnet.training" logger
 
-# config keys that may differ between a run and its resumption (they do not change the result)
-RESUME_MUTABLE = (
-    "train.steps",
-    "train.val_every",
-    "train.log_every",
-    "train.checkpoint_every",
-    "train.progress",
-    "train.tensorboard",
-    "train.num_workers",
-    "train.out_dir",
-    "train.device",
-    "train.threads",
-    "train.precision",
-    "train.compile",
-    "data.precompute",
-    "data.precompute_cache_dir",
-    "data.prepare",  # the deprecated names of the two keys above, in the configs of older runs
-    "data.prepare_cache_dir",
-    "train.snapshots",
-)
-# (train.threads changes only the floating-point summation order; data.precompute gives the same
-# samples, computed up front; train.precision changes the rounding of the forward pass, and the
-# weights and optimizer state are float32 in both, so a run may switch at a resume)
-
-
-class _TqdmHandler(logging.Handler):
-    def emit(self, record: logging.LogRecord) -> None:
-        from tqdm.auto import tqdm
-
-        try:
-            tqdm.write(self.format(record), file=sys.stderr)
-        except Exception:  # pragma: no cover - logging must never break training
-            self.handleError(record)
-
-
-def _setup_logging(out_dir: Path, is_main: bool) -> list[logging.Handler]:
-    handlers: list[logging.Handler] = []
-    if not is_main:
-        return handlers
-    fmt = logging.Formatter("%(asctime)s %(levelname)s %(message)s", "%Y-%m-%d %H:%M:%S")
-    fh = logging.FileHandler(out_dir / "train.log", encoding="utf-8")
-    fh.setFormatter(fmt)
-    sh = _TqdmHandler()
-    sh.setFormatter(logging.Formatter("nacnet train: %(message)s"))
-    for h in (fh, sh):
-        LOGGER.addHandler(h)
-        handlers.append(h)
-    LOGGER.setLevel(logging.INFO)
-    LOGGER.propagate = False
-    return handlers
+# re-exported: the names of these helpers before they moved
+_init_from = init_from
+__all__ = [
+    "RESUME_MUTABLE",
+    "build_optimizer",
+    "export_model",
+    "loss_conf_at",
+    "seed_everything",
+    "train",
+    "train_step",
+]
 
 
 def seed_everything(seed: int) -> None:
@@ -204,141 +172,6 @@ def loss_conf_at(conf: Mapping[str, Any], step: int) -> dict[str, Any]:
     return out
 
 
-def _lookup(conf: Mapping[str, Any], dotted: str) -> Any:
-    node: Any = conf
-    for part in dotted.split("."):
-        if not isinstance(node, Mapping) or part not in node:
-            return _MISSING
-        node = node[part]
-    return node
-
-
-_MISSING = object()
-
-
-def _new_key_at_default(old: Mapping[str, Any], new: Mapping[str, Any], key: str) -> bool:
-    """True when ``key`` did not exist in the config of the run being resumed (a key added to the
-    schema by a later nacnet version) and has its default value now: it cannot change the result,
-    so a long run survives upgrades of the code between its pieces."""
-    from nacnet.config import DEFAULT_CONFIG, SOURCE_SCHEMAS
-
-    if _lookup(old, key) is not _MISSING:
-        return False
-    default = _lookup(DEFAULT_CONFIG, key)
-    parts = key.split(".")
-    if (
-        default is _MISSING
-        and len(parts) == 5
-        and parts[:3] in (["data", "train", "sources"], ["data", "val", "sources"])
-    ):
-        # a key added to a data source's schema (e.g. a synthetic source's generator): the
-        # source existed, with the same type, in the old run
-        src_key = ".".join(parts[:4])
-        kind = _lookup(new, src_key + ".type")
-        if _lookup(old, src_key + ".type") == kind and kind in SOURCE_SCHEMAS:
-            default = SOURCE_SCHEMAS[kind].get(parts[4], _MISSING)
-    return default is not _MISSING and _lookup(new, key) == default
-
-
-def _unwrap(model: torch.nn.Module) -> NACNet:
-    return getattr(model, "module", model)  # type: ignore[return-value]
-
-
-def _init_from(model: NACNet, path: str) -> None:
-    """Load the weights of ``path`` into ``model`` (same architecture). One difference is
-    allowed: ``model`` reads side-information channels (``model.side_info``) that the source
-    model lacks. The source's input set layers are then widened with zero columns for the new
-    channels, so the new model starts as exactly the source's function of the coordinates."""
-    from nacnet.pretrained import read_weights
-
-    obj = read_weights(os.path.expanduser(path))
-    skip = ("mute_noise", "side_info")
-    mine = {k: v for k, v in model.conf.items() if k not in skip}
-    theirs = {k: v for k, v in obj["model_conf"].items() if k not in skip}
-    diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k, mine.get(k)))
-    if diff:
-        raise ValueError(
-            f"train.init_from={path}: its model config differs in {diff} "
-            f"({ {k: theirs.get(k) for k in diff} } vs this run's { {k: mine.get(k) for k in diff} })"
-        )
-    my_side = list(model.conf.get("side_info", []))
-    their_side = list(obj["model_conf"].get("side_info", []))
-    state = dict(obj["state_dict"])
-    if my_side != their_side:
-        if my_side[: len(their_side)] != their_side:
-            raise ValueError(
-                f"train.init_from={path}: its side_info {their_side} is not a prefix of this run's "
-                f"{my_side} (only new channels after the source's can be added)"
-            )
-        base = int(model.conf["input_dim"]) + len(their_side)
-        for k, v in list(state.items()):
-            if ".input_layer." in k and k.endswith((".A.weight", ".B.weight")) and v.dim() == 2 and v.shape[1] == base:
-                pad = torch.zeros(v.shape[0], len(my_side) - len(their_side), dtype=v.dtype)
-                state[k] = torch.cat([v, pad], 1)
-        LOGGER.info(
-            "init_from %s: input layers widened with zero columns for side information %s",
-            path,
-            my_side[len(their_side) :],
-        )
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as exc:
-        raise ValueError(f"train.init_from={path}: weights do not fit the model ({str(exc).splitlines()[0]})") from None
-
-
-def _cpu_state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
-    """A detached CPU copy of ``module.state_dict()`` (what checkpoints store)."""
-    return {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
-
-
-def export_model(model: NACNet) -> NACNet:
-    """The model as a weights file should hold it. Weights files do not record ``mute_noise``
-    (:func:`nacnet.pretrained.save_weights`), so for a model trained with muted noise heads
-    (stage 1) a copy is returned whose noise heads' output layers are zero: ``delta = 0``
-    exactly, the muted model's behaviour, with ``mute_noise`` off."""
-    import copy
-
-    if not model.conf.get("mute_noise"):
-        return model
-    out = copy.deepcopy(model)
-    with torch.no_grad():
-        for block in out.blocks:
-            last = block.noise_head[-1]
-            last.weight.zero_()
-            last.bias.zero_()
-    out.set_mute_noise(False)
-    return out
-
-
-def _peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
-
-
-def _read_jsonl(path: Path, max_step: int) -> list[dict[str, Any]]:
-    if not path.is_file():
-        return []
-    rows = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            r = json.loads(line)
-        except json.JSONDecodeError:
-            continue  # a line cut by a kill
-        if int(r.get("step", 0)) <= max_step:
-            rows.append(r)
-    return rows
-
-
-def _write_jsonl(path: Path, rows: list[dict[str, Any]]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(json.dumps(r) + "\n" for r in rows), encoding="utf-8")
-    os.replace(tmp, path)
-
-
-def _append_jsonl(path: Path, row: dict[str, Any]) -> None:
-    with open(path, "a", encoding="utf-8") as f:
-        f.write(json.dumps(row) + "\n")
-
-
 def train(conf: Mapping[str, Any], out_dir: str | os.PathLike | None = None, resume: bool = False) -> dict[str, Any]:
     """Train NACNet with a resolved config (:func:`nacnet.config.load_config`).
 
@@ -370,8 +203,8 @@ def train(conf: Mapping[str, Any], out_dir: str | os.PathLike | None = None, res
             out.mkdir(parents=True, exist_ok=True)
             ckpt.remove_stale_temp(out)
         ddp.barrier(info)
-        handlers = _setup_logging(out, info.is_main)
-        return _train(conf, out, resume, info)
+        handlers = run_log.setup_logging(out, info.is_main)
+        return _TrainRun(conf, out, resume, info).run()
     finally:
         for h in handlers:
             LOGGER.removeHandler(h)
@@ -381,166 +214,330 @@ def train(conf: Mapping[str, Any], out_dir: str | os.PathLike | None = None, res
         ddp.teardown(info)
 
 
-def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) -> dict[str, Any]:
-    tc = conf["train"]
-    device = info.device
-    if tc["batch_size"] % info.world_size:
-        raise ValueError(
-            f"train.batch_size={tc['batch_size']} is not divisible by the number of processes ({info.world_size})"
-        )
-    if tc["threads"] > 0:
-        torch.set_num_threads(tc["threads"])
-    if tc["deterministic"]:
-        if device.type == "cuda":
-            os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-        torch.use_deterministic_algorithms(True, warn_only=device.type != "cpu")
-    seed_everything(conf["seed"])
+class _TrainRun:
+    """One call of :func:`train` on this process, after its run folder and logging are set up:
+    the steps of a run as methods over explicit state (the module docstring says what each
+    does). :meth:`run` calls them in order; the order of everything that draws random numbers
+    (seeding, model init, RNG restore, data) is fixed there.
 
-    # --- resume or fresh start
-    last_path = out / ckpt.LAST
-    state: dict[str, Any] | None = None
-    if resume:
-        if last_path.is_file():
-            state = ckpt.load_checkpoint(last_path)
-            diff = [
-                k
-                for k in diff_configs(state["config"], conf)
-                if k not in RESUME_MUTABLE and not _new_key_at_default(state["config"], conf, k)
-            ]
-            if diff:
-                raise ValueError(
-                    f"--resume: the config differs from the one of {last_path} in {diff}; "
-                    "resume with the same config (or start a new run folder)"
-                )
-        elif info.is_main:
-            LOGGER.info("--resume: no %s yet, starting from scratch", last_path)
-    elif last_path.is_file():
-        raise ValueError(
-            f"{out} already holds a run ({last_path}); pass --resume to continue it, or choose "
-            "another output folder (--out)"
-        )
+    State: the model (``model``; ``net``, the DDP-wrapped one; ``ema``, the weight average or
+    None), ``optimizer`` / ``scheduler`` / ``params``, the data position ``step`` (=
+    optimizer steps done) and ``start_step``, ``num_skipped`` / ``skipped_steps``, ``best``
+    (selection metric, value, step) and ``last_val`` (the last validation's metrics).
+    """
 
-    model = NACNet(**conf["model"])
-    if state is None and tc["init_from"]:
-        _init_from(model, tc["init_from"])
-        if info.is_main:
-            LOGGER.info("initialised from %s (weights only; fresh optimizer and schedule)", tc["init_from"])
-    if state is not None:
-        model.load_state_dict(state["model"], strict=True)
-    model.to(device)
-    model.set_precision(tc["precision"])
-    ema = None
-    if tc["ema_decay"] > 0 and info.is_main:  # before set_compile: the average is evaluated eagerly
-        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+    def __init__(self, conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) -> None:
+        self.conf, self.tc, self.out, self.resume, self.info = conf, conf["train"], out, resume, info
+        self.device = info.device
+        self.last_path = out / ckpt.LAST
+        self.metrics_path = out / "metrics.jsonl"
+        self.loss_fns: dict[str, NACNetLoss] = {}
+        self.step, self.num_skipped, self.skipped_steps = 0, 0, []
+        self.best: dict[str, Any] = {"metric": self.tc["select_metric"], "value": None, "step": None}
+        self.last_val: dict[str, float] = {}
+        self.ema: AveragedModel | None = None
+        self.writer: Any = None
 
-        ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(tc["ema_decay"]))
-        if state is not None:  # same ema_decay as the checkpoint's run (checked above), so it holds one
-            ema.load_state_dict(state["ema"])
-    if tc["compile"]:
-        model.set_compile(True)  # one warning and eager where torch.compile is unavailable
-    if tc["precision"] == "bf16" and not bf16_supported(device):
-        if device.type != "cpu":
-            raise ValueError(f"train.precision=bf16: {device} has no bf16 support; use train.precision=fp32")
-        if info.is_main:
-            LOGGER.warning(
-                "train.precision=bf16: this CPU has no bf16 matrix instructions (AMX / AVX512-BF16); "
-                "bf16 is emulated and likely slower than fp32"
+    def run(self) -> dict[str, Any]:
+        """Set up, train ``start_step ... train.steps``, write the outputs; the run summary."""
+        self._configure_torch()
+        state = self._resume_state()
+        self._build_model(state)
+        self._build_optimizer(state)
+        self._start_files(state is not None)
+        del state
+        self._build_data()
+        wall = self._loop()
+        if self.val_batches and not self.last_val:  # e.g. resumed after the last step
+            self.last_val = self._validate()
+        self._save_last(final=True)
+        summary = self._summary(wall)
+        if self.info.is_main:
+            self._write_outputs(summary, wall)
+        ddp.barrier(self.info)
+        return summary
+
+    # ------------------------------------------------------------------------------ setup
+
+    def _configure_torch(self) -> None:
+        tc, device = self.tc, self.device
+        if tc["batch_size"] % self.info.world_size:
+            raise ValueError(
+                f"train.batch_size={tc['batch_size']} is not divisible by the number of processes "
+                f"({self.info.world_size})"
             )
-    net: torch.nn.Module = model
-    if info.enabled:
-        from torch.nn.parallel import DistributedDataParallel
+        if tc["threads"] > 0:
+            torch.set_num_threads(tc["threads"])
+        if tc["deterministic"]:
+            if device.type == "cuda":
+                os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+            torch.use_deterministic_algorithms(True, warn_only=device.type != "cpu")
+        seed_everything(self.conf["seed"])
 
-        net = DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True
-        )
-    params, optimizer, scheduler = build_optimizer(model, tc)
-    loss_fns: dict[str, NACNetLoss] = {}
+    def _resume_state(self) -> dict[str, Any] | None:
+        """``last.pt`` of a resumed run (its config checked), else None; an error for a new run
+        in a folder that holds one."""
+        if self.resume:
+            if self.last_path.is_file():
+                state = ckpt.load_checkpoint(self.last_path)
+                check_resumable(state["config"], self.conf, self.last_path)
+                return state
+            if self.info.is_main:
+                LOGGER.info("--resume: no %s yet, starting from scratch", self.last_path)
+        elif self.last_path.is_file():
+            raise ValueError(
+                f"{self.out} already holds a run ({self.last_path}); pass --resume to continue it, or choose "
+                "another output folder (--out)"
+            )
+        return None
 
-    def loss_at(s: int) -> NACNetLoss:
-        lc = loss_conf_at(conf, s)
-        key = json.dumps(lc, sort_keys=True)
-        if key not in loss_fns:
-            loss_fns[key] = NACNetLoss(**lc)
-        return loss_fns[key]
-
-    loss_at(0)  # a bad loss config fails before any data is built
-    for entry in tc["loss_schedule"]:
-        loss_at(entry["step"])
-
-    step, num_skipped, skipped_steps = 0, 0, []
-    best = {"metric": tc["select_metric"], "value": None, "step": None}
-    if state is not None:
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        step, num_skipped = int(state["step"]), int(state["num_skipped"])
-        skipped_steps = list(state.get("skipped_steps", []))
-        best = dict(state["best"])
-        ckpt.set_rng_state(state["rng"])
-        if info.is_main:
-            LOGGER.info("resumed from %s at step %d", last_path, step)
-    start_step = step
-    if info.is_main:
-        save_config(conf, out / "config.yaml")
-    metrics_path = out / "metrics.jsonl"
-    if info.is_main:
-        _write_jsonl(metrics_path, _read_jsonl(metrics_path, step) if state is not None else [])
-    del state
-
-    # --- data
-    dataset = build_train_dataset(conf)
-    streams = deferred_streams(dataset)
-    loader = build_train_loader(
-        dataset, tc["batch_size"], tc["steps"], start_step, info.rank, info.world_size, tc["num_workers"], conf["seed"]
-    )
-    val_batches = build_val_batches(conf) if info.is_main and conf["data"]["val"]["sources"] else []
-
-    writer = None
-    if info.is_main and tc["tensorboard"]:
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(str(out / "tb"), purge_step=start_step if start_step > 0 else None)
-
-    def save_last(final: bool = False) -> bool:
-        """Write last.pt (rank 0); a failed periodic write (e.g. disk full) is logged and training
-        goes on (the previous last.pt is intact); a failed final write raises."""
-        ok = True
-        if info.is_main:
-            obj = {
-                "format": ckpt.FORMAT,
-                "format_version": ckpt.FORMAT_VERSION,
-                "model": _cpu_state(model),
-                "model_conf": dict(model.conf),
-                "step": step,
-                "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(),
-                "rng": ckpt.get_rng_state(),
-                "best": dict(best),
-                "num_skipped": num_skipped,
-                "skipped_steps": skipped_steps[:1000],
-                "config": conf,
-                "world_size": info.world_size,
-            }
-            if ema is not None:
-                obj["ema"] = _cpu_state(ema)
-            try:
-                ckpt.atomic_save(obj, last_path)
-            except OSError as exc:
-                if final:
-                    raise
-                ok = False
-                LOGGER.error(
-                    "step %d: writing %s failed (%s); the previous checkpoint is intact, training goes on",
-                    step,
-                    last_path,
-                    exc,
+    def _build_model(self, state: dict[str, Any] | None) -> None:
+        """The model (initialised, or the checkpoint's), on the device, with its precision, the
+        weight average, torch.compile and the DDP wrapper."""
+        tc, info, device = self.tc, self.info, self.device
+        model = NACNet(**self.conf["model"])
+        if state is None and tc["init_from"]:
+            init_from(model, tc["init_from"])
+            if info.is_main:
+                LOGGER.info("initialised from %s (weights only; fresh optimizer and schedule)", tc["init_from"])
+        if state is not None:
+            model.load_state_dict(state["model"], strict=True)
+        model.to(device)
+        model.set_precision(tc["precision"])
+        if tc["ema_decay"] > 0 and info.is_main:  # before set_compile: the average is evaluated eagerly
+            self.ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(tc["ema_decay"]))
+            if state is not None:  # same ema_decay as the checkpoint's run (checked above), so it holds one
+                self.ema.load_state_dict(state["ema"])
+        if tc["compile"]:
+            model.set_compile(True)  # one warning and eager where torch.compile is unavailable
+        if tc["precision"] == "bf16" and not bf16_supported(device):
+            if device.type != "cpu":
+                raise ValueError(f"train.precision=bf16: {device} has no bf16 support; use train.precision=fp32")
+            if info.is_main:
+                LOGGER.warning(
+                    "train.precision=bf16: this CPU has no bf16 matrix instructions (AMX / AVX512-BF16); "
+                    "bf16 is emulated and likely slower than fp32"
                 )
-        ddp.barrier(info)
-        return ok
+        self.model = model
+        self.net: torch.nn.Module = model
+        if info.enabled:
+            self.net = DistributedDataParallel(
+                model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True
+            )
 
-    def run_validation() -> dict[str, float]:
-        nonlocal best
+    def _build_optimizer(self, state: dict[str, Any] | None) -> None:
+        """Optimizer, schedule and loss functions (a bad loss config fails here, before any data
+        is built); from a checkpoint also the step, skipped steps, best metric and RNG states."""
+        tc = self.tc
+        self.params, self.optimizer, self.scheduler = build_optimizer(self.model, tc)
+        self._loss_at(0)
+        for entry in tc["loss_schedule"]:
+            self._loss_at(entry["step"])
+        if state is not None:
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.scheduler.load_state_dict(state["scheduler"])
+            self.step, self.num_skipped = int(state["step"]), int(state["num_skipped"])
+            self.skipped_steps = list(state.get("skipped_steps", []))
+            self.best = dict(state["best"])
+            ckpt.set_rng_state(state["rng"])
+            if self.info.is_main:
+                LOGGER.info("resumed from %s at step %d", self.last_path, self.step)
+        self.start_step = self.step
+
+    def _loss_at(self, s: int) -> NACNetLoss:
+        """The loss function in force at step ``s`` (:func:`loss_conf_at`), one per distinct config."""
+        lc = loss_conf_at(self.conf, s)
+        key = json.dumps(lc, sort_keys=True)
+        if key not in self.loss_fns:
+            self.loss_fns[key] = NACNetLoss(**lc)
+        return self.loss_fns[key]
+
+    def _start_files(self, resumed: bool) -> None:
+        """``config.yaml`` and ``metrics.jsonl`` (cut back to the checkpoint's step on a resume)."""
+        if self.info.is_main:
+            save_config(self.conf, self.out / "config.yaml")
+            rows = run_log.read_jsonl(self.metrics_path, self.step) if resumed else []
+            run_log.write_jsonl(self.metrics_path, rows)
+
+    def _build_data(self) -> None:
+        conf, tc, info = self.conf, self.tc, self.info
+        self.dataset = build_train_dataset(conf)
+        self.streams = deferred_streams(self.dataset)
+        self.loader = build_train_loader(
+            self.dataset,
+            tc["batch_size"],
+            tc["steps"],
+            self.start_step,
+            info.rank,
+            info.world_size,
+            tc["num_workers"],
+            conf["seed"],
+        )
+        self.val_batches = build_val_batches(conf) if info.is_main and conf["data"]["val"]["sources"] else []
+        if info.is_main and tc["tensorboard"]:
+            # lazy: TensorBoard's writer is a heavy import, needed only with train.tensorboard
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(
+                str(self.out / "tb"), purge_step=self.start_step if self.start_step > 0 else None
+            )
+
+    # ------------------------------------------------------------------------------ the loop
+
+    def _loop(self) -> float:
+        """Train until ``train.steps``; returns the wall time of the loop (s)."""
+        tc, info, conf = self.tc, self.info, self.conf
+        bar = tqdm(
+            total=tc["steps"],
+            initial=self.start_step,
+            desc=conf["name"],
+            unit="step",
+            dynamic_ncols=True,
+            disable=not (tc["progress"] and info.is_main),
+            file=sys.stderr,
+        )
+        if info.is_main:
+            run_log.log_start(
+                conf,
+                self.model.num_parameters(),
+                self.model.compiled,
+                self.start_step,
+                info.world_size,
+                self.device,
+                self.out,
+            )
+        self.t_start = time.time()
+        self.t_log, self.pairs_log = time.time(), 0
+        self.sums = torch.zeros(4, dtype=torch.float64)
+        self.nsum = 0
+        self.net.train()
+        validating = bool(conf["data"]["val"]["sources"])
+        for batch in self.loader:
+            losses, gnorm = self._train_one(batch)
+            bar.update(1)
+            step = self.step
+            if step % tc["log_every"] == 0 or step == tc["steps"]:
+                bar.set_postfix(self._log_train(losses, gnorm), refresh=False)
+            due = (tc["val_every"] and step % tc["val_every"] == 0) or step == tc["steps"]
+            if self.val_batches and due:
+                self.last_val = self._validate()
+            if info.enabled and validating and due:
+                ddp.barrier(info)  # the other ranks wait for rank 0's validation
+            if step % tc["checkpoint_every"] == 0 and step < tc["steps"]:
+                self._save_last()
+        bar.close()
+        return time.time() - self.t_start
+
+    def _train_one(self, batch: dict[str, Any]) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """One step on a loaded batch: the deferred pairs made, :func:`train_step`, the weight
+        average or the skipped-step record, the schedule; the step counter advances."""
+        tc, info, conf = self.tc, self.info, self.conf
+        batch = to_device(batch, self.device)
+        if DEFERRED in batch:  # pairs of generator: torch sources, made here on the device
+            batch = complete_batch(
+                batch,
+                self.streams,
+                self.step,
+                info.rank,
+                info.world_size,
+                self.device,
+                conf["data"]["train"]["max_matches"],
+                conf["data"]["train"]["clean_inliers"],
+            )
+        losses, gnorm, finite = train_step(
+            self.net, batch, self._loss_at(self.step), self.optimizer, self.params, tc["grad_clip"], info
+        )
+        total = losses["total"]
+        if finite:
+            if self.ema is not None:
+                self.ema.update_parameters(self.model)
+        else:
+            self._record_skipped(total, gnorm)
+        with warnings.catch_warnings():  # "scheduler.step() before optimizer.step()" after a skipped step
+            warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler.step\(\)`")
+            self.scheduler.step()
+        self.step += 1
+        self.pairs_log += tc["batch_size"]
+        if self.step == self.start_step + 1 and self.model.compiled and info.is_main:
+            LOGGER.info(
+                "first step %.1f s (includes the one-time torch.compile of the NAC blocks)", time.time() - self.t_start
+            )
+        vals = torch.stack([total.detach(), losses["cls"], losses["model"], losses["noise"]]).double().cpu()
+        if bool(torch.isfinite(vals).all()):
+            self.sums += vals
+            self.nsum += 1
+        return losses, gnorm
+
+    def _record_skipped(self, total: torch.Tensor, gnorm: torch.Tensor) -> None:
+        self.num_skipped += 1
+        self.skipped_steps.append(self.step)
+        if self.info.is_main:
+            LOGGER.warning(
+                "step %d: non-finite loss (%s) or gradient norm (%s) on some rank; optimizer step skipped (%d so far)",
+                self.step,
+                f"{total.item():.4g}",
+                f"{gnorm.item():.4g}",
+                self.num_skipped,
+            )
+            run_log.append_jsonl(
+                self.metrics_path,
+                {"step": self.step, "type": "skipped", "loss": float(total.item()), "grad_norm": float(gnorm.item())},
+            )
+
+    def _log_train(self, losses: dict[str, torch.Tensor], gnorm: torch.Tensor) -> dict[str, Any]:
+        """The scalar log of the steps since the last one (mean losses over the ranks, lr,
+        gradient norm, throughput) to TensorBoard and ``metrics.jsonl``; the progress-bar
+        postfix. Resets the running sums."""
+        step, info = self.step, self.info
+        mean = ddp.mean_over_ranks(self.sums / max(self.nsum, 1), info).cpu()
+        now = time.time()
+        pairs_per_s = self.pairs_log / max(now - self.t_log, 1e-9)
+        self.t_log, self.pairs_log = now, 0
+        lr = self.optimizer.param_groups[0]["lr"]
+        if self.writer is not None:
+            w = self.writer
+            for name, v in zip(("total", "cls", "model", "noise"), mean.tolist()):
+                w.add_scalar(f"train/loss_{name}", v, step)
+            for k, v in losses.items():
+                if "/" in k:
+                    w.add_scalar(f"train/loss_{k}", float(v), step)
+            w.add_scalar("train/lr", lr, step)
+            w.add_scalar("train/grad_norm", float(gnorm), step)
+            w.add_scalar("train/pairs_per_s", pairs_per_s, step)
+            w.add_scalar("train/skipped_steps", self.num_skipped, step)
+        if info.is_main:
+            run_log.append_jsonl(
+                self.metrics_path,
+                {
+                    "step": step,
+                    "type": "train",
+                    "loss": mean[0].item(),
+                    "cls": mean[1].item(),
+                    "model": mean[2].item(),
+                    "noise": mean[3].item(),
+                    "lr": lr,
+                    "grad_norm": float(gnorm),
+                    "pairs_per_s": round(pairs_per_s, 3),
+                },
+            )
+        post = {"loss": f"{mean[0]:.3f}", "lr": f"{lr:.1e}", "pairs/s": f"{pairs_per_s:.1f}"}
+        if self.last_val:
+            post["val_mAP5"] = f"{self.last_val['mAP@5']:.3f}"
+        if self.num_skipped:
+            post["skipped"] = self.num_skipped
+        self.sums.zero_()
+        self.nsum = 0
+        return post
+
+    # ------------------------------------------------------------------------------ validation, checkpoints
+
+    def _validate(self) -> dict[str, float]:
+        """Validate (rank 0): ``best.pt`` when ``train.select_metric`` improves (ties keep the
+        earlier), the weight average scored too, a ``val`` row in ``metrics.jsonl``, snapshots,
+        TensorBoard, the log. Returns the model's metrics."""
+        tc, step = self.tc, self.step
         t0 = time.time()
-        metrics = validate(model, val_batches, device)
+        metrics = validate(self.model, self.val_batches, self.device)
         dt = time.time() - t0
         key = tc["select_metric"]
         if key not in metrics:
@@ -548,33 +545,14 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
                 f"train.select_metric={key!r} is not a validation metric "
                 f"(available: {sorted(k for k in metrics if not k.endswith('num_pairs'))})"
             )
-        value = metrics[key]
-        if best["value"] is None or value > best["value"]:
-            new_best = {"metric": key, "value": value, "step": step}
-            try:
-                ckpt.atomic_save(
-                    {
-                        "format": ckpt.FORMAT,
-                        "format_version": ckpt.FORMAT_VERSION,
-                        "model": _cpu_state(model),
-                        "model_conf": dict(model.conf),
-                        "step": step,
-                        "best": new_best,
-                        "config": conf,
-                    },
-                    out / ckpt.BEST,
-                )
-                best = new_best
-            except OSError as exc:  # e.g. disk full: the previous best.pt is intact
-                LOGGER.error(
-                    "step %d: writing %s failed (%s); the previous best checkpoint is intact",
-                    step,
-                    out / ckpt.BEST,
-                    exc,
-                )
-        ema_metrics = validate(ema.module, val_batches, device) if ema is not None and ema.n_averaged > 0 else {}
-        _append_jsonl(
-            metrics_path,
+        if self.best["value"] is None or metrics[key] > self.best["value"]:
+            self._save_best({"metric": key, "value": metrics[key], "step": step})
+        ema = self.ema
+        ema_metrics = (
+            validate(ema.module, self.val_batches, self.device) if ema is not None and ema.n_averaged > 0 else {}
+        )
+        run_log.append_jsonl(
+            self.metrics_path,
             {
                 "step": step,
                 "type": "val",
@@ -584,269 +562,142 @@ def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) ->
             },
         )
         if tc["snapshots"]:  # weights of every validated step, for learning curves on other data later
-            from nacnet.pretrained import save_weights
-
-            try:
-                save_weights(
-                    export_model(model),
-                    out / "snapshots" / f"step-{step:07d}.pt",
-                    meta={"step": step, "run": conf["name"], "val": metrics},
-                )
-                if ema_metrics:
-                    save_weights(
-                        export_model(ema.module),
-                        out / "snapshots" / "ema" / f"step-{step:07d}.pt",
-                        meta={"step": step, "run": conf["name"], "ema_decay": tc["ema_decay"], "val": ema_metrics},
-                    )
-            except OSError as exc:
-                LOGGER.error("step %d: writing the snapshot failed (%s); training goes on", step, exc)
-        if writer is not None:
-            for k, v in metrics.items():
-                if not k.endswith("num_pairs"):
-                    writer.add_scalar(f"val/{k}", v, step)
-            for k, v in ema_metrics.items():
-                if not k.endswith("num_pairs"):
-                    writer.add_scalar(f"val_ema/{k}", v, step)
-        LOGGER.info(
-            "step %d: validation %s=%.4f (best %.4f at step %s), mAP@5/10/20 %.3f/%.3f/%.3f, "
-            "precision %.3f, recall %.3f, F1 %.3f, outlier confidence %.3f (%d pairs, %.1fs)",
-            step,
-            key,
-            value,
-            best["value"],
-            best["step"],
-            metrics["mAP@5"],
-            metrics["mAP@10"],
-            metrics["mAP@20"],
-            metrics["precision"],
-            metrics["recall"],
-            metrics["f1"],
-            metrics["outlier_confidence"],
-            int(metrics["num_pairs"]),
-            dt,
-        )
-        if ema_metrics:
-            LOGGER.info(
-                "step %d: weight average (ema_decay %g) mAP@5/10/20 %.3f/%.3f/%.3f, outlier confidence %.3f",
-                step,
-                tc["ema_decay"],
-                ema_metrics["mAP@5"],
-                ema_metrics["mAP@10"],
-                ema_metrics["mAP@20"],
-                ema_metrics["outlier_confidence"],
-            )
+            self._save_snapshots(metrics, ema_metrics)
+        if self.writer is not None:
+            for prefix, values in (("val", metrics), ("val_ema", ema_metrics)):
+                for k, v in values.items():
+                    if not k.endswith("num_pairs"):
+                        self.writer.add_scalar(f"{prefix}/{k}", v, step)
+        run_log.log_validation(step, metrics, ema_metrics, self.best, key, tc["ema_decay"], dt)
         return metrics
 
-    from tqdm.auto import tqdm
+    def _checkpoint(self, **extra: Any) -> dict[str, Any]:
+        return {
+            "format": ckpt.FORMAT,
+            "format_version": ckpt.FORMAT_VERSION,
+            "model": cpu_state(self.model),
+            "model_conf": dict(self.model.conf),
+            "step": self.step,
+            **extra,
+        }
 
-    bar = tqdm(
-        total=tc["steps"],
-        initial=start_step,
-        desc=conf["name"],
-        unit="step",
-        dynamic_ncols=True,
-        disable=not (tc["progress"] and info.is_main),
-        file=sys.stderr,
-    )
-    if info.is_main:
-        LOGGER.info(
-            "training %s: %d parameters, steps %d..%d, global batch %d, %d process(es) on %s, out %s",
-            conf["name"],
-            model.num_parameters(),
-            start_step,
-            tc["steps"],
-            tc["batch_size"],
-            info.world_size,
-            device,
-            out,
-        )
-        policy = os.environ.get("OMP_WAIT_POLICY")
-        LOGGER.info(
-            "precision %s%s, torch threads per process %d, OMP_WAIT_POLICY=%s, load average %s",
-            tc["precision"],
-            ", compiled NAC blocks" if model.compiled else "",
-            torch.get_num_threads(),
-            policy if policy is not None else "(unset)",
-            "/".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a",
-        )
-        if device.type == "cpu" and torch.get_num_threads() > 1 and (policy or "").upper() != "PASSIVE":
-            LOGGER.warning(
-                "%d torch threads with OpenMP's spin-wait policy: on a machine shared with other "
-                "processes a step can run 10-40x slower; set OMP_WAIT_POLICY=PASSIVE before starting "
-                "Python, or use train.threads=1 (with torchrun for several processes); see "
-                "docs/training.md",
-                torch.get_num_threads(),
+    def _save_best(self, new_best: dict[str, Any]) -> None:
+        try:
+            ckpt.atomic_save(self._checkpoint(best=new_best, config=self.conf), self.out / ckpt.BEST)
+            self.best = new_best
+        except OSError as exc:  # e.g. disk full: the previous best.pt is intact
+            LOGGER.error(
+                "step %d: writing %s failed (%s); the previous best checkpoint is intact",
+                self.step,
+                self.out / ckpt.BEST,
+                exc,
             )
-    t_start = time.time()
-    t_log, pairs_log = time.time(), 0
-    last_val: dict[str, float] = {}
-    sums = torch.zeros(4, dtype=torch.float64)
-    nsum = 0
-    pairs_per_s = 0.0
-    net.train()
-    for batch in loader:
-        batch = to_device(batch, device)
-        if DEFERRED in batch:  # pairs of generator: torch sources, made here on the device
-            batch = complete_batch(
-                batch,
-                streams,
-                step,
-                info.rank,
-                info.world_size,
-                device,
-                conf["data"]["train"]["max_matches"],
-                conf["data"]["train"]["clean_inliers"],
-            )
-        losses, gnorm, finite = train_step(net, batch, loss_at(step), optimizer, params, tc["grad_clip"], info)
-        total = losses["total"]
-        if finite:
-            if ema is not None:
-                ema.update_parameters(model)
-        else:
-            num_skipped += 1
-            skipped_steps.append(step)
-            if info.is_main:
-                LOGGER.warning(
-                    "step %d: non-finite loss (%s) or gradient norm (%s) on some rank; optimizer step "
-                    "skipped (%d so far)",
-                    step,
-                    f"{total.item():.4g}",
-                    f"{gnorm.item():.4g}",
-                    num_skipped,
-                )
-                _append_jsonl(
-                    metrics_path,
-                    {"step": step, "type": "skipped", "loss": float(total.item()), "grad_norm": float(gnorm.item())},
-                )
-        with warnings.catch_warnings():  # "scheduler.step() before optimizer.step()" after a skipped step
-            warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler.step\(\)`")
-            scheduler.step()
-        step += 1
-        pairs_log += tc["batch_size"]
-        if step == start_step + 1 and model.compiled and info.is_main:
-            LOGGER.info(
-                "first step %.1f s (includes the one-time torch.compile of the NAC blocks)", time.time() - t_start
-            )
-        vals = torch.stack([total.detach(), losses["cls"], losses["model"], losses["noise"]]).double().cpu()
-        if bool(torch.isfinite(vals).all()):
-            sums += vals
-            nsum += 1
-        bar.update(1)
 
-        if step % tc["log_every"] == 0 or step == tc["steps"]:
-            mean = ddp.mean_over_ranks(sums / max(nsum, 1), info).cpu()
-            now = time.time()
-            pairs_per_s = pairs_log / max(now - t_log, 1e-9)
-            t_log, pairs_log = now, 0
-            lr = optimizer.param_groups[0]["lr"]
-            if writer is not None:
-                for name, v in zip(("total", "cls", "model", "noise"), mean.tolist()):
-                    writer.add_scalar(f"train/loss_{name}", v, step)
-                for k, v in losses.items():
-                    if "/" in k:
-                        writer.add_scalar(f"train/loss_{k}", float(v), step)
-                writer.add_scalar("train/lr", lr, step)
-                writer.add_scalar("train/grad_norm", float(gnorm), step)
-                writer.add_scalar("train/pairs_per_s", pairs_per_s, step)
-                writer.add_scalar("train/skipped_steps", num_skipped, step)
-            if info.is_main:
-                _append_jsonl(
-                    metrics_path,
-                    {
+    def _save_snapshots(self, metrics: dict[str, float], ema_metrics: dict[str, float]) -> None:
+        step, name = self.step, f"step-{self.step:07d}.pt"
+        try:
+            save_weights(
+                export_model(self.model),
+                self.out / "snapshots" / name,
+                meta={"step": step, "run": self.conf["name"], "val": metrics},
+            )
+            if ema_metrics:
+                save_weights(
+                    export_model(self.ema.module),
+                    self.out / "snapshots" / "ema" / name,
+                    meta={
                         "step": step,
-                        "type": "train",
-                        "loss": mean[0].item(),
-                        "cls": mean[1].item(),
-                        "model": mean[2].item(),
-                        "noise": mean[3].item(),
-                        "lr": lr,
-                        "grad_norm": float(gnorm),
-                        "pairs_per_s": round(pairs_per_s, 3),
+                        "run": self.conf["name"],
+                        "ema_decay": self.tc["ema_decay"],
+                        "val": ema_metrics,
                     },
                 )
-            post = {"loss": f"{mean[0]:.3f}", "lr": f"{lr:.1e}", "pairs/s": f"{pairs_per_s:.1f}"}
-            if last_val:
-                post["val_mAP5"] = f"{last_val['mAP@5']:.3f}"
-            if num_skipped:
-                post["skipped"] = num_skipped
-            bar.set_postfix(post, refresh=False)
-            sums.zero_()
-            nsum = 0
+        except OSError as exc:
+            LOGGER.error("step %d: writing the snapshot failed (%s); training goes on", step, exc)
 
-        if val_batches and ((tc["val_every"] and step % tc["val_every"] == 0) or step == tc["steps"]):
-            last_val = run_validation()
-        if (
-            info.enabled
-            and conf["data"]["val"]["sources"]
-            and ((tc["val_every"] and step % tc["val_every"] == 0) or step == tc["steps"])
-        ):
-            ddp.barrier(info)  # the other ranks wait for rank 0's validation
-        if step % tc["checkpoint_every"] == 0 and step < tc["steps"]:
-            save_last()
-    bar.close()
-    wall = time.time() - t_start
-    if val_batches and not last_val:  # e.g. resumed after the last step
-        last_val = run_validation()
-
-    save_last(final=True)
-    summary: dict[str, Any] = {
-        "name": conf["name"],
-        "steps": step,
-        "start_step": start_step,
-        "steps_this_run": step - start_step,
-        "wall_time_s": round(wall, 2),
-        "pairs_per_s": round((step - start_step) * tc["batch_size"] / max(wall, 1e-9), 3),
-        "batch_size": tc["batch_size"],
-        "world_size": info.world_size,
-        "device": str(device),
-        "precision": tc["precision"],
-        "compiled": model.compiled,
-        "num_skipped": num_skipped,
-        "skipped_steps": skipped_steps[:1000],
-        "best": best,
-        "final_val": last_val,
-        "peak_rss_mb": round(_peak_rss_mb(), 1),
-        "num_parameters": model.num_parameters(),
-        "torch": torch.__version__,
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {platform.system()}",
-        "out_dir": str(out),
-        "last": str(last_path),
-        "best_checkpoint": str(out / ckpt.BEST) if (out / ckpt.BEST).is_file() else None,
-    }
-    if info.is_main:
-        from nacnet.pretrained import save_weights
-
-        meta = {
-            "name": conf["name"],
-            "steps": step,
-            "batch_size": tc["batch_size"],
-            "final_val": last_val,
-            "best": best,
-            "num_skipped": num_skipped,
-            "config": conf,
-        }
-        summary["weights"] = str(save_weights(export_model(model), out / "weights.pt", meta=meta))
-        if ema is not None and ema.n_averaged > 0:
-            summary["ema_weights"] = str(
-                save_weights(export_model(ema.module), out / "ema.pt", meta={**meta, "ema_decay": tc["ema_decay"]})
+    def _save_last(self, final: bool = False) -> bool:
+        """Write last.pt (rank 0); a failed periodic write (e.g. disk full) is logged and training
+        goes on (the previous last.pt is intact); a failed final write raises."""
+        ok = True
+        if self.info.is_main:
+            obj = self._checkpoint(
+                optimizer=self.optimizer.state_dict(),
+                scheduler=self.scheduler.state_dict(),
+                rng=ckpt.get_rng_state(),
+                best=dict(self.best),
+                num_skipped=self.num_skipped,
+                skipped_steps=self.skipped_steps[:1000],
+                config=self.conf,
+                world_size=self.info.world_size,
             )
-        if writer is not None:
-            writer.close()
-        tmp = out / ".summary.json.tmp"
-        tmp.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-        os.replace(tmp, out / "summary.json")
-        LOGGER.info(
-            "done: %d steps (%d this run) in %.1fs, %.2f pairs/s, %d skipped step(s), best %s=%s at "
-            "step %s, peak RSS %.0f MB",
-            step,
-            step - start_step,
-            wall,
-            summary["pairs_per_s"],
-            num_skipped,
-            best["metric"],
-            best["value"],
-            best["step"],
-            summary["peak_rss_mb"],
-        )
-    ddp.barrier(info)
-    return summary
+            if self.ema is not None:
+                obj["ema"] = cpu_state(self.ema)
+            try:
+                ckpt.atomic_save(obj, self.last_path)
+            except OSError as exc:
+                if final:
+                    raise
+                ok = False
+                LOGGER.error(
+                    "step %d: writing %s failed (%s); the previous checkpoint is intact, training goes on",
+                    self.step,
+                    self.last_path,
+                    exc,
+                )
+        ddp.barrier(self.info)
+        return ok
+
+    # ------------------------------------------------------------------------------ the end
+
+    def _summary(self, wall: float) -> dict[str, Any]:
+        tc, step, start = self.tc, self.step, self.start_step
+        best_path = self.out / ckpt.BEST
+        return {
+            "name": self.conf["name"],
+            "steps": step,
+            "start_step": start,
+            "steps_this_run": step - start,
+            "wall_time_s": round(wall, 2),
+            "pairs_per_s": round((step - start) * tc["batch_size"] / max(wall, 1e-9), 3),
+            "batch_size": tc["batch_size"],
+            "world_size": self.info.world_size,
+            "device": str(self.device),
+            "precision": tc["precision"],
+            "compiled": self.model.compiled,
+            "num_skipped": self.num_skipped,
+            "skipped_steps": self.skipped_steps[:1000],
+            "best": self.best,
+            "final_val": self.last_val,
+            "peak_rss_mb": round(run_log.peak_rss_mb(), 1),
+            "num_parameters": self.model.num_parameters(),
+            "torch": torch.__version__,
+            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {platform.system()}",
+            "out_dir": str(self.out),
+            "last": str(self.last_path),
+            "best_checkpoint": str(best_path) if best_path.is_file() else None,
+        }
+
+    def _write_outputs(self, summary: dict[str, Any], wall: float) -> None:
+        """Rank 0: ``weights.pt`` (and ``ema.pt``), ``summary.json`` (their paths added to
+        ``summary``), the TensorBoard writer closed, the last log line."""
+        tc = self.tc
+        meta = {
+            "name": self.conf["name"],
+            "steps": self.step,
+            "batch_size": tc["batch_size"],
+            "final_val": self.last_val,
+            "best": self.best,
+            "num_skipped": self.num_skipped,
+            "config": self.conf,
+        }
+        summary["weights"] = str(save_weights(export_model(self.model), self.out / "weights.pt", meta=meta))
+        if self.ema is not None and self.ema.n_averaged > 0:
+            summary["ema_weights"] = str(
+                save_weights(
+                    export_model(self.ema.module), self.out / "ema.pt", meta={**meta, "ema_decay": tc["ema_decay"]}
+                )
+            )
+        if self.writer is not None:
+            self.writer.close()
+        atomic_write_text(self.out / "summary.json", json.dumps(summary, indent=2) + "\n")
+        run_log.log_done(summary, wall)
