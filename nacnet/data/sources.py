@@ -8,7 +8,7 @@
 - :class:`TrainTransform`: what happens to each training sample, with the sample's own generator
   (:meth:`nacnet.data.mix.MixSchedule.rng`): augmentation (``data.train.augment``, by
   :class:`nacnet.data.augment.Augment`), a random subset of at most ``max_matches`` matches,
-  and for stage 1 (``clean_inliers``, paper Sec. 3.3) the GT inliers of the input replaced by
+  and for stage 1 (``clean_inliers``, paper Sec. 3.2) the GT inliers of the input replaced by
   ``x_clean``.
 - :func:`build_train_loader`: the weighted mix (:class:`nacnet.data.mix.MixedDataset`) and a
   DataLoader over this rank's shard of global batches ``start_step ...``.

@@ -3,6 +3,7 @@
 - :func:`init_from` (``train.init_from``): start from the weights of a weights file or
   checkpoint (same architecture; new side-information input channels allowed);
 - :func:`export_model`: the model as a weights file should hold it (muted noise heads zeroed);
+- :func:`save_snapshots` (``train.snapshots``): the weights of a validated step;
 - :func:`cpu_state`: the detached CPU copy of a state dict that checkpoints store.
 """
 
@@ -11,11 +12,14 @@ from __future__ import annotations
 import copy
 import logging
 import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
 
 import torch
 
 from nacnet.models.nacnet import NACNet
-from nacnet.pretrained import read_weights
+from nacnet.pretrained import read_weights, save_weights
 
 LOGGER = logging.getLogger("nacnet.training")
 
@@ -73,7 +77,7 @@ def cpu_state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
 def export_model(model: NACNet) -> NACNet:
     """The model as a weights file should hold it. Weights files do not record ``mute_noise``
     (:func:`nacnet.pretrained.save_weights`), so for a model trained with muted noise heads
-    (stage 1, paper Sec. 3.3) a copy is returned whose noise heads' output layers are zero:
+    (stage 1, paper Sec. 3.2) a copy is returned whose noise heads' output layers are zero:
     ``delta = 0`` exactly, the muted model's behaviour, with ``mute_noise`` off. Otherwise
     ``model`` itself."""
     if not model.conf.get("mute_noise"):
@@ -86,3 +90,27 @@ def export_model(model: NACNet) -> NACNet:
             last.bias.zero_()
     out.set_mute_noise(False)
     return out
+
+
+def save_snapshots(
+    out: Path,
+    step: int,
+    conf: Mapping[str, Any],
+    model: NACNet,
+    ema_model: NACNet | None,
+    metrics: Mapping[str, float],
+    ema_metrics: Mapping[str, float],
+) -> None:
+    """The weights of a validated ``step`` (:func:`export_model`, with the run name and the
+    validation metrics in their meta): ``out/snapshots/step-<step>.pt`` and, when ``ema_model``
+    is given, the weight average's in ``out/snapshots/ema/``. OSError (e.g. disk full) propagates."""
+    name = f"step-{step:07d}.pt"
+    save_weights(
+        export_model(model), out / "snapshots" / name, meta={"step": step, "run": conf["name"], "val": metrics}
+    )
+    if ema_model is not None:
+        save_weights(
+            export_model(ema_model),
+            out / "snapshots" / "ema" / name,
+            meta={"step": step, "run": conf["name"], "ema_decay": conf["train"]["ema_decay"], "val": ema_metrics},
+        )

@@ -1,11 +1,12 @@
-"""The training loop: :func:`train` (what ``nacnet train`` runs).
+"""The training loop: :func:`train` (what ``nacnet train`` runs), one stage of the paper's
+two-stage training (Sec. 3.2, "Training": the stage is the config, e.g. ``yfcc-stage1``).
 
 One optimizer step per global batch (``train.batch_size`` pairs, split evenly over the DDP
 processes); every schedule is in steps. Per step:
 
-1. forward the batch, :class:`nacnet.losses.NACNetLoss` with the ``loss`` section as changed by
-   ``train.loss_schedule`` up to this step (:func:`loss_conf_at`; classification only during the
-   first ``train.model_loss_start`` steps);
+1. forward the batch, :class:`nacnet.losses.NACNetLoss` (paper Sec. 3.1, Eq. 3-7) with the
+   ``loss`` section as changed by ``train.loss_schedule`` up to this step (:func:`loss_conf_at`;
+   classification only during the first ``train.model_loss_start`` steps);
 2. backward, global gradient norm clipped at ``train.grad_clip``;
 3. if the loss or the gradient norm is not finite (on any rank: the flag is all-reduced so the
    ranks stay in sync), the optimizer step is skipped, counted and logged; otherwise Adam steps;
@@ -28,6 +29,12 @@ and skipped steps), ``train.log`` and TensorBoard events under ``tb/``.
 position, :mod:`nacnet.data.mix`), RNG states, best metric, skipped-step count. An interrupted
 run resumed this way ends with the same weights as an uninterrupted one (bit-identical on CPU in
 our tests, with the same number of threads).
+
+The steps of a run are the methods of ``_TrainRun`` (setup, resume, the loop step, validation,
+checkpoints, summary); the run folder's logs are :mod:`nacnet.training.run_log`, the resume
+rules :mod:`nacnet.training.resume`, the weights in and out :mod:`nacnet.training.model_state`.
+:func:`train_step` is the step the loop runs, and the one tested against the authors' recorded
+training steps (``tests/training/test_official_train_steps.py``).
 """
 
 from __future__ import annotations
@@ -67,7 +74,7 @@ from nacnet.pretrained import save_weights
 from nacnet.training import checkpoint as ckpt
 from nacnet.training import distributed as ddp
 from nacnet.training import run_log
-from nacnet.training.model_state import cpu_state, export_model, init_from
+from nacnet.training.model_state import cpu_state, export_model, init_from, save_snapshots
 from nacnet.training.resume import RESUME_MUTABLE, check_resumable
 from nacnet.training.validation import validate
 
@@ -204,7 +211,7 @@ def train(conf: Mapping[str, Any], out_dir: str | os.PathLike | None = None, res
             ckpt.remove_stale_temp(out)
         ddp.barrier(info)
         handlers = run_log.setup_logging(out, info.is_main)
-        return _TrainRun(conf, out, resume, info).run()
+        return _train(conf, out, resume, info)
     finally:
         for h in handlers:
             LOGGER.removeHandler(h)
@@ -212,6 +219,11 @@ def train(conf: Mapping[str, Any], out_dir: str | os.PathLike | None = None, res
         torch.set_num_threads(saved[0])
         torch.use_deterministic_algorithms(saved[1], warn_only=saved[2])
         ddp.teardown(info)
+
+
+def _train(conf: dict[str, Any], out: Path, resume: bool, info: ddp.DistInfo) -> dict[str, Any]:
+    """The run on this process once its folder and logging are set up (:class:`_TrainRun`)."""
+    return _TrainRun(conf, out, resume, info).run()
 
 
 class _TrainRun:
@@ -562,7 +574,12 @@ class _TrainRun:
             },
         )
         if tc["snapshots"]:  # weights of every validated step, for learning curves on other data later
-            self._save_snapshots(metrics, ema_metrics)
+            try:
+                save_snapshots(
+                    self.out, step, self.conf, self.model, ema.module if ema_metrics else None, metrics, ema_metrics
+                )
+            except OSError as exc:
+                LOGGER.error("step %d: writing the snapshot failed (%s); training goes on", step, exc)
         if self.writer is not None:
             for prefix, values in (("val", metrics), ("val_ema", ema_metrics)):
                 for k, v in values.items():
@@ -592,28 +609,6 @@ class _TrainRun:
                 self.out / ckpt.BEST,
                 exc,
             )
-
-    def _save_snapshots(self, metrics: dict[str, float], ema_metrics: dict[str, float]) -> None:
-        step, name = self.step, f"step-{self.step:07d}.pt"
-        try:
-            save_weights(
-                export_model(self.model),
-                self.out / "snapshots" / name,
-                meta={"step": step, "run": self.conf["name"], "val": metrics},
-            )
-            if ema_metrics:
-                save_weights(
-                    export_model(self.ema.module),
-                    self.out / "snapshots" / "ema" / name,
-                    meta={
-                        "step": step,
-                        "run": self.conf["name"],
-                        "ema_decay": self.tc["ema_decay"],
-                        "val": ema_metrics,
-                    },
-                )
-        except OSError as exc:
-            LOGGER.error("step %d: writing the snapshot failed (%s); training goes on", step, exc)
 
     def _save_last(self, final: bool = False) -> bool:
         """Write last.pt (rank 0); a failed periodic write (e.g. disk full) is logged and training

@@ -172,3 +172,30 @@ def test_deprecated_prepare_config_keys_are_read_as_precompute(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert resolve_config({"data": {"precompute": True}})["data"]["precompute"] is True
+
+
+def test_a_run_started_with_the_old_key_names_resumes_exactly(tmp_path, tiny_config):
+    """A checkpoint whose saved config has ``data.prepare`` / ``data.prepare_cache_dir`` (a run of
+    an older nacnet) resumes under the new names and ends as an uninterrupted run."""
+    from nacnet.training import checkpoint as ckpt
+
+    def raw(steps, **data):
+        r = tiny_config(steps=steps, batch_size=4, checkpoint_every=2)
+        r["data"].update(data)
+        return r
+
+    cache = str(tmp_path / "cache")
+    full = train(resolve_config(raw(5, precompute=True, precompute_cache_dir=cache)), out_dir=tmp_path / "full")
+    part = tmp_path / "part"
+    train(resolve_config(raw(3, precompute=True, precompute_cache_dir=cache)), out_dir=part)
+    state = ckpt.load_checkpoint(part / "last.pt")
+    d = state["config"]["data"]
+    d["prepare"], d["prepare_cache_dir"] = d.pop("precompute"), d.pop("precompute_cache_dir")
+    ckpt.atomic_save(state, part / "last.pt")
+    with pytest.warns(DeprecationWarning):
+        conf = resolve_config(raw(5, prepare=True, prepare_cache_dir=cache))
+    resumed = train(conf, out_dir=part, resume=True)
+    assert resumed["start_step"] == 3 and resumed["steps"] == 5
+    a = read_weights(full["weights"])["state_dict"]
+    b = read_weights(resumed["weights"])["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
