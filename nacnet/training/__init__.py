@@ -5,6 +5,9 @@
   from the config (mixed sources, transforms); :mod:`nacnet.data.precompute`: precomputed samples.
 - :mod:`nacnet.training.validation`: validation metrics (mAP, AUC, inlier F1).
 - :mod:`nacnet.training.checkpoint`: atomic checkpoint writes, loading, RNG states.
+- :mod:`nacnet.training.resume`: which config changes a resumed run accepts.
+- :mod:`nacnet.training.run_log`: ``train.log``, ``metrics.jsonl`` and the run's log lines.
+- :mod:`nacnet.training.model_state`: ``train.init_from``, weights snapshots and exports.
 - :mod:`nacnet.training.distributed`: DistributedDataParallel helpers (``torchrun``).
 
 The config is :mod:`nacnet.config`; see ``docs/training.md``.
