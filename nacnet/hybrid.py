@@ -55,6 +55,14 @@ from typing import Any
 
 import numpy as np
 
+from nacnet.inference import (
+    FEW_INLIERS,
+    MIN_MATCHES,
+    check_intrinsics,
+    check_keypoints,
+    check_side_info,
+    few_inliers_warning,
+)
 from nacnet.timing import stage
 
 __all__ = [
@@ -64,6 +72,7 @@ __all__ = [
     "HYBRID_KEYS",
     "HybridOptions",
     "check_mode",
+    "resolve_mode",
     "resolve_options",
     "select_matches",
     "estimate_from_scores",
@@ -187,6 +196,28 @@ def resolve_options(options: HybridOptions | Mapping[str, Any] | None) -> Hybrid
     raise ValueError(
         f"hybrid: expected a nacnet.hybrid.HybridOptions, a dict of its fields or None, got {type(options).__name__}"
     )
+
+
+def resolve_mode(mode: Any, hybrid: Any, ratios: Any) -> HybridOptions | None:
+    """The ``mode`` / ``hybrid`` arguments of the entry points -> None (``"nacnet"``, RANSAC-free)
+    or the hybrid options; ValueError for an unknown mode, bad options, options without
+    ``mode="hybrid"``, or the ``"union"`` selection without ``ratios``; ImportError (with the
+    install hint) when the PoseLib solver is chosen and PoseLib is missing, before any work."""
+    if check_mode(mode) != "hybrid":
+        if hybrid is not None:
+            raise ValueError(f"hybrid: options of the hybrid mode given, but mode is {mode!r}; pass mode='hybrid'")
+        return None
+    opts = resolve_options(hybrid)
+    if opts.selection == "union" and ratios is None:
+        raise ValueError(
+            "ratios: the hybrid selection 'union' adds the matches that pass the Lowe ratio test and "
+            "needs ratios= (nacnet.match_images returns them: m['ratios'])"
+        )
+    if opts.solver == "poselib":
+        from nacnet.eval.baselines import _import_poselib  # lazy: the hybrid's known cycle with eval (issue 23)
+
+        _import_poselib()
+    return opts
 
 
 # ----------------------------------------------------------------------------------------------
@@ -375,8 +406,6 @@ def estimate_from_scores(
     """
     import torch
 
-    from nacnet.api import check_intrinsics, check_keypoints, check_side_info
-
     opts = resolve_options(options)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
         raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
@@ -474,8 +503,6 @@ def apply_hybrid(
     counts where it finds a model, else the RANSAC-free pose with a warning. A pair the network
     did not run on (fewer than 8 matches) is returned as it is (``solver = "none"``).
     """
-    from nacnet.api import FEW_INLIERS, MIN_MATCHES, few_inliers_warning
-
     res = dict(result)
     res.update(mode="hybrid", solver="none", num_selected=0, ransac_iterations=None, time_ransac_s=0.0)
     if res["num_matches"] < MIN_MATCHES:

@@ -297,7 +297,7 @@ def test_subsampling_scores_and_determinism(oracle):
 
 
 def test_model_none_without_shipped_weights(monkeypatch, tmp_path):
-    import nacnet.api as api
+    import nacnet.inference.models as api  # the model cache (was nacnet.api._MODEL_CACHE)
     import nacnet.pretrained as pretrained
 
     monkeypatch.setattr(pretrained, "WEIGHTS_DIR", tmp_path)
@@ -310,7 +310,7 @@ def test_model_none_without_shipped_weights(monkeypatch, tmp_path):
 
 
 def test_model_none_loads_shipped_weights_once(monkeypatch, tmp_path):
-    import nacnet.api as api
+    import nacnet.inference.models as api  # the model cache (was nacnet.api._MODEL_CACHE)
     import nacnet.pretrained as pretrained
 
     save_weights(tiny_model(all_inlier=False), tmp_path / f"{pretrained.DEFAULT_WEIGHTS}.pt")

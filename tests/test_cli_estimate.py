@@ -286,7 +286,7 @@ def test_estimate_user_errors(weights, tmp_path, capsys):
 
 
 def test_estimate_without_shipped_weights(monkeypatch, tmp_path, capsys):
-    import nacnet.api as api
+    import nacnet.inference.models as api  # the model cache (was nacnet.api._MODEL_CACHE)
     import nacnet.pretrained as pretrained
 
     monkeypatch.setattr(pretrained, "WEIGHTS_DIR", tmp_path)

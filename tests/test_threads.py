@@ -9,6 +9,7 @@ import torch
 from helpers import tiny_model
 
 import nacnet.api as api
+import nacnet.inference.threads as threads
 
 K = np.array([[800.0, 0.0, 319.5], [0.0, 780.0, 239.5], [0.0, 0.0, 1.0]])
 
@@ -32,7 +33,7 @@ def startup_threads(monkeypatch):
     """A process where nobody chose a thread count: torch at 2 threads, as at nacnet's import."""
     before = torch.get_num_threads()
     torch.set_num_threads(2)
-    monkeypatch.setattr(api, "_STARTUP_THREADS", 2)
+    monkeypatch.setattr(threads, "_STARTUP_THREADS", 2)  # was nacnet.api._STARTUP_THREADS
     for k in ("NACNET_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         monkeypatch.delenv(k, raising=False)
     yield
