@@ -55,14 +55,6 @@ from typing import Any
 
 import numpy as np
 
-from nacnet.inference import (
-    FEW_INLIERS,
-    MIN_MATCHES,
-    check_intrinsics,
-    check_keypoints,
-    check_side_info,
-    few_inliers_warning,
-)
 from nacnet.timing import stage
 
 __all__ = [
@@ -404,7 +396,9 @@ def estimate_from_scores(
     Raises:
         ValueError: malformed keypoints, intrinsics, scores, ratios or options.
     """
-    import torch
+    import torch  # lazy (as the next): `import nacnet.hybrid` stays free of torch, the CLI reads MODES first
+
+    from nacnet.inference import check_intrinsics, check_keypoints, check_side_info
 
     opts = resolve_options(options)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
@@ -503,6 +497,8 @@ def apply_hybrid(
     counts where it finds a model, else the RANSAC-free pose with a warning. A pair the network
     did not run on (fewer than 8 matches) is returned as it is (``solver = "none"``).
     """
+    from nacnet.inference import FEW_INLIERS, MIN_MATCHES, few_inliers_warning  # lazy: see estimate_from_scores
+
     res = dict(result)
     res.update(mode="hybrid", solver="none", num_selected=0, ransac_iterations=None, time_ransac_s=0.0)
     if res["num_matches"] < MIN_MATCHES:

@@ -16,6 +16,8 @@ import argparse
 import shlex
 import sys
 
+from nacnet.io import check_output_dir
+
 HELP = "benchmark nacnet and classical estimators (OpenCV RANSAC/USAC/MAGSAC++, PoseLib) on image pairs"
 
 
@@ -163,9 +165,7 @@ def run(args: argparse.Namespace) -> int:
         resume=not args.no_resume,
         progress=not args.no_progress,
     )
-    from nacnet.commands.estimate import _check_output_dir
-
-    _check_output_dir(args.out, "--out")
+    check_output_dir(args.out, "--out")
     argv = sys.argv[1:]
     if "benchmark" in argv:  # the real command line
         command = "nacnet " + " ".join(shlex.quote(a) for a in argv[argv.index("benchmark") :])

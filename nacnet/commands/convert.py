@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import argparse
 
+from nacnet.io import check_output_path
+
 HELP = "convert an official NACNet checkpoint (PyTorch Lightning .ckpt) to a nacnet weights file"
 
 
@@ -44,8 +46,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from nacnet.commands.estimate import _check_output_path
-
     src = Path(args.ckpt).expanduser()
     if not src.exists():
         raise FileNotFoundError(f"checkpoint not found: {src}")
@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"OUT: expected a file name ending in .pt (a nacnet weights file), got {out}")
     if out.resolve() == src.resolve():
         raise ValueError(f"OUT: would overwrite the source checkpoint {src}")
-    _check_output_path(out, "OUT")
+    check_output_path(out, "OUT")
     if args.noise_scale is not None and not (0 < args.noise_scale < float("inf")):
         raise ValueError(f"--noise-scale: expected a positive number (official: 3e-3), got {args.noise_scale}")
 

@@ -23,11 +23,12 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from nacnet.commands.estimate import _check_output_dir, add_model_arguments, load_model, pose_error_vs_gt, quality_text
-from nacnet.io import atomic_write_text
+from nacnet.commands.estimate import add_model_arguments, load_model, pose_error_vs_gt, quality_text
+from nacnet.io import atomic_write_text, check_output_dir
 
 HELP = "run nacnet (RANSAC-free and hybrid) and OpenCV RANSAC on the bundled pair; print pose errors, write a figure"
 
@@ -42,19 +43,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-cache", action="store_true", help="do not read or write the SIFT cache")
 
 
-def run(args: argparse.Namespace) -> int:
-    from nacnet import timing
+def _estimate(args: argparse.Namespace, pair: Any, model: Any) -> dict[str, Any]:
+    """SIFT matching, nacnet (RANSAC-free, then the hybrid on the same network output) and OpenCV
+    RANSAC on the ratio-test matches; the results, times and the stage record."""
+    from nacnet import timing  # lazy (as the next): torch, OpenCV, after the cheap checks
     from nacnet.api import estimate_relative_pose
-    from nacnet.data.image_pairs import read_pairs_file
     from nacnet.data.matching import match_images
     from nacnet.eval.baselines import default_threshold_px, estimate, ratio_filter
     from nacnet.hybrid import HybridOptions, apply_hybrid
-    from nacnet.viz import save_pair_figure
-
-    out_dir = _check_output_dir(args.out, "--out")
-    pair = read_pairs_file(DEMO_DIR / "pairs.txt")[0]
-    model = load_model(args.weights, args.device, args.precision)
-    R_gt, t_gt = pair.R, pair.t / np.linalg.norm(pair.t)
 
     rec = timing.begin() if args.verbose else None
     t0 = time.perf_counter()
@@ -76,14 +72,11 @@ def run(args: argparse.Namespace) -> int:
     t_nac = time.perf_counter() - t0
     # the hybrid mode on the same network output (what mode="hybrid" runs after the forward pass)
     hyb = apply_hybrid(res, m["kpts0"], m["kpts1"], pair.K0, pair.K1, m["ratios"], HybridOptions(), args.seed)
-    t_hyb = t_nac + hyb["time_ransac_s"]
     if rec is not None:
         timing.end(rec)
     keep = ratio_filter(m["ratios"])
     th = default_threshold_px("opencv-ransac")
     cv = estimate("opencv-ransac", m["kpts0"][keep], m["kpts1"][keep], pair.K0, pair.K1, threshold_px=th)
-
-    err_nac = pose_error_vs_gt(res, R_gt, t_gt)
     lin = {
         "success": res["success"],
         "R": res["R_linear"],
@@ -91,10 +84,15 @@ def run(args: argparse.Namespace) -> int:
         "reason": res["reason"],
         "num_inliers": res["num_inliers"],
     }
-    err_lin = pose_error_vs_gt(lin, R_gt, t_gt)
-    err_cv = pose_error_vs_gt(cv, R_gt, t_gt)
-    err_hyb = pose_error_vs_gt(hyb, R_gt, t_gt)
-    name = getattr(model, "meta", {}).get("name") or (args.weights or "shipped weights")
+    return dict(
+        m=m, res=res, hyb=hyb, cv=cv, lin=lin, keep=keep, th=th, rec=rec, timing=timing, t_match=t_match, t_nac=t_nac
+    )
+
+
+def _print_table(args: argparse.Namespace, pair: Any, name: str, r: dict[str, Any], err: dict[str, Any]) -> None:
+    """The pose errors of every method against the ground truth, one row each."""
+    res, hyb, cv, lin, keep = r["res"], r["hyb"], r["cv"], r["lin"], r["keep"]
+    R_gt = pair.R
     print(
         f"demo pair: {pair.path0.name} -> {pair.path1.name} (Strecha castle-P30, ground-truth rotation "
         f"{np.degrees(np.arccos(np.clip((np.trace(R_gt) - 1) / 2, -1, 1))):.1f} deg; "
@@ -102,21 +100,26 @@ def run(args: argparse.Namespace) -> int:
     )
     print(
         f"matches: {len(keep)} SIFT nearest neighbours ({int(keep.sum())} pass the ratio test < 0.8); "
-        f"matching {t_match:.2f} s"
+        f"matching {r['t_match']:.2f} s"
     )
     print("pose error vs ground truth (deg)                   rotation  translation  inliers      time")
     rows = [
-        (f"nacnet ({name}, all matches)" if not res["refined"] else "nacnet refined (default)", err_nac, res, t_nac),
+        (
+            f"nacnet ({name}, all matches)" if not res["refined"] else "nacnet refined (default)",
+            err["nac"],
+            res,
+            r["t_nac"],
+        ),
     ]
     if res["refined"]:  # the paper's raw output, from the same call
-        rows.append(("nacnet linear (paper, --no-refine)", err_lin, lin, t_nac))
+        rows.append(("nacnet linear (paper, --no-refine)", err["lin"], lin, r["t_nac"]))
     rows += [
-        (f"nacnet hybrid (its scores -> {hyb['solver']})", err_hyb, hyb, t_hyb),
-        (f"OpenCV RANSAC ({th:g} px, ratio < 0.8)", err_cv, cv, cv["time_s"]),
+        (f"nacnet hybrid (its scores -> {hyb['solver']})", err["hyb"], hyb, r["t_hyb"]),
+        (f"OpenCV RANSAC ({r['th']:g} px, ratio < 0.8)", err["cv"], cv, cv["time_s"]),
     ]
-    for label, (eR, et), r, ts in rows:
-        status = "" if r["success"] else f"   failed: {r['reason']}"
-        print(f"  {label:<48} {eR:9.3f} {et:12.3f} {r['num_inliers']:8d} {ts * 1e3:7.1f} ms{status}")
+    for label, (eR, et), row, ts in rows:
+        status = "" if row["success"] else f"   failed: {row['reason']}"
+        print(f"  {label:<48} {eR:9.3f} {et:12.3f} {row['num_inliers']:8d} {ts * 1e3:7.1f} ms{status}")
     if res["refined"]:
         print(f"  (nacnet: {name}, all matches; both nacnet rows come from one call, its time includes the refinement)")
     print(
@@ -128,16 +131,78 @@ def run(args: argparse.Namespace) -> int:
     if hyb["warning"]:
         print(f"nacnet hybrid warning: {hyb['warning']}")
     print(f"nacnet {quality_text(res)}")
-    if rec is not None:
-        print(timing.summary(rec, "nacnet time per stage (ms; --verbose)"))
+    if r["rec"] is not None:
+        print(r["timing"].summary(r["rec"], "nacnet time per stage (ms; --verbose)"))
+
+
+def _summary(pair: Any, name: str, r: dict[str, Any], err: dict[str, Any]) -> dict[str, Any]:
+    """The content of ``demo.json``."""
+    res, hyb, cv, keep = r["res"], r["hyb"], r["cv"], r["keep"]
+    return {
+        "pair": [pair.path0.name, pair.path1.name],
+        "num_matches": int(len(keep)),
+        "num_ratio_filtered": int(keep.sum()),
+        "nacnet": {
+            "weights": str(name),
+            "success": res["success"],
+            "reason": res["reason"],
+            "err_R_deg": err["nac"][0],
+            "err_t_deg": err["nac"][1],
+            "num_inliers": res["num_inliers"],
+            "time_s": r["t_nac"],
+            "refined": res["refined"],
+            "quality": res["quality"],
+            "support": res["support"],
+            "err_R_linear_deg": err["lin"][0],
+            "err_t_linear_deg": err["lin"][1],
+        },
+        "nacnet_hybrid": {
+            "solver": hyb["solver"],
+            "success": hyb["success"],
+            "reason": hyb["reason"],
+            "err_R_deg": err["hyb"][0],
+            "err_t_deg": err["hyb"][1],
+            "num_inliers": hyb["num_inliers"],
+            "num_selected": hyb["num_selected"],
+            "ransac_iterations": hyb["ransac_iterations"],
+            "time_s": r["t_hyb"],
+        },
+        "opencv_ransac": {
+            "threshold_px": r["th"],
+            "success": cv["success"],
+            "reason": cv["reason"],
+            "err_R_deg": err["cv"][0],
+            "err_t_deg": err["cv"][1],
+            "num_inliers": cv["num_inliers"],
+            "time_s": cv["time_s"],
+        },
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    """``nacnet demo``: estimate, print the comparison, write ``demo.png`` and ``demo.json``."""
+    from nacnet.data.image_pairs import read_pairs_file  # lazy (as the next): torch, matplotlib
+    from nacnet.viz import save_pair_figure
+
+    out_dir = check_output_dir(args.out, "--out")
+    pair = read_pairs_file(DEMO_DIR / "pairs.txt")[0]
+    model = load_model(args.weights, args.device, args.precision)
+    R_gt, t_gt = pair.R, pair.t / np.linalg.norm(pair.t)
+    r = _estimate(args, pair, model)
+    res = r["res"]
+    r["t_hyb"] = r["t_nac"] + r["hyb"]["time_ransac_s"]
+    err = {k: pose_error_vs_gt(r[k if k != "nac" else "res"], R_gt, t_gt) for k in ("nac", "lin", "cv", "hyb")}
+    name = getattr(model, "meta", {}).get("name") or (args.weights or "shipped weights")
+    _print_table(args, pair, name, r, err)
 
     out_dir.mkdir(parents=True, exist_ok=True)
     png = out_dir / "demo.png"
     title = (
-        f"nacnet: {res['num_inliers']} / {res['num_matches']} inliers; error R {err_nac[0]:.2f} deg, "
-        f"t {err_nac[1]:.2f} deg (hybrid: {err_hyb[0]:.2f} / {err_hyb[1]:.2f}; OpenCV RANSAC: "
-        f"{err_cv[0]:.2f} / {err_cv[1]:.2f})"
+        f"nacnet: {res['num_inliers']} / {res['num_matches']} inliers; error R {err['nac'][0]:.2f} deg, "
+        f"t {err['nac'][1]:.2f} deg (hybrid: {err['hyb'][0]:.2f} / {err['hyb'][1]:.2f}; OpenCV RANSAC: "
+        f"{err['cv'][0]:.2f} / {err['cv'][1]:.2f})"
     )
+    m = r["m"]
     save_pair_figure(
         png,
         pair.path0,
@@ -150,45 +215,6 @@ def run(args: argparse.Namespace) -> int:
         K1=pair.K1,
         title=title,
     )
-    summary = {
-        "pair": [pair.path0.name, pair.path1.name],
-        "num_matches": int(len(keep)),
-        "num_ratio_filtered": int(keep.sum()),
-        "nacnet": {
-            "weights": str(name),
-            "success": res["success"],
-            "reason": res["reason"],
-            "err_R_deg": err_nac[0],
-            "err_t_deg": err_nac[1],
-            "num_inliers": res["num_inliers"],
-            "time_s": t_nac,
-            "refined": res["refined"],
-            "quality": res["quality"],
-            "support": res["support"],
-            "err_R_linear_deg": err_lin[0],
-            "err_t_linear_deg": err_lin[1],
-        },
-        "nacnet_hybrid": {
-            "solver": hyb["solver"],
-            "success": hyb["success"],
-            "reason": hyb["reason"],
-            "err_R_deg": err_hyb[0],
-            "err_t_deg": err_hyb[1],
-            "num_inliers": hyb["num_inliers"],
-            "num_selected": hyb["num_selected"],
-            "ransac_iterations": hyb["ransac_iterations"],
-            "time_s": t_hyb,
-        },
-        "opencv_ransac": {
-            "threshold_px": th,
-            "success": cv["success"],
-            "reason": cv["reason"],
-            "err_R_deg": err_cv[0],
-            "err_t_deg": err_cv[1],
-            "num_inliers": cv["num_inliers"],
-            "time_s": cv["time_s"],
-        },
-    }
-    atomic_write_text(out_dir / "demo.json", json.dumps(summary, indent=1) + "\n")
+    atomic_write_text(out_dir / "demo.json", json.dumps(_summary(pair, name, r, err), indent=1) + "\n")
     print(f"wrote {png} and {out_dir / 'demo.json'}")
     return 0

@@ -35,15 +35,14 @@ import argparse
 import json
 import math
 import os
-import tempfile
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from nacnet.hybrid import HYBRID_KEYS
-from nacnet.io import atomic_write_text
+from nacnet.io import atomic_write_text, check_output_path
 
 HELP = "estimate the relative pose (E, R, t) of two images with NACNet"
 
@@ -184,7 +183,7 @@ def parse_intrinsics(spec: str, name: str) -> np.ndarray:
         K = np.array(vals, dtype=np.float64).reshape(3, 3)
     else:
         raise ValueError(f"{name}: expected 4 numbers (fx fy cx cy) or 9 (3x3 row-major), got {len(vals)}")
-    from nacnet.api import check_intrinsics
+    from nacnet.inference import check_intrinsics  # lazy: torch, after the cheap checks
 
     return check_intrinsics(K, name).numpy()
 
@@ -257,39 +256,6 @@ def _fmt_matrix(M: np.ndarray, indent: str = "  ") -> str:
     return "\n".join(indent + " ".join(f"{v: .6f}" for v in row) for row in np.atleast_2d(M))
 
 
-def _check_output_path(path: str | os.PathLike | None, what: str) -> Path | None:
-    """Fail before any work if an output file cannot be written: its folder is created (as the
-    write would) and a temporary file is made and removed there."""
-    if path is None:
-        return None
-    p = Path(path).expanduser()
-    if p.is_dir():
-        raise IsADirectoryError(f"{what}: expected a file name, got a directory: {p}")
-    _check_writable_dir(p.parent if str(p.parent) else Path("."), what, p)
-    return p
-
-
-def _check_output_dir(path: str | os.PathLike, what: str) -> Path:
-    """Fail before any work if an output folder cannot be created or written into."""
-    p = Path(path).expanduser()
-    if p.exists() and not p.is_dir():
-        raise NotADirectoryError(f"{what}: not a folder: {p}")
-    _check_writable_dir(p, what, p)
-    return p
-
-
-def _check_writable_dir(folder: Path, what: str, target: Path) -> None:
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as exc:
-        reason = exc.strerror or str(exc)
-        if isinstance(exc, (FileExistsError, NotADirectoryError)):
-            reason = "a parent of it is a file, not a folder"
-        raise type(exc)(f"{what}: cannot write {target}: {reason}") from None
-
-
 def _jsonable(v: Any) -> Any:
     if isinstance(v, np.ndarray):
         return v.tolist()
@@ -299,12 +265,13 @@ def _jsonable(v: Any) -> Any:
 
 
 def load_model(weights: str | None, device: str | None, precision: str | None = None):
-    """The model of ``--weights`` (default: the shipped one) in ``--precision`` (None / "auto":
-    :func:`nacnet.models.nacnet.resolve_precision`), with a readable error."""
-    import torch
+    """The model of ``--weights`` (default: the shipped one) on ``--device`` in ``--precision``
+    (:func:`nacnet.inference.load_model`: None / "auto" resolved by
+    :func:`nacnet.models.nacnet.resolve_precision`), with the command line's errors for a bad or
+    unavailable device."""
+    import torch  # lazy (as the next): torch after the cheap checks
 
-    from nacnet.api import get_default_model
-    from nacnet.pretrained import load_pretrained
+    from nacnet.inference import load_model as _load
 
     if device is not None:
         try:
@@ -313,11 +280,7 @@ def load_model(weights: str | None, device: str | None, precision: str | None = 
             raise ValueError(f"--device: {exc}") from None
         if dev.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"--device {device}: CUDA is not available on this machine")
-    if weights is None:
-        from nacnet.models.nacnet import with_precision
-
-        return with_precision(get_default_model(device), precision or "auto")
-    return load_pretrained(weights, device, precision)
+    return _load(weights, device, precision)
 
 
 def pose_error_vs_gt(result: dict[str, Any], R_gt: np.ndarray, t_gt: np.ndarray) -> tuple[float, float]:
@@ -337,22 +300,45 @@ def pose_error_vs_gt(result: dict[str, Any], R_gt: np.ndarray, t_gt: np.ndarray)
     return float(eR), float(et)
 
 
-def run(args: argparse.Namespace) -> int:
-    import sys
+# ----------------------------------------------------------------------------------------------
+# the command, step by step
 
-    # cheap checks first: a missing image or a bad flag is reported before torch is imported
-    json_path = _check_output_path(args.json, "--json")
-    viz_path = _check_output_path(args.viz, "--viz")
+_JSON_KEYS = (
+    "success",
+    "reason",
+    "warning",
+    "num_matches",
+    "num_inliers",
+    "num_cheirality",
+    "E",
+    "R",
+    "t",
+    "E_raw",
+    "E_linear",
+    "R_linear",
+    "t_linear",
+    "refined",
+    "support",
+    "quality",
+)
+
+
+def _check_arguments(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
+    """The cheap checks, before torch is imported: the output files (``--json``, ``--viz``), the
+    images, ``--K1`` without ``--K0``."""
+    json_path = check_output_path(args.json, "--json")
+    viz_path = check_output_path(args.viz, "--viz")
     for p in (args.img0, args.img1):
         if not Path(p).exists():
             raise FileNotFoundError(f"image not found: {p}")
     if args.K1 is not None and args.K0 is None:
         raise ValueError("--K1 given without --K0")
+    return json_path, viz_path
 
-    from nacnet import timing
-    from nacnet.api import estimate_relative_pose
-    from nacnet.data import matching
 
+def _intrinsics_and_gt(args: argparse.Namespace) -> tuple[Any, Any, str, dict[str, Any] | None]:
+    """``(K0, K1, note, gt)`` from ``--K0`` / ``--K1`` and ``--pairs`` (K None: not given; gt: the
+    ground-truth ``R``, unit ``t`` and its source, or None)."""
     K0 = parse_intrinsics(args.K0, "--K0") if args.K0 is not None else None
     K1 = parse_intrinsics(args.K1, "--K1") if args.K1 is not None else K0
     gt = None
@@ -369,9 +355,13 @@ def run(args: argparse.Namespace) -> int:
         if K0 is None:
             K0, K1 = pK0, pK1
             k_note = f"from {pair.source}, line {pair.line}"
-    model = load_model(args.weights, args.device, args.precision)
+    return K0, K1, k_note, gt
 
-    rec = timing.begin() if args.verbose else None
+
+def _match(args: argparse.Namespace, timing: Any) -> tuple[dict[str, Any], list[tuple[int, int]], list[str], float]:
+    """SIFT matches of the two images: ``(m, sizes, notes, seconds)``."""
+    from nacnet.data import matching  # lazy: OpenCV and torch, after the cheap checks
+
     t0 = time.perf_counter()
     max_size = matching.MAX_IMAGE_SIZE if args.max_size is None else args.max_size
     m = timing.stage("SIFT matching")(matching.match_images)(
@@ -386,12 +376,154 @@ def run(args: argparse.Namespace) -> int:
                 f"image{i} is {w}x{h} px: SIFT ran on a copy resized to {max_size} px long side "
                 "(keypoints are reported in original pixels)"
             )
+    return m, sizes, notes, t_match
+
+
+def _print_pose(args: argparse.Namespace, res: dict[str, Any]) -> None:
+    """The mode, inliers, pose (or why none), quality and warning lines."""
+    if args.mode == "hybrid":
+        print(
+            f"mode: hybrid, solver {res['solver']} ({res['num_selected']} matches selected by the network's "
+            f"scores" + (f", {res['ransac_iterations']} RANSAC iterations" if res["ransac_iterations"] else "") + ")"
+        )
+    print(f"inliers: {res['num_inliers']} / {res['num_matches']} (in front of both cameras: {res['num_cheirality']})")
+    solver_pose = args.mode == "hybrid" and res["solver"] in ("poselib", "opencv")
+    if res["success"]:
+        print("E =\n" + _fmt_matrix(res["E"]))
+        print("R =\n" + _fmt_matrix(res["R"]))
+        print("t = " + " ".join(f"{v: .6f}" for v in res["t"]) + "   (X1 = R X0 + t, |t| = 1)")
+        if solver_pose:
+            print(f"pose: {res['solver']} LO-RANSAC on the matches the network ranks highest (--mode hybrid)")
+        else:
+            print(
+                "pose: "
+                + (
+                    "refined on the trusted matches (nacnet.refine; --no-refine for the paper's linear pose)"
+                    if res["refined"]
+                    else "the weighted eight-point's (linear, the paper's)"
+                )
+            )
+    else:
+        print(f"no pose: {res['reason']}")
+    if solver_pose:
+        print(
+            f"network quality score of its RANSAC-free pose: {res['quality']:.2f} (nacnet.quality; the hybrid's "
+            f"pose is {res['solver']}'s, not scored)"
+        )
+    else:
+        print(quality_text(res))
+    if res["warning"]:
+        print(f"warning: {res['warning']}")
+
+
+def _print_gt_error(res: dict[str, Any], gt: dict[str, Any] | None) -> tuple[float, float] | None:
+    """The pose error against ``--pairs``' ground truth (and the linear pose's), or None."""
+    if gt is None:
+        return None
+    err = pose_error_vs_gt(res, gt["R"], gt["t"])
+    tail = "" if res["success"] else " (failure: counted as 180 / 90 deg)"
+    print(f"pose error vs ground truth ({gt['source']}): rotation {err[0]:.3f} deg, translation {err[1]:.3f} deg{tail}")
+    if res["success"] and res["refined"]:
+        el = pose_error_vs_gt({"success": True, "R": res["R_linear"], "t": res["t_linear"]}, gt["R"], gt["t"])
+        print(f"  linear pose before refinement: rotation {el[0]:.3f} deg, translation {el[1]:.3f} deg")
+    return err
+
+
+def _write_viz(args: argparse.Namespace, viz_path: Path, m: dict[str, Any], res: dict[str, Any], K0, K1, err) -> None:
+    from nacnet.viz import save_pair_figure  # lazy: matplotlib
+
+    title = (
+        f"nacnet{' hybrid' if args.mode == 'hybrid' else ''}: {res['num_inliers']} / {res['num_matches']} inliers"
+        + (f", error R {err[0]:.2f} deg, t {err[1]:.2f} deg" if err is not None and res["success"] else "")
+        + ("" if res["success"] else f" - no pose: {res['reason']}")
+    )
+    save_pair_figure(
+        viz_path, args.img0, args.img1, m["kpts0"], m["kpts1"], res["inliers"], E=res["E"], K0=K0, K1=K1, title=title
+    )
+    print(f"wrote {viz_path}")
+
+
+def _write_json(json_path: Path, args: argparse.Namespace, state: dict[str, Any]) -> None:
+    """``--json``: the images, intrinsics, notes, the result (keys ``_JSON_KEYS``, and the hybrid
+    keys with ``--mode hybrid``), the matches, the times and the ground truth."""
+    from nacnet.hybrid import HYBRID_KEYS  # lazy (as nacnet.hybrid's own imports)
+
+    res, m, sizes, gt, err = state["res"], state["m"], state["sizes"], state["gt"], state["err"]
+    out = {
+        "image0": str(args.img0),
+        "image1": str(args.img1),
+        "image_size0": list(sizes[0]),
+        "image_size1": list(sizes[1]),
+        "K0": np.asarray(state["K0"]).tolist(),
+        "K1": np.asarray(state["K1"]).tolist(),
+        "intrinsics": state["k_notes"],
+        "notes": state["notes"],
+        **{k: _jsonable(res[k]) for k in _JSON_KEYS},
+        "mode": args.mode,
+        **({k: _jsonable(res[k]) for k in HYBRID_KEYS if k != "mode"} if args.mode == "hybrid" else {}),
+        "matches": {
+            "kpts0": m["kpts0"].tolist(),
+            "kpts1": m["kpts1"].tolist(),
+            "inliers": res["inliers"].tolist(),
+            "scores": res["scores"].round(6).tolist(),
+        },
+        "time_s": {"matching": state["t_match"], "pose": state["t_pose"]},
+    }
+    if gt is not None:
+        out["ground_truth"] = {
+            "source": gt["source"],
+            "R": gt["R"].tolist(),
+            "t": gt["t"].tolist(),
+            "err_R_deg": err[0],
+            "err_t_deg": err[1],
+        }
+    atomic_write_text(json_path, json.dumps(out, indent=1) + "\n")
+    print(f"wrote {json_path}")
+
+
+def _report(args: argparse.Namespace, state: dict[str, Any], rec: Any, timing: Any) -> tuple[float, float] | None:
+    """Everything printed on stdout after the estimation; returns the ground-truth error."""
+    res, sizes = state["res"], state["sizes"]
+    print(f"images: {args.img0} ({sizes[0][0]}x{sizes[0][1]}) -> {args.img1} ({sizes[1][0]}x{sizes[1][1]})")
+    for note in state["notes"]:
+        print(f"note: {note}")
+    k_notes = state["k_notes"]
+    if k_notes[0] == k_notes[1]:
+        print(f"intrinsics: {k_notes[0]}")
+    else:
+        print(f"intrinsics image0: {k_notes[0]}\nintrinsics image1: {k_notes[1]}")
+    print(
+        f"matches: {res['num_matches']} SIFT nearest-neighbour matches (unfiltered, max {args.max_keypoints} "
+        "keypoints per image)"
+    )
+    _print_pose(args, res)
+    err = _print_gt_error(res, state["gt"])
+    print(
+        f"time: matching {state['t_match']:.2f} s, network + pose {state['t_pose']:.3f} s"
+        + (f" (of which PoseLib {res['time_ransac_s']:.3f} s)" if args.mode == "hybrid" else "")
+    )
+    if rec is not None:
+        print(timing.summary(rec, "time per stage (ms; --verbose)"))
+    return err
+
+
+def run(args: argparse.Namespace) -> int:
+    """``nacnet estimate``: checks, intrinsics, model, matching, estimation, report, files."""
+    # cheap checks first: a missing image or a bad flag is reported before torch is imported
+    json_path, viz_path = _check_arguments(args)
+
+    from nacnet import timing  # lazy (as the next): torch, after the cheap checks
+    from nacnet.api import estimate_relative_pose
+
+    K0, K1, k_note, gt = _intrinsics_and_gt(args)
+    model = load_model(args.weights, args.device, args.precision)
+    rec = timing.begin() if args.verbose else None
+    m, sizes, notes, t_match = _match(args, timing)
     k_notes = [k_note] * 2
     if K0 is None:
         K0, n0 = approximate_intrinsics(args.img0, sizes[0])
         K1, n1 = approximate_intrinsics(args.img1, sizes[1])
         k_notes = [n0, n1]
-
     t0 = time.perf_counter()
     # the matcher's Lowe ratios and mutual-NN flags: read by a side-information model, ignored otherwise
     res = estimate_relative_pose(
@@ -410,140 +542,13 @@ def run(args: argparse.Namespace) -> int:
     t_pose = time.perf_counter() - t0
     if rec is not None:
         timing.end(rec)
-
-    print(f"images: {args.img0} ({sizes[0][0]}x{sizes[0][1]}) -> {args.img1} ({sizes[1][0]}x{sizes[1][1]})")
-    for note in notes:
-        print(f"note: {note}")
-    if k_notes[0] == k_notes[1]:
-        print(f"intrinsics: {k_notes[0]}")
-    else:
-        print(f"intrinsics image0: {k_notes[0]}\nintrinsics image1: {k_notes[1]}")
-    print(
-        f"matches: {res['num_matches']} SIFT nearest-neighbour matches (unfiltered, max {args.max_keypoints} "
-        "keypoints per image)"
-    )
-    if args.mode == "hybrid":
-        print(
-            f"mode: hybrid, solver {res['solver']} ({res['num_selected']} matches selected by the network's "
-            f"scores" + (f", {res['ransac_iterations']} RANSAC iterations" if res["ransac_iterations"] else "") + ")"
-        )
-    print(f"inliers: {res['num_inliers']} / {res['num_matches']} (in front of both cameras: {res['num_cheirality']})")
-    if res["success"]:
-        print("E =\n" + _fmt_matrix(res["E"]))
-        print("R =\n" + _fmt_matrix(res["R"]))
-        print("t = " + " ".join(f"{v: .6f}" for v in res["t"]) + "   (X1 = R X0 + t, |t| = 1)")
-        if args.mode == "hybrid" and res["solver"] in ("poselib", "opencv"):
-            print(f"pose: {res['solver']} LO-RANSAC on the matches the network ranks highest (--mode hybrid)")
-        else:
-            print(
-                "pose: "
-                + (
-                    "refined on the trusted matches (nacnet.refine; --no-refine for the paper's linear pose)"
-                    if res["refined"]
-                    else "the weighted eight-point's (linear, the paper's)"
-                )
-            )
-    else:
-        print(f"no pose: {res['reason']}")
-    if args.mode == "hybrid" and res["solver"] in ("poselib", "opencv"):
-        print(
-            f"network quality score of its RANSAC-free pose: {res['quality']:.2f} (nacnet.quality; the hybrid's "
-            f"pose is {res['solver']}'s, not scored)"
-        )
-    else:
-        print(quality_text(res))
-    if res["warning"]:
-        print(f"warning: {res['warning']}")
-    err = None
-    if gt is not None:
-        err = pose_error_vs_gt(res, gt["R"], gt["t"])
-        tail = "" if res["success"] else " (failure: counted as 180 / 90 deg)"
-        print(
-            f"pose error vs ground truth ({gt['source']}): rotation {err[0]:.3f} deg, translation "
-            f"{err[1]:.3f} deg{tail}"
-        )
-        if res["success"] and res["refined"]:
-            el = pose_error_vs_gt({"success": True, "R": res["R_linear"], "t": res["t_linear"]}, gt["R"], gt["t"])
-            print(f"  linear pose before refinement: rotation {el[0]:.3f} deg, translation {el[1]:.3f} deg")
-    print(
-        f"time: matching {t_match:.2f} s, network + pose {t_pose:.3f} s"
-        + (f" (of which PoseLib {res['time_ransac_s']:.3f} s)" if args.mode == "hybrid" else "")
-    )
-    if rec is not None:
-        print(timing.summary(rec, "time per stage (ms; --verbose)"))
-
+    state = dict(res=res, m=m, sizes=sizes, notes=notes, k_notes=k_notes, gt=gt, K0=K0, K1=K1)
+    state.update(t_match=t_match, t_pose=t_pose)
+    state["err"] = err = _report(args, state, rec, timing)
     if viz_path is not None:
-        from nacnet.viz import save_pair_figure
-
-        title = (
-            f"nacnet{' hybrid' if args.mode == 'hybrid' else ''}: {res['num_inliers']} / {res['num_matches']} inliers"
-            + (f", error R {err[0]:.2f} deg, t {err[1]:.2f} deg" if err is not None and res["success"] else "")
-            + ("" if res["success"] else f" - no pose: {res['reason']}")
-        )
-        save_pair_figure(
-            viz_path,
-            args.img0,
-            args.img1,
-            m["kpts0"],
-            m["kpts1"],
-            res["inliers"],
-            E=res["E"],
-            K0=K0,
-            K1=K1,
-            title=title,
-        )
-        print(f"wrote {viz_path}")
+        _write_viz(args, viz_path, m, res, K0, K1, err)
     if json_path is not None:
-        out = {
-            "image0": str(args.img0),
-            "image1": str(args.img1),
-            "image_size0": list(sizes[0]),
-            "image_size1": list(sizes[1]),
-            "K0": np.asarray(K0).tolist(),
-            "K1": np.asarray(K1).tolist(),
-            "intrinsics": k_notes,
-            "notes": notes,
-            **{
-                k: _jsonable(res[k])
-                for k in (
-                    "success",
-                    "reason",
-                    "warning",
-                    "num_matches",
-                    "num_inliers",
-                    "num_cheirality",
-                    "E",
-                    "R",
-                    "t",
-                    "E_raw",
-                    "E_linear",
-                    "R_linear",
-                    "t_linear",
-                    "refined",
-                    "support",
-                    "quality",
-                )
-            },
-            "mode": args.mode,
-            **({k: _jsonable(res[k]) for k in HYBRID_KEYS if k != "mode"} if args.mode == "hybrid" else {}),
-            "matches": {
-                "kpts0": m["kpts0"].tolist(),
-                "kpts1": m["kpts1"].tolist(),
-                "inliers": res["inliers"].tolist(),
-                "scores": res["scores"].round(6).tolist(),
-            },
-            "time_s": {"matching": t_match, "pose": t_pose},
-        }
-        if gt is not None:
-            out["ground_truth"] = {
-                "source": gt["source"],
-                "R": gt["R"].tolist(),
-                "t": gt["t"].tolist(),
-                "err_R_deg": err[0],
-                "err_t_deg": err[1],
-            }
-        atomic_write_text(json_path, json.dumps(out, indent=1) + "\n")
-        print(f"wrote {json_path}")
+        _write_json(json_path, args, state)
     if not res["success"]:
         print(f"nacnet estimate: no pose: {res['reason']}", file=sys.stderr)
         return 1

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 
+from nacnet.io import check_output_path
+
 HELP = "export the network to ONNX (dynamic number of matches)"
 
 CHECK_TOL = 1e-4
@@ -56,13 +58,13 @@ def check_export(model, path, sizes=(100, 1000), seed: int = 0) -> float:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from nacnet.commands.estimate import _check_output_path, load_model
+    from nacnet.commands.estimate import load_model  # lazy (as the next): torch, after the cheap checks
     from nacnet.export import export_onnx, input_names
 
     out = Path(args.out)
     if out.suffix.lower() != ".onnx":
         raise ValueError(f"OUT: expected a file name ending in .onnx, got {out}")
-    _check_output_path(out, "OUT")
+    check_output_path(out, "OUT")
     model = load_model(args.weights, "cpu", "fp32")  # the ONNX graph is float32: check against fp32
     export_onnx(model, out, opset=args.opset)
     conf = {k: model.conf[k] for k in ("dim", "num_res_blocks", "num_nac_blocks")}
