@@ -5,10 +5,8 @@ count for the duration of a call and restores the caller's setting."""
 from __future__ import annotations
 
 import contextlib
-import functools
 import os
 from collections.abc import Iterator
-from typing import Any
 
 import torch
 
@@ -73,17 +71,3 @@ def bounded_threads(n: int) -> Iterator[None]:
         _THREADS_ACTIVE = False
         if change:
             torch.set_num_threads(before)
-
-
-def _bounded_threads(fn):
-    """Decorator: run ``fn`` with :func:`inference_threads` threads (resolved at the call, unless
-    already inside an estimation call), restoring the caller's count."""
-
-    @functools.wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any):
-        if _THREADS_ACTIVE:
-            return fn(*args, **kwargs)
-        with bounded_threads(inference_threads()):
-            return fn(*args, **kwargs)
-
-    return wrapper
