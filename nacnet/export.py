@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from nacnet.inference.validation import RATIO_TOL
 from nacnet.io import atomic_path
 from nacnet.models.nacnet import SIDE_INFO_KEYS, NACNet
 
@@ -184,8 +185,6 @@ def run_onnx(
             )
         if name == "ratios":
             v = v.astype(np.float32)
-            from nacnet.api import RATIO_TOL
-
             if not (np.isfinite(v).all() and (v >= 0).all() and (v <= 1 + RATIO_TOL).all()):
                 raise ValueError("ratios: expected finite Lowe ratios in [0, 1]")
             v = np.clip(v, 0.0, 1.0)

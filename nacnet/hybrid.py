@@ -22,7 +22,7 @@ outputs, ``scores = 1 / (1 + exp(logits))``):
    with ``prosac=True`` PoseLib samples progressively in that order (PROSAC,
    ``RansacOptions.progressive_sampling``), else uniformly;
 3. solver: ``"poselib"`` (``max_epipolar_error = threshold_px``, ``seed``) or ``"opencv"``
-   (``cv2.USAC_DEFAULT`` LO-RANSAC through :func:`nacnet.eval.baselines.estimate`, method
+   (``cv2.USAC_DEFAULT`` LO-RANSAC through :func:`nacnet.geometry.classical.estimate`, method
    ``opencv-lo-ransac``, on the ordered selection; PROSAC ordering is not used there);
 4. the pose: ``E = [t]x R`` (unit Frobenius norm) of the solver's ``(R, t)``; inliers = the
    solver's inlier mask mapped back to all N matches (matches left out by the selection are not
@@ -206,7 +206,7 @@ def resolve_mode(mode: Any, hybrid: Any, ratios: Any) -> HybridOptions | None:
             "needs ratios= (nacnet.match_images returns them: m['ratios'])"
         )
     if opts.solver == "poselib":
-        from nacnet.eval.baselines import _import_poselib  # lazy: the hybrid's known cycle with eval (issue 23)
+        from nacnet.geometry.classical import _import_poselib  # lazy: keeps `nacnet --help` torch-free
 
         _import_poselib()
     return opts
@@ -295,7 +295,7 @@ def _poselib_cameras(
     """Pixel points and PoseLib PINHOLE cameras. Without skew: the real cameras (as the
     ``poselib`` baseline); with skew (PINHOLE has none): the normalized points seen by a
     skew-free virtual camera of the mean focal length."""
-    from nacnet.eval.baselines import _camera_dict
+    from nacnet.geometry.classical import _camera_dict  # lazy: keeps `nacnet --help` torch-free
 
     if abs(K0[0, 1]) <= 1e-12 and abs(K1[0, 1]) <= 1e-12:
         return k0, k1, _camera_dict(K0, None, "image_size0"), _camera_dict(K1, None, "image_size1")
@@ -308,7 +308,7 @@ def _run_poselib(
     k0: np.ndarray, k1: np.ndarray, K0: np.ndarray, K1: np.ndarray, options: HybridOptions, seed: int
 ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray, int | None, str]:
     """(R, t, inlier mask (M,), iterations, reason) of PoseLib on the ordered selection."""
-    from nacnet.eval.baselines import _import_poselib
+    from nacnet.geometry.classical import _import_poselib  # lazy: keeps `nacnet --help` torch-free
 
     poselib = _import_poselib()
     p0, p1, cam0, cam1 = _poselib_cameras(K0, K1, k0, k1)
@@ -347,7 +347,7 @@ def _run_poselib(
 def _run_opencv(
     k0: np.ndarray, k1: np.ndarray, K0: np.ndarray, K1: np.ndarray, options: HybridOptions, seed: int
 ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray, int | None, str]:
-    from nacnet.eval.baselines import estimate
+    from nacnet.geometry.classical import estimate  # lazy: keeps `nacnet --help` torch-free
 
     opts = {} if options.max_iters is None else {"max_iters": int(options.max_iters)}
     res = estimate(

@@ -44,12 +44,12 @@ PRECOMPUTED_NAMESPACE = "train-samples"
 
 # the modules a precomputed sample's content depends on (others in nacnet.data, e.g. the photo
 # reconstruction or the COLMAP reader, do not change it and must not invalidate the cache)
-SAMPLE_MODULES = ("data/sample.py", "data/synthetic.py", "data/image_pairs.py", "data/matching.py", "geometry/*.py")
+SAMPLE_MODULES = ("data/sample.py", "data/synthetic*.py", "data/image_pairs.py", "data/matching.py", "geometry/*.py")
 
 
 def code_digest() -> str:
     """Digest of the code a sample depends on (:data:`SAMPLE_MODULES`: the sample builder, the
-    synthetic generator, the image-pair reader, the SIFT matcher and :mod:`nacnet.geometry`):
+    synthetic generator and its config / random-stream modules, the image-pair reader, the SIFT matcher and :mod:`nacnet.geometry`):
     precomputed samples of another code version are never reused."""
     pkg = Path(nacnet.__file__).resolve().parent
     h = hashlib.blake2b(digest_size=16)

@@ -30,6 +30,7 @@ from nacnet.eval.protocol import MIN_INLIERS
 from nacnet.eval.sources import as_numpy, input_mask, pixel_inputs
 from nacnet.geometry import pose_errors
 from nacnet.hybrid import HybridOptions, estimate_from_scores
+from nacnet.inference import InferenceOptions, estimate_normalized
 from nacnet.models.nacnet import SIDE_INFO_KEYS, with_precision
 from nacnet.pretrained import DEFAULT_WEIGHTS, load_pretrained, resolve_weights
 
@@ -38,6 +39,7 @@ __all__ = [
     "ClassicalEstimator",
     "NACNetEstimator",
     "network_estimate",
+    "network_options",
     "evaluate_pair",
     "load_model",
     "prepare_model",
@@ -66,36 +68,37 @@ class PairEstimate(TypedDict):
     quality: float | None
 
 
+def network_options(config: BenchmarkConfig, method: str) -> InferenceOptions:
+    """The benchmark's :class:`~nacnet.inference.InferenceOptions` for a network row: the lineage's
+    protocol (paper Sec. 4.1): every match seen by the network (``max_matches=None``), no
+    degeneracy checks, fewer than :data:`~nacnet.eval.protocol.MIN_INLIERS` predicted inliers =
+    failure; ``nacnet+refine`` and ``nacnet+poselib`` (whose fallback is the API's default
+    RANSAC-free pose) refine the pose. Resolved once per estimator."""
+    return InferenceOptions.resolve(
+        max_matches=None,
+        seed=config.seed,
+        min_inliers=MIN_INLIERS,
+        checks=False,
+        refine=method in ("nacnet+refine", "nacnet+poselib"),
+    )
+
+
 def network_estimate(
     x: torch.Tensor,
     model: torch.nn.Module,
+    options: InferenceOptions,
     *,
-    seed: int,
     focal: torch.Tensor | None,
-    refine: bool,
     side: Mapping[str, torch.Tensor] | None = None,
 ) -> dict[str, Any]:
-    """The estimation core on ``x (1, N, 4)`` normalized matches with the lineage's protocol
-    (paper Sec. 4.1): every match seen by the network (``max_matches=None``), no degeneracy
-    checks, inliers = outlier probability < 0.5, pose from the last block's E on the original
-    coordinates, fewer than :data:`~nacnet.eval.protocol.MIN_INLIERS` predicted inliers = failure;
-    ``refine`` then refines that pose (``focal (1,)``: the pair's mean focal length in pixels, the
-    refinement's pixel scale). ``side``: ``ratios`` / ``mutual (1, N)`` for a side-information
-    model. Returns the batched result dict of the core (``R``, ``t``, ``inliers``, ``scores``,
-    ``success``, ``reason``, ``quality``, each with the batch dimension first)."""
-    from nacnet.api import estimate_from_normalized  # lazy: replaced by nacnet.inference at merge (issue 23)
-
-    return estimate_from_normalized(
-        x,
-        model,
-        max_matches=None,
-        seed=seed,
-        min_inliers=MIN_INLIERS,
-        checks=False,
-        focal=focal,
-        refine=refine,
-        **(side or {}),
-    )
+    """The estimation core (:func:`nacnet.inference.estimate_normalized`) on ``x (1, N, 4)``
+    normalized matches with ``options`` (:func:`network_options`): inliers = outlier probability
+    < 0.5, pose from the last block's E on the original coordinates, then (``options.refine``) that
+    pose refined (``focal (1,)``: the pair's mean focal length in pixels, the refinement's pixel
+    scale). ``side``: ``ratios`` / ``mutual (1, N)`` for a side-information model. Returns the
+    batched result dict of the core (``R``, ``t``, ``inliers``, ``scores``, ``success``,
+    ``reason``, ``quality``, each with the batch dimension first)."""
+    return estimate_normalized(x, model, options, focal=focal, **(side or {}))
 
 
 class ClassicalEstimator:
@@ -165,6 +168,7 @@ class NACNetEstimator:
         self.opts = {"max_iters": config.opencv_max_iters, "prob": config.opencv_prob}
         self.focal = config.assume_focal_px
         self.side_info: list[str] = list(getattr(model, "conf", {}).get("side_info", []))
+        self.options = network_options(config, variant.method)
 
     def _hybrid(
         self, out: Mapping[str, Any], sample: Mapping[str, Any], kp: tuple[np.ndarray, ...], idx: np.ndarray
@@ -207,14 +211,7 @@ class NACNetEstimator:
         the API's default RANSAC-free pose) refine the pose, with ``focal`` (the pair's mean focal
         length in pixels) as the refinement's pixel scale."""
         f = None if focal is None else torch.tensor([float(focal)], dtype=torch.float64, device=x.device)
-        return network_estimate(
-            x,
-            self.model,
-            seed=self.seed,
-            focal=f,
-            refine=self.variant.method in ("nacnet+refine", "nacnet+poselib"),
-            side=side,
-        )
+        return network_estimate(x, self.model, self.options, focal=f, side=side)
 
     def _side(self, sample: Mapping[str, Any], keep: np.ndarray) -> dict[str, torch.Tensor]:
         """The sample's side information that the model reads, ``(1, n)`` tensors of the kept matches."""
