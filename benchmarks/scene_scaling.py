@@ -132,7 +132,7 @@ def scaling_config(n: int, seed: int, steps: int = STEPS) -> dict[str, Any]:
         },
         "data": {
             "root": "${NACNET_SHARED_DATA:-../shared/data}",
-            "prepare": True,
+            "precompute": True,
             "train": {
                 "sources": sources,
                 "max_matches": 1000,

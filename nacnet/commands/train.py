@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import warnings
 
 HELP = "train NACNet from a config file (stage 1 / stage 2, resumable, DDP via torchrun)"
 
@@ -98,6 +99,10 @@ def run(args: argparse.Namespace) -> int:
     import yaml
 
     from nacnet.config import load_config
+
+    # a deprecated config key is the user's to fix: show its warning (Python hides
+    # DeprecationWarnings raised in library code by default)
+    warnings.filterwarnings("default", message=r"config key .* is deprecated", category=DeprecationWarning)
 
     if args.nproc < 1:
         raise ValueError(f"--nproc must be at least 1, got {args.nproc}")

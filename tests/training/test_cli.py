@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 
 import pytest
 import yaml
@@ -45,3 +48,21 @@ def test_train_and_resume_from_the_command_line(tmp_path, tiny_config, write_yam
     # --resume alone continues from the run folder's saved config; more steps as an override
     assert main(["train", "--resume", "--out", str(out), "train.steps=6"]) == 0
     assert json.loads(capsys.readouterr().out)["steps"] == 6
+
+
+def test_deprecated_config_key_warns_on_the_command_line(tmp_path):
+    """`data.prepare` (now `data.precompute`) still loads, and `nacnet train` shows its warning
+    (Python hides DeprecationWarnings of library code unless the command turns them on)."""
+    cfg = tmp_path / "old.yaml"
+    cfg.write_text("base: cpu-stage1\ndata:\n  prepare: false\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}
+    r = subprocess.run(
+        [sys.executable, "-m", "nacnet", "train", "--config", str(cfg), "--print-config"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    assert "config key 'data.prepare' is deprecated" in r.stderr
+    assert "precompute: false" in r.stdout and "prepare:" not in r.stdout

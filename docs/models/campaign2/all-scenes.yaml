@@ -20,7 +20,7 @@ seed: 0
 model:
   side_info: [ratio, mutual]  # as the shipped nacnet-cpu-v5
 data:
-  prepare: true
+  precompute: true
   train:
     sources:
       synthetic:

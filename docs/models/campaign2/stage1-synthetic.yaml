@@ -19,7 +19,7 @@ loss:
   beta_out: 10.0
 data:
   root: ${NACNET_SHARED_DATA:-../shared/data}
-  prepare: true
+  precompute: true
   train:
     sources:
       synthetic:

@@ -20,7 +20,7 @@ loss:
   model_clamp: 0.1
 data:
   root: ${NACNET_SHARED_DATA:-../shared/data}
-  prepare: true
+  precompute: true
   train:
     sources:
       synthetic:
