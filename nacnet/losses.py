@@ -27,10 +27,8 @@ last block and only when enabled (stage 2).
 - :func:`inlier_spread_loss` (beyond the paper, weight ``weight_spread``, 0 = off):
   ``KL(u || C)``, with ``u`` uniform over the pair's GT inliers and ``C`` the confidence. Its
   minimum is the plain eight-point on exactly the GT inliers, which is far more accurate than
-  the confidences the model and mass losses converge to: measured on the 127 held-out GT pairs
-  (castle, dino, sceaux, kermit), ``nacnet-cpu-v4``'s own confidences give mAP@5 37.0 %, the
-  same confidences with the outliers' share removed 49.6 %, uniform weights on the GT inliers
-  87.4 %. The weight had concentrated on 26-36 matches of ~600 inliers. The gradient with
+  the confidences the model and mass losses converge to (the measurements are in
+  ``docs/training.md``, "Losses beyond the paper"). The gradient with
   respect to each match's score ``log Yhat + W`` is ``C - u`` (bounded), so the term pulls weight
   off the outliers *and* spreads it over the inliers.
 - :func:`inlier_concentration_loss` (beyond the paper, weight ``weight_inlier_ess``, 0 = off):
