@@ -396,6 +396,29 @@ def _figure(
     tmp.replace(path)
 
 
+def reference(weights: str, config: Path, out: Path) -> dict[str, Any]:
+    """Score ``weights`` (a shipped name or a .pt path) with the training runs' own validation:
+    the validation sources of the scaling ``config`` (same pairs, same match subsets, same
+    protocol as every point of the curve), so a reference model such as the shipped default sits
+    on the same axis as the runs. Writes ``out`` (JSON: per-source metrics and the pair-weighted
+    combination over the 433 registry pairs)."""
+    import torch
+
+    from nacnet.config import load_config
+    from nacnet.data.sources import build_val_batches
+    from nacnet.pretrained import load_pretrained
+    from nacnet.training.validation import validate
+
+    conf = load_config(config)
+    model = load_pretrained(weights, device="cpu", precision="fp32")
+    per_source = validate(model, build_val_batches(conf), torch.device("cpu"))
+    rec = {"weights": weights, "config": str(config), **per_source}
+    rec["combined"] = _combined(per_source)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out, json.dumps(rec, indent=1) + "\n")
+    return rec
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -414,8 +437,15 @@ def main() -> None:
         help="a classical line in percent (repeatable), e.g. 'opencv-ransac (ratio)=86.1/66.6'",
     )
     r.add_argument("--out", type=Path, default=Path("docs/models/campaign2"))
+    f = sub.add_parser("reference", help="score a model with the runs' own validation (e.g. the shipped default)")
+    f.add_argument("--weights", required=True, help="shipped name or .pt path")
+    f.add_argument("--config", type=Path, default=Path("docs/models/campaign2/scaling/scenes-03-seed0.yaml"))
+    f.add_argument("--out", type=Path, required=True, help="JSON file")
     a = ap.parse_args()
-    if a.cmd == "configs":
+    if a.cmd == "reference":
+        rec = reference(a.weights, a.config, a.out)
+        print(json.dumps(rec["combined"], indent=1))
+    elif a.cmd == "configs":
         for p in write_configs(a.out, a.steps):
             print(p)
     else:
