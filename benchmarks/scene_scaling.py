@@ -250,6 +250,11 @@ def parse_line(text: str) -> tuple[str, tuple[float, float]]:
     return label, (m, a)
 
 
+def _count(v: float) -> str:
+    """A scene count as text: an integer up to 10,000, else powers of ten (``4.4e+12``)."""
+    return f"{v:.0f}" if v <= 1e4 else f"{v:.2g}"
+
+
 def report(
     runs: Path,
     evals: Path | None,
@@ -325,7 +330,7 @@ def report(
             f"\nTrend ({key}): {fit['slope_per_decade']:.1f} points per tenfold scenes, "
             f"{fit['intercept']:.1f} at one scene"
             + (
-                f"; reaches OpenCV RANSAC (ratio) at ~{fit['scenes_to_reach_opencv_ransac']:.0f} scenes"
+                f"; reaches OpenCV RANSAC (ratio) at ~{_count(fit['scenes_to_reach_opencv_ransac'])} scenes"
                 if "scenes_to_reach_opencv_ransac" in fit
                 else ""
             )
@@ -347,10 +352,11 @@ def _figure(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     ax = axes[0]
-    series = [(key, "nacnet, linear (validation)", "o-")]
+    series = [(key, "nacnet mAP@5, linear (validation)", "o-"), (key.replace("mAP@5", "AUC@5"), "nacnet AUC@5", "x-")]
     series += [(m, m, s) for m, s in (("nacnet+refine/mAP@5", "s-"), ("nacnet+poselib/mAP@5", "^-"))]
     for k, lab, style in series:
         pts = [(r["scenes"], 100 * r[k]) for r in rows if r.get(k) is not None]
@@ -360,20 +366,21 @@ def _figure(
     if fit:
         xx = np.array([min(r["scenes"] for r in rows), max(r["scenes"] for r in rows)])
         ax.plot(xx, fit["intercept"] + fit["slope_per_decade"] * np.log10(xx), "k:", label="trend (linear)")
-    for (lab, (m, _)), c in zip(lines_h.items(), ("tab:red", "tab:purple")):
+    for (lab, (m, _)), c in zip(lines_h.items(), ("tab:red", "tab:purple", "tab:gray", "tab:olive", "tab:cyan")):
         ax.axhline(100 * m, color=c, ls="--", label=lab)
     ax.set_xscale("log")
     ax.set_xticks(SUBSETS)
     ax.set_xticklabels([str(s) for s in SUBSETS])
+    ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("real training scenes")
     ax.set_ylabel("mAP@5 (%), 433 registry validation pairs")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     ax = axes[1]
     k = key.replace("mAP@5", "outlier_confidence")
-    pts = [(r["scenes"], 100 * r[k]) for r in rows if r.get(k) is not None]
-    if pts:
-        xs, ys = zip(*pts)
+    mass = [(r["scenes"], 100 * r[k]) for r in rows if r.get(k) is not None]
+    if mass:
+        xs, ys = zip(*mass)
         ax.plot(xs, ys, "o", label="outlier weight mass (%)")
     k = key.replace("mAP@5", "effective_matches")
     pts = [(r["scenes"], r[k]) for r in rows if r.get(k) is not None]
@@ -381,12 +388,15 @@ def _figure(
         xs, ys = zip(*pts)
         ax2 = ax.twinx()
         ax2.plot(xs, ys, "s", color="tab:green", label="effective matches")
-        ax2.set_ylabel("effective matches (1 / sum w^2)")
+        ax2.set_ylabel("effective matches (1 / sum w^2), squares")
+        ax2.set_ylim(bottom=0, top=1.5 * max(ys))
     ax.set_xscale("log")
     ax.set_xticks(SUBSETS)
     ax.set_xticklabels([str(s) for s in SUBSETS])
+    ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("real training scenes")
-    ax.set_ylabel("outlier weight mass (%)")
+    ax.set_ylabel("outlier weight mass (%), circles")
+    ax.set_ylim(bottom=0, top=max([1.0] + [1.5 * y for _, y in mass]))
     ax.grid(alpha=0.3)
     fig.suptitle("Campaign 2: accuracy without RANSAC against the number of training scenes")
     fig.tight_layout()
