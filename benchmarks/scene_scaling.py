@@ -324,7 +324,7 @@ def report(
             cells.append("-" if v is None else (f"{100 * v:.1f}" if f == "pct" else f.format(v)))
         md.append("| " + " | ".join(cells) + " |")
     for lab, (m, a) in lines_h.items():
-        md.append(f"\nClassical, same registry pairs: {lab} mAP@5 {100 * m:.1f} / AUC@5 {100 * a:.1f}")
+        md.append(f"\nReference line, same registry pairs: {lab} mAP@5 {100 * m:.1f} / AUC@5 {100 * a:.1f}")
     if fit:
         md.append(
             f"\nTrend ({key}): {fit['slope_per_decade']:.1f} points per tenfold scenes, "
